@@ -1,0 +1,129 @@
+"""Alignment objectives ξ(τ, z) (paper §II-A) as small factories returning cost functions.
+
+Each factory takes an interaction already in the space the trajectories live in (the samplers
+work in the policy's normalised action space) and returns ``cost(tau) -> (...,)`` over
+trajectories ``tau`` of shape ``(..., T, D)``, D = 2 or 3. Costs compose by addition
+(:func:`combine`), and their gradient with respect to ``tau`` is the alignment gradient δ of
+Algorithm 1, line 5.
+
+Interactions of any length are resampled to the horizon on the host (:func:`resample_sketch`) so
+the compiled sampler sees fixed shapes: a new sketch never recompiles.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "Objective",
+    "point",
+    "sketch",
+    "correction",
+    "combine",
+    "resample_sketch",
+    "apply_correction",
+    "safe_norm",
+]
+
+Objective = Callable[[jax.Array], jax.Array]
+
+
+def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
+    """Euclidean norm whose gradient at 0 is 0 (torch's choice) instead of NaN."""
+    sq = jnp.sum(x * x, axis=axis)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def point(target: jax.Array) -> Objective:
+    """ξ_point: mean over the horizon of ‖s_t − z‖₂ (paper Eq. 1).
+
+    Args:
+      target: the point ``(D,)``.
+
+    Example:
+      >>> cost = point(jnp.zeros(2))
+      >>> float(cost(jnp.ones((4, 2))))  # doctest: +ELLIPSIS
+      1.414...
+    """
+    target = jnp.asarray(target)
+
+    def cost(tau):
+        return jnp.mean(safe_norm(tau - target), axis=-1)
+
+    return cost
+
+
+def sketch(path: jax.Array) -> Objective:
+    """ξ_sketch: mean over the horizon of ‖s_t − z_t‖₂ to a sketch resampled to the horizon.
+
+    The paper's Eq. 2 writes a sum; the published code takes the mean, which only rescales β.
+
+    Args:
+      path: the sketch resampled to the trajectory length, ``(T, D)`` (see
+        :func:`resample_sketch`).
+    """
+    path = jnp.asarray(path)
+
+    def cost(tau):
+        return jnp.mean(safe_norm(tau - path), axis=-1)
+
+    return cost
+
+
+def correction(states: jax.Array, mask: jax.Array | None = None) -> Objective:
+    """A smooth surrogate of ξ_nudge (paper Eq. 3): mean ‖s_t − z_t‖₂ over the corrected steps.
+
+    Eq. 3 is 0 on trajectories whose first k states equal the correction and ∞ elsewhere; its
+    exact minimiser is :func:`apply_correction`. This surrogate has the same zero set and a
+    usable gradient, so a correction can also guide GD or SS.
+
+    Args:
+      states: the correction padded to the horizon, ``(T, D)``.
+      mask: ``(T,)`` booleans, True on the k corrected steps (default: all).
+    """
+    states = jnp.asarray(states)
+    mask = jnp.ones(states.shape[:-1], bool) if mask is None else jnp.asarray(mask, bool)
+    w = mask.astype(states.dtype)
+
+    def cost(tau):
+        return jnp.sum(safe_norm(tau - states) * w, axis=-1) / jnp.maximum(jnp.sum(w), 1.0)
+
+    return cost
+
+
+def combine(*objectives: Objective, weights=None) -> Objective:
+    """The weighted sum of objectives (an EBM product q₁q₂ in the sampler's view)."""
+    weights = (1.0,) * len(objectives) if weights is None else tuple(weights)
+    if len(weights) != len(objectives):
+        raise ValueError(f"Got {len(weights)} weights for {len(objectives)} objectives.")
+
+    def cost(tau):
+        return sum(w * o(tau) for w, o in zip(weights, objectives))
+
+    return cost
+
+
+def resample_sketch(path, length: int) -> np.ndarray:
+    """Uniformly resamples a sketch ``(L, D)`` to ``(length, D)`` by integer indices.
+
+    As the published code: indices ``floor(linspace(0, L − 1, length))`` into the sketch, so the
+    first and last points are kept and no new points are interpolated.
+
+    Example:
+      >>> resample_sketch(np.arange(5.0)[:, None], 3)[:, 0].tolist()
+      [0.0, 2.0, 4.0]
+    """
+    path = np.asarray(path)
+    idx = np.linspace(0, path.shape[0] - 1, length).astype(np.int64)
+    return path[idx]
+
+
+def apply_correction(tau: jax.Array, states: jax.Array, k) -> jax.Array:
+    """Overwrites the first ``k`` steps of ``tau (…, T, D)`` with ``states (T, D)`` (Eq. 4)."""
+    t = jnp.arange(tau.shape[-2])
+    return jnp.where((t < k)[:, None], states, tau)

@@ -1,0 +1,92 @@
+"""The diffusion policy: a frozen ε-network, its schedule and its normalisation statistics.
+
+The network predicts ε(x, t, cond) and nothing else; sampling lives in
+:mod:`itps_jax.samplers`. The policy is a pytree whose parameters and statistics are traced leaves
+and whose config is static, so it passes through ``jax.jit`` as an ordinary argument.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+
+from itps_jax import schedules as sch
+from itps_jax.policies.configs import ACTION_KEY, DiffusionConfig
+from itps_jax.policies.normalize import normalize, unnormalize
+from itps_jax.policies.unet import ConditionalUnet1D
+
+__all__ = ["DiffusionPolicy"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class DiffusionPolicy:
+    """A diffusion policy (Chi et al.) in LeRobot's conventions.
+
+    Attributes:
+      params: the U-Net's Flax variables (``{"params": …}``).
+      stats: normalisation statistics per key, ``{key: {"min"/"max" or "mean"/"std": (dim,)}}``.
+      config: the static :class:`DiffusionConfig`.
+    """
+
+    params: Any
+    stats: Mapping[str, Mapping[str, jax.Array]]
+    config: DiffusionConfig = dataclasses.field(metadata=dict(static=True))
+
+    @property
+    def unet(self) -> ConditionalUnet1D:
+        c = self.config
+        return ConditionalUnet1D(
+            action_dim=c.action_dim,
+            global_cond_dim=c.global_cond_dim,
+            down_dims=tuple(int(d) for d in c.down_dims),
+            kernel_size=c.kernel_size,
+            n_groups=c.n_groups,
+            diffusion_step_embed_dim=c.diffusion_step_embed_dim,
+            use_film_scale_modulation=c.use_film_scale_modulation,
+        )
+
+    @property
+    def schedule(self) -> sch.Schedule:
+        c = self.config
+        return sch.make_schedule(
+            c.num_train_timesteps, c.beta_schedule, c.beta_start, c.beta_end,
+            c.prediction_type, c.clip_sample, c.clip_sample_range,
+        )
+
+    @property
+    def horizon(self) -> int:
+        return self.config.horizon
+
+    def normalize_obs(self, obs: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+        modes = self.config.input_normalization_modes
+        return {k: normalize(jnp.asarray(obs[k]), self.stats[k], modes[k]) for k in self.config.input_keys}
+
+    def normalize_action(self, a):
+        return normalize(a, self.stats[ACTION_KEY], self.config.output_normalization_modes[ACTION_KEY])
+
+    def unnormalize_action(self, a):
+        return unnormalize(a, self.stats[ACTION_KEY], self.config.output_normalization_modes[ACTION_KEY])
+
+    def global_cond(self, obs_norm: Mapping[str, jax.Array]) -> jax.Array:
+        """Flattens ``(B, n_obs_steps, dim)`` observations to ``[s₀, e₀, s₁, e₁, …]`` (B, C)."""
+        feats = jnp.concatenate([obs_norm[k] for k in self.config.input_keys], axis=-1)
+        return feats.reshape(feats.shape[0], -1)
+
+    def denoiser(self, global_cond: jax.Array):
+        """``eps(x (B, H, D), t) -> (B, H, D)`` for fixed conditioning."""
+        unet, params = self.unet, self.params
+
+        def eps(x, t):
+            tt = jnp.broadcast_to(jnp.asarray(t), x.shape[:1])
+            return unet.apply(params, x, tt, global_cond)
+
+        return eps
+
+    def action_slice(self, plan: jax.Array) -> jax.Array:
+        """The executed actions: steps ``n_obs_steps − 1 … n_obs_steps − 2 + n_action_steps``."""
+        start = self.config.n_obs_steps - 1
+        return plan[..., start:start + self.config.n_action_steps, :]

@@ -1,0 +1,145 @@
+"""Diffusion-specific steering kernels: RS, BI, GD and SS share one annealed reverse loop.
+
+All four are the same loop over denoising steps i = N … 1 (Algorithm 1, line 2) with different
+settings, which is how the paper presents them:
+
+* RS — no objective, M = 1: plain DDIM (or DDPM) sampling.
+* BI — no objective, M = 1, the loop starts at a lower timestep from a noised interaction
+  (:func:`biased_init`).
+* GD — ε + β∇ξ at every step, M = 1 (Eq. 5).
+* SS — ε + β∇ξ, and M − 1 extra annealed-MCMC passes per step (Algorithm 1, lines 3–7): each
+  pass takes the guided clean estimate x̂₀ and re-noises it to the same level t (Eq. 6's
+  implementation), the M-th pass takes the reverse step to i − 1 (line 9).
+
+The kernels are pure functions of arrays and of two callables, ``denoiser(x, t) -> ε`` and
+``objective(x) -> cost (B,)``, so any ε-network and any alignment objective plug in.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from itps_jax import schedules as sch
+
+__all__ = ["StepInfo", "guided_eps", "build_kernel", "sample", "biased_init"]
+
+Denoiser = Callable[[jax.Array, jax.Array], jax.Array]
+Objective = Callable[[jax.Array], jax.Array]
+
+
+class StepInfo(NamedTuple):
+    """Diagnostics of one denoising step (returned, never carried)."""
+
+    cost: jax.Array  # (B,) ξ of the sample entering the step's last pass (0 without objective)
+    clip_fraction: jax.Array  # share of x̂₀ entries the clip_sample bound touched
+
+
+def guided_eps(denoiser: Denoiser, objective: Optional[Objective], x, t, guide_ratio):
+    """ε_θ(τ_i, i) + β_i ∇ξ(τ_i, z) (Algorithm 1, lines 4–5) and ξ(τ_i) per sample.
+
+    The gradient is taken of the batch sum, so each sample gets its own ∇ξ; it flows into the
+    noisy sample only, not through the network, as in the published code.
+    """
+    eps = denoiser(x, t)
+    if objective is None:
+        return eps, jnp.zeros(x.shape[:1], x.dtype)
+    cost_each, vjp = jax.vjp(objective, x)
+    (grad,) = vjp(jnp.ones_like(cost_each))
+    return eps + guide_ratio * grad, cost_each
+
+
+def build_kernel(
+    denoiser: Denoiser,
+    objective: Optional[Objective],
+    schedule: sch.Schedule,
+    scheduler: str = "ddim",
+):
+    """Returns ``step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise) -> (x, StepInfo)``.
+
+    ``mcmc_noise`` has shape ``(M − 1, B, …)``: its leading length sets the number of extra
+    MCMC passes (0 for RS, BI and GD). ``step_noise`` is used by the DDPM step only.
+    """
+    if scheduler not in ("ddim", "ddpm"):
+        raise ValueError(f"scheduler must be 'ddim' or 'ddpm', got {scheduler!r}.")
+
+    def mcmc_pass(x, noise, t, guide_ratio):
+        eps, _ = guided_eps(denoiser, objective, x, t, guide_ratio)
+        x0, _ = sch.predict_x0(schedule, eps, x, t)
+        return sch.add_noise(schedule, x0, noise, t)
+
+    def step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise=None):
+        x, _ = jax.lax.scan(lambda y, n: (mcmc_pass(y, n, t, guide_ratio), None), x, mcmc_noise)
+        eps, cost = guided_eps(denoiser, objective, x, t, guide_ratio)
+        if scheduler == "ddim":
+            out = sch.ddim_step(schedule, eps, x, t, prev_t)
+        else:
+            out = sch.ddpm_step(schedule, eps, x, t, prev_t, step_noise)
+        bound = schedule.clip_sample_range if schedule.clip_sample else jnp.inf
+        clip = jnp.mean(jnp.abs(out.pred_original_sample) >= bound)
+        return out.prev_sample, StepInfo(cost=cost, clip_fraction=clip)
+
+    return step
+
+
+def sample(
+    denoiser: Denoiser,
+    objective: Optional[Objective],
+    schedule: sch.Schedule,
+    init: jax.Array,
+    timesteps: jax.Array,
+    guide_ratio: jax.Array,
+    mcmc_noise: jax.Array,
+    step_ratio: int,
+    scheduler: str = "ddim",
+    step_noise: Optional[jax.Array] = None,
+    guide_final_step: bool = False,
+):
+    """Runs the reverse loop from ``init`` over ``timesteps`` in one ``lax.scan``.
+
+    Args:
+      denoiser: ``eps(x (B, H, D), t scalar int) -> (B, H, D)``.
+      objective: ``cost(x) -> (B,)`` or None (no guidance).
+      schedule: the noise schedule.
+      init: τ at the first timestep, ``(B, H, D)``.
+      timesteps: the S integer timesteps to visit, descending, ``(S,)``.
+      guide_ratio: β per visited step, ``(S,)``.
+      mcmc_noise: ``(S, M − 1, B, H, D)`` standard-normal draws for SS's inner passes.
+      step_ratio: N // num_inference_steps; the step from t goes to t − step_ratio.
+      scheduler: ``"ddim"`` (eta 0) or ``"ddpm"``.
+      step_noise: ``(S, B, H, D)`` draws for the DDPM steps (unused by DDIM).
+      guide_final_step: whether β applies at t = 0. The published code guides only while
+        t > 0 (its GD and SS traces replay only so); SS's inner passes still run at t = 0.
+
+    Returns:
+      ``(final sample, StepInfo stacked over steps)``.
+
+    Example:
+      >>> s = sch.make_schedule(100)
+      >>> ts = jnp.asarray(sch.inference_timesteps(100, 10))
+      >>> x, info = sample(lambda x, t: jnp.zeros_like(x), None, s, jnp.ones((2, 8, 2)), ts,
+      ...                  jnp.zeros(10), jnp.zeros((10, 0, 2, 8, 2)), 10)
+      >>> x.shape, info.cost.shape
+      ((2, 8, 2), (10, 2))
+    """
+    step = build_kernel(denoiser, objective, schedule, scheduler)
+    timesteps = jnp.asarray(timesteps, jnp.int32)
+    if step_noise is None:
+        step_noise = jnp.zeros((timesteps.shape[0],) + init.shape[:0], init.dtype)
+    guide_ratio = jnp.asarray(guide_ratio, init.dtype)
+    if not guide_final_step:
+        guide_ratio = jnp.where(timesteps > 0, guide_ratio, 0.0)
+    xs = (timesteps, timesteps - step_ratio, guide_ratio, mcmc_noise, step_noise)
+
+    def body(x, inp):
+        t, prev_t, beta, mn, sn = inp
+        return step(x, t, prev_t, beta, mn, sn)
+
+    return jax.lax.scan(body, init, xs)
+
+
+def biased_init(target: jax.Array, noise: jax.Array, noise_std: float = 0.5) -> jax.Array:
+    """BI's τ at its first timestep: the interaction plus Gaussian noise, ẑ + σ·η."""
+    return target + noise_std * noise

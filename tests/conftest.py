@@ -1,0 +1,42 @@
+"""Shared fixtures: the reference checkpoints and vectors from the published ITPS code."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REF = Path(__file__).parent / "data" / "reference"
+
+
+@pytest.fixture(scope="session")
+def ref_dir() -> Path:
+    return REF
+
+
+@pytest.fixture(scope="session")
+def dp_vectors():
+    return dict(np.load(REF / "dp_small_vectors.npz"))
+
+
+@pytest.fixture(scope="session")
+def act_vectors():
+    return dict(np.load(REF / "act_small_vectors.npz"))
+
+
+@pytest.fixture(scope="session")
+def dp_policy():
+    from itps_jax import load_pretrained
+
+    return load_pretrained(REF / "dp_small")
+
+
+@pytest.fixture(scope="session")
+def act_policy():
+    from itps_jax import load_pretrained
+
+    return load_pretrained(REF / "act_small")
+
+
+def rel_err(out, ref) -> float:
+    out, ref = np.asarray(out, np.float64), np.asarray(ref, np.float64)
+    return float(np.linalg.norm(out - ref) / np.linalg.norm(ref))
