@@ -10,7 +10,7 @@ Load a frozen policy, then steer its sampling toward an interaction::
 from itps_jax import objectives, samplers, schedules
 from itps_jax.checkpoints import load_pretrained, save_pretrained, shipped_policies
 from itps_jax.policies import ACTConfig, ACTPolicy, DiffusionConfig, DiffusionPolicy
-from itps_jax.steer import METHODS, Nudge, Point, Sketch, SteerOutput, build_steer, prepare_interaction, steer
+from itps_jax.steering import METHODS, Nudge, Point, Sketch, SteerOutput, build_steer, prepare_interaction, steer
 
 __version__ = "0.1.0"
 

@@ -263,8 +263,10 @@ def _static_steps(policy, method, mcmc_steps, num_inference_steps, bi_start):
     if isinstance(policy, ACTPolicy):
         return 1, 1, np.zeros(1, np.int32)
     c = policy.config
-    n = num_inference_steps or c.num_inference_steps or (
-        DEFAULTS["num_inference_steps"] if c.noise_scheduler_type == "DDIM" else c.num_train_timesteps)
+    n = num_inference_steps
+    if n is None:
+        n = c.num_inference_steps or (
+            DEFAULTS["num_inference_steps"] if c.noise_scheduler_type == "DDIM" else c.num_train_timesteps)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= c.num_train_timesteps:
         raise ValueError(f"num_inference_steps must be an integer in [1, {c.num_train_timesteps}], got {n!r}.")
     ts = sch.inference_timesteps(c.num_train_timesteps, int(n))

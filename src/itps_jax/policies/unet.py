@@ -1,0 +1,400 @@
+"""Flax port of the 1-D conditional U-Net used by LeRobot's DiffusionPolicy.
+
+The network follows Chi et al., "Diffusion Policy" (``DiffusionConditionalUnet1d`` in LeRobot): a
+temporal U-Net over the action sequence whose residual blocks are modulated (FiLM) by the
+diffusion-step embedding concatenated with a global observation conditioning vector.
+
+Internally everything runs in NWC layout, ``(batch, time, channels)``, which is also the public
+layout, so no transposes are needed at the boundary. Submodule names mirror the PyTorch module
+names with ``.`` replaced by ``_`` (``down_modules.0.1.conv1.block.0`` becomes
+``down_modules_0_1/conv1/block_0``), which makes the state-dict mapping a mechanical rename plus a
+per-kind weight-layout transpose.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import re
+from collections.abc import Mapping
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["ConditionalUnet1D", "params_from_state_dict", "params_to_state_dict"]
+
+
+def _mish(x: jax.Array) -> jax.Array:
+    # PyTorch's Mish. Torch's softplus switches to the identity above 20; logaddexp agrees there
+    # to float32 precision, so no threshold is needed.
+    return x * jnp.tanh(jax.nn.softplus(x))
+
+
+def _sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
+    """Diffusion-step embedding ``concat(sin(t f), cos(t f))``, computed in float32.
+
+    Args:
+        t: Timesteps, shape (B,).
+        dim: Embedding size (even).
+
+    Returns:
+        Array of shape (B, dim).
+    """
+    half = dim // 2
+    # (half - 1) in the denominator, not half: this is what the reference does, so the last
+    # frequency is exactly 1/10000.
+    freq = jnp.exp(-math.log(10000.0) * jnp.arange(half, dtype=jnp.float32) / (half - 1))
+    emb = t.astype(jnp.float32)[:, None] * freq[None, :]
+    return jnp.concatenate([jnp.sin(emb), jnp.cos(emb)], axis=-1)
+
+
+class _Conv1dBlock(nn.Module):
+    """Conv1d (same padding) -> GroupNorm -> Mish."""
+
+    features: int
+    kernel_size: int
+    n_groups: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        pad = self.kernel_size // 2
+        x = nn.Conv(
+            self.features,
+            (self.kernel_size,),
+            padding=[(pad, pad)],
+            dtype=self.dtype,
+            name="block_0",
+        )(x)
+        # Torch's GroupNorm default eps is 1e-5 (Flax defaults to 1e-6); the two-pass variance
+        # keeps float32 agreement tight.
+        x = nn.GroupNorm(
+            num_groups=self.n_groups,
+            epsilon=1e-5,
+            use_fast_variance=False,
+            dtype=self.dtype,
+            name="block_1",
+        )(x)
+        return _mish(x)
+
+
+class _ConditionalResidualBlock1D(nn.Module):
+    """Two conv blocks with FiLM conditioning in between, plus a residual path."""
+
+    features: int
+    kernel_size: int
+    n_groups: int
+    use_film_scale_modulation: bool
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:
+        out = _Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="conv1")(x)
+        cond_channels = 2 * self.features if self.use_film_scale_modulation else self.features
+        # The torch cond_encoder is Sequential(Mish, Linear); the Linear is index 1.
+        emb = nn.Dense(cond_channels, dtype=self.dtype, name="cond_encoder_1")(_mish(cond))
+        emb = emb[:, None, :]  # broadcast over time
+        if self.use_film_scale_modulation:
+            # Scale is the first half of the channels, bias the second (reference order).
+            scale, bias = emb[..., : self.features], emb[..., self.features :]
+            out = scale * out + bias
+        else:
+            out = out + emb
+        out = _Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="conv2")(out)
+        if x.shape[-1] != self.features:
+            residual = nn.Conv(self.features, (1,), dtype=self.dtype, name="residual_conv")(x)
+        else:
+            residual = x
+        return out + residual
+
+
+class _ConvTranspose1d(nn.Module):
+    """Exact equivalent of ``torch.nn.ConvTranspose1d(c, c, kernel_size, stride, padding)``.
+
+    The kernel is stored as (k, in, out), i.e. the torch (in, out, k) weight moved to WIO without
+    flipping; the flip that turns a transposed convolution into a correlation over the dilated
+    input happens in the forward pass.
+    """
+
+    features: int
+    kernel_size: int = 4
+    stride: int = 2
+    padding: int = 1
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        in_features = x.shape[-1]
+        kernel = self.param(
+            "kernel",
+            nn.initializers.lecun_normal(in_axis=-2, out_axis=-1),
+            (self.kernel_size, in_features, self.features),
+            jnp.float32,
+        )
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        pad = self.kernel_size - 1 - self.padding
+        y = jax.lax.conv_general_dilated(
+            x.astype(self.dtype),
+            jnp.flip(kernel, axis=0).astype(self.dtype),
+            window_strides=(1,),
+            padding=[(pad, pad)],
+            lhs_dilation=(self.stride,),
+            dimension_numbers=("NWC", "WIO", "NWC"),
+        )
+        return y + bias.astype(self.dtype)
+
+
+class ConditionalUnet1D(nn.Module):
+    """1-D conditional U-Net predicting diffusion noise for an action sequence.
+
+    Attributes:
+        action_dim: Size of each action vector (input and output channels).
+        global_cond_dim: Size of the global conditioning vector (flattened observation history).
+        down_dims: Channel width of each U-Net level; the horizon is halved between levels.
+        kernel_size: Temporal kernel size of the residual-block convolutions.
+        n_groups: Number of GroupNorm groups.
+        diffusion_step_embed_dim: Size of the diffusion-step embedding.
+        use_film_scale_modulation: If True, FiLM applies a per-channel scale and bias; otherwise
+            only a bias.
+        dtype: Computation dtype. Parameters are always float32.
+    """
+
+    action_dim: int
+    global_cond_dim: int
+    down_dims: tuple[int, ...] = (512, 1024, 2048)
+    kernel_size: int = 5
+    n_groups: int = 8
+    diffusion_step_embed_dim: int = 128
+    use_film_scale_modulation: bool = True
+    dtype: Any = jnp.float32
+
+    @property
+    def horizon_multiple(self) -> int:
+        """The horizon must be a multiple of this (one halving per level below the top)."""
+        return 2 ** (len(self.down_dims) - 1)
+
+    @nn.compact
+    def __call__(self, x: jax.Array, timestep: jax.Array, global_cond: jax.Array) -> jax.Array:
+        """Predict the noise.
+
+        Args:
+            x: Noisy (normalised) actions, shape (B, T, action_dim).
+            timestep: Diffusion timesteps, shape (B,) or scalar (broadcast), int or float.
+            global_cond: Global conditioning, shape (B, global_cond_dim).
+
+        Returns:
+            Predicted noise, shape (B, T, action_dim), float32.
+
+        Raises:
+            ValueError: If the input shapes are inconsistent with the configuration.
+        """
+        if x.ndim != 3 or x.shape[-1] != self.action_dim:
+            raise ValueError(f"x must have shape (B, T, {self.action_dim}), got {x.shape}")
+        batch, horizon = x.shape[0], x.shape[1]
+        if horizon % self.horizon_multiple != 0:
+            raise ValueError(
+                f"horizon {horizon} must be divisible by 2**(len(down_dims)-1) = "
+                f"{self.horizon_multiple} (down_dims={tuple(self.down_dims)})"
+            )
+        if global_cond.shape != (batch, self.global_cond_dim):
+            raise ValueError(
+                f"global_cond must have shape ({batch}, {self.global_cond_dim}), got {global_cond.shape}"
+            )
+        timestep = jnp.broadcast_to(jnp.asarray(timestep), (batch,))
+
+        dsed = self.diffusion_step_embed_dim
+        emb = _sinusoidal_embedding(timestep, dsed)
+        # Torch indices: Sequential(SinusoidalPosEmb, Linear, Mish, Linear) -> Linear at 1 and 3.
+        emb = nn.Dense(4 * dsed, dtype=self.dtype, name="diffusion_step_encoder_1")(emb)
+        emb = nn.Dense(dsed, dtype=self.dtype, name="diffusion_step_encoder_3")(_mish(emb))
+        cond = jnp.concatenate([emb, global_cond.astype(self.dtype)], axis=-1)
+
+        def res_block(features: int, name: str) -> _ConditionalResidualBlock1D:
+            return _ConditionalResidualBlock1D(
+                features,
+                self.kernel_size,
+                self.n_groups,
+                self.use_film_scale_modulation,
+                self.dtype,
+                name=name,
+            )
+
+        h = x.astype(self.dtype)
+        n_levels = len(self.down_dims)
+        skips = []
+        for i, dim_out in enumerate(self.down_dims):
+            h = res_block(dim_out, f"down_modules_{i}_0")(h, cond)
+            h = res_block(dim_out, f"down_modules_{i}_1")(h, cond)
+            skips.append(h)
+            if i < n_levels - 1:
+                h = nn.Conv(
+                    dim_out,
+                    (3,),
+                    strides=(2,),
+                    padding=[(1, 1)],
+                    dtype=self.dtype,
+                    name=f"down_modules_{i}_2",
+                )(h)
+
+        mid = self.down_dims[-1]
+        h = res_block(mid, "mid_modules_0")(h, cond)
+        h = res_block(mid, "mid_modules_1")(h, cond)
+
+        # Each up level consumes the skip of the matching down level, deepest first, then upsamples;
+        # there is one up level fewer than down levels, so the top-level skip is never used (as in
+        # the reference).
+        for j, dim_out in enumerate(reversed(self.down_dims[:-1])):
+            # Concatenation order is [current, skip] along channels, as in the reference.
+            h = jnp.concatenate([h, skips.pop()], axis=-1)
+            h = res_block(dim_out, f"up_modules_{j}_0")(h, cond)
+            h = res_block(dim_out, f"up_modules_{j}_1")(h, cond)
+            h = _ConvTranspose1d(dim_out, dtype=self.dtype, name=f"up_modules_{j}_2")(h)
+
+        h = _Conv1dBlock(
+            self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, name="final_conv_0"
+        )(h)
+        h = nn.Conv(self.action_dim, (1,), dtype=self.dtype, name="final_conv_1")(h)
+        return h.astype(jnp.float32)
+
+
+# Flax leaf name -> torch parameter name.
+_LEAF_TO_TORCH = {"kernel": "weight", "scale": "weight", "bias": "bias"}
+_UPSAMPLE_RE = re.compile(r"^up_modules_\d+_2$")
+
+
+def _torch_key(path: tuple[str, ...]) -> str:
+    """Map a Flax parameter path to its torch state-dict key (without prefix)."""
+    *modules, leaf = path
+    parts = [re.sub(r"_(\d+)", r".\1", m) for m in modules]
+    return ".".join(parts + [_LEAF_TO_TORCH[leaf]])
+
+
+def _to_torch(path: tuple[str, ...], value: np.ndarray) -> np.ndarray:
+    """Convert a Flax parameter to the torch layout."""
+    if path[-1] != "kernel":
+        return value
+    if value.ndim == 2:  # Dense (in, out) -> Linear (out, in)
+        return value.T
+    if _UPSAMPLE_RE.match(path[0]):  # (k, in, out) -> ConvTranspose1d (in, out, k)
+        return value.transpose(1, 2, 0)
+    return value.transpose(2, 1, 0)  # (k, in, out) -> Conv1d (out, in, k)
+
+
+def _from_torch(path: tuple[str, ...], value: np.ndarray) -> np.ndarray:
+    """Convert a torch parameter to the Flax layout (inverse of ``_to_torch``)."""
+    if path[-1] != "kernel":
+        return value
+    if value.ndim == 2:
+        return value.T
+    if _UPSAMPLE_RE.match(path[0]):
+        return value.transpose(2, 0, 1)
+    return value.transpose(2, 1, 0)
+
+
+def _abstract_params(module: ConditionalUnet1D) -> dict[tuple[str, ...], tuple[int, ...]]:
+    """Flax parameter paths and shapes of ``module``, without allocating anything."""
+    # Parameter shapes do not depend on the computation dtype, so it is left out of the key.
+    return _abstract_params_cached(
+        module.action_dim,
+        module.global_cond_dim,
+        tuple(module.down_dims),
+        module.kernel_size,
+        module.n_groups,
+        module.diffusion_step_embed_dim,
+        module.use_film_scale_modulation,
+    )
+
+
+@functools.lru_cache(maxsize=32)
+def _abstract_params_cached(*config) -> dict[tuple[str, ...], tuple[int, ...]]:
+    # Tracing the init costs ~0.5 s; loaders and converters call this repeatedly.
+    module = ConditionalUnet1D(*config)
+    x = jax.ShapeDtypeStruct((1, module.horizon_multiple, module.action_dim), jnp.float32)
+    t = jax.ShapeDtypeStruct((1,), jnp.int32)
+    c = jax.ShapeDtypeStruct((1, module.global_cond_dim), jnp.float32)
+    shapes = jax.eval_shape(module.init, jax.random.PRNGKey(0), x, t, c)["params"]
+    flat = jax.tree_util.tree_flatten_with_path(shapes)[0]
+    return {tuple(k.key for k in kp): tuple(leaf.shape) for kp, leaf in flat}
+
+
+def _torch_shape(path: tuple[str, ...], shape: tuple[int, ...]) -> tuple[int, ...]:
+    return _to_torch(path, np.empty(shape, np.float32)).shape
+
+
+def params_from_state_dict(
+    state_dict: Mapping[str, np.ndarray],
+    module: ConditionalUnet1D,
+    prefix: str = "diffusion.unet.",
+) -> dict:
+    """Build Flax variables from a LeRobot/PyTorch state dict.
+
+    Args:
+        state_dict: Mapping from torch keys to arrays (e.g. from ``safetensors.numpy.load_file``).
+        module: The module whose configuration the weights must match.
+        prefix: Prefix of the U-Net keys; keys not starting with it are ignored.
+
+    Returns:
+        Flax variables ``{"params": ...}`` (float32).
+
+    Raises:
+        ValueError: Listing every missing key, every unexpected key under ``prefix`` and every
+            shape mismatch.
+    """
+    expected = _abstract_params(module)
+    by_key = {prefix + _torch_key(p): p for p in expected}
+    present = {k for k in state_dict if k.startswith(prefix)}
+
+    errors = [f"missing key: {k}" for k in sorted(set(by_key) - present)]
+    errors += [f"unexpected key: {k}" for k in sorted(present - set(by_key))]
+    params: dict = {}
+    for key in sorted(set(by_key) & present):
+        path = by_key[key]
+        value = np.asarray(state_dict[key], dtype=np.float32)
+        want = _torch_shape(path, expected[path])
+        if value.shape != want:
+            errors.append(f"shape mismatch for {key}: expected {want}, got {value.shape}")
+            continue
+        node = params
+        for name in path[:-1]:
+            node = node.setdefault(name, {})
+        node[path[-1]] = jnp.asarray(_from_torch(path, value))
+    if errors:
+        raise ValueError("state dict does not match ConditionalUnet1D:\n  " + "\n  ".join(errors))
+    return {"params": params}
+
+
+def params_to_state_dict(
+    variables: dict,
+    module: ConditionalUnet1D,
+    prefix: str = "diffusion.unet.",
+) -> dict[str, np.ndarray]:
+    """Convert Flax variables back to a torch-layout state dict (inverse of ``params_from_state_dict``).
+
+    Args:
+        variables: Flax variables ``{"params": ...}`` of ``module``.
+        module: The module the variables belong to.
+        prefix: Prefix prepended to every key.
+
+    Returns:
+        Mapping from torch keys to float32 numpy arrays in torch layouts.
+
+    Raises:
+        ValueError: If the parameter tree does not match the module's structure.
+    """
+    expected = _abstract_params(module)
+    flat = jax.tree_util.tree_flatten_with_path(variables["params"])[0]
+    got = {tuple(k.key for k in kp): leaf for kp, leaf in flat}
+    if set(got) != set(expected):
+        missing = sorted("/".join(p) for p in set(expected) - set(got))
+        extra = sorted("/".join(p) for p in set(got) - set(expected))
+        raise ValueError(f"parameter tree does not match module: missing {missing}, unexpected {extra}")
+    out = {}
+    for path, leaf in got.items():
+        value = np.asarray(leaf, dtype=np.float32)
+        if value.shape != expected[path]:
+            raise ValueError(f"shape mismatch for {'/'.join(path)}: expected {expected[path]}, got {value.shape}")
+        out[prefix + _torch_key(path)] = np.ascontiguousarray(_to_torch(path, value))
+    return out

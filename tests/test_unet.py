@@ -1,0 +1,137 @@
+"""Tests for the Flax port of LeRobot's conditional 1-D U-Net against the PyTorch reference."""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+from itps_jax.policies.unet import ConditionalUnet1D, params_from_state_dict, params_to_state_dict
+
+REF_DIR = Path(__file__).parent / "data" / "reference"
+PREFIX = "diffusion.unet."
+
+
+@functools.cache
+def _config() -> dict:
+    return json.loads((REF_DIR / "dp_small" / "config.json").read_text())
+
+
+@functools.cache
+def _state_dict() -> dict[str, np.ndarray]:
+    return load_file(REF_DIR / "dp_small" / "model.safetensors")
+
+
+@functools.cache
+def _vectors() -> dict[str, np.ndarray]:
+    return dict(np.load(REF_DIR / "dp_small_vectors.npz"))
+
+
+def _module() -> ConditionalUnet1D:
+    cfg = _config()
+    action_dim = cfg["output_shapes"]["action"][0]
+    obs_dim = sum(shape[0] for shape in cfg["input_shapes"].values())
+    return ConditionalUnet1D(
+        action_dim=action_dim,
+        global_cond_dim=cfg["n_obs_steps"] * obs_dim,
+        down_dims=tuple(cfg["down_dims"]),
+        kernel_size=cfg["kernel_size"],
+        n_groups=cfg["n_groups"],
+        diffusion_step_embed_dim=cfg["diffusion_step_embed_dim"],
+        use_film_scale_modulation=cfg["use_film_scale_modulation"],
+    )
+
+
+def _rel_err(out, ref) -> float:
+    return float(np.linalg.norm(np.asarray(out) - ref) / np.linalg.norm(ref))
+
+
+def test_forward_matches_reference():
+    module = _module()
+    variables = params_from_state_dict(_state_dict(), module)
+    v = _vectors()
+    out = jax.jit(module.apply)(variables, v["unet_x"], v["unet_t"], v["unet_global_cond"])
+    assert out.shape == v["unet_eps"].shape
+    assert out.dtype == jnp.float32
+    err = _rel_err(out, v["unet_eps"])
+    print(f"U-Net relative error vs reference: {err:.3e}")
+    assert err <= 1e-4
+
+
+def test_state_dict_round_trip_is_exact():
+    module = _module()
+    sd = _state_dict()
+    back = params_to_state_dict(params_from_state_dict(sd, module), module)
+    unet_keys = {k for k in sd if k.startswith(PREFIX)}
+    assert set(back) == unet_keys
+    for key in unet_keys:
+        assert back[key].dtype == np.float32
+        np.testing.assert_array_equal(back[key], sd[key], err_msg=key)
+
+
+def test_bad_state_dict_names_the_key():
+    module = _module()
+    sd = dict(_state_dict())
+
+    bad_shape = dict(sd)
+    key = PREFIX + "up_modules.0.2.weight"
+    bad_shape[key] = np.zeros((64, 64, 3), np.float32)
+    with pytest.raises(ValueError, match=r"up_modules\.0\.2\.weight.*expected \(64, 64, 4\)"):
+        params_from_state_dict(bad_shape, module)
+
+    missing = dict(sd)
+    key = PREFIX + "mid_modules.1.cond_encoder.1.bias"
+    del missing[key]
+    extra_key = PREFIX + "mid_modules.2.conv1.block.0.bias"
+    missing[extra_key] = np.zeros((128,), np.float32)
+    with pytest.raises(ValueError) as info:
+        params_from_state_dict(missing, module)
+    assert key in str(info.value)
+    assert extra_key in str(info.value)
+
+
+def test_random_init_jit_float_timestep():
+    module = ConditionalUnet1D(
+        action_dim=3, global_cond_dim=5, down_dims=(16, 32), n_groups=4, diffusion_step_embed_dim=16
+    )
+    x = jnp.linspace(-1.0, 1.0, 3 * 8 * 3).reshape(3, 8, 3)
+    cond = jnp.ones((3, 5))
+    t = jnp.full((3,), 7.5, jnp.float32)  # non-integer on purpose
+
+    # The parameter tree comes from module.init (traced only); the values are drawn with numpy
+    # because compiling ~70 threefry draws takes XLA:CPU longer than this whole file should.
+    shapes = jax.eval_shape(module.init, jax.random.PRNGKey(0), x, t, cond)
+    rng = np.random.default_rng(0)
+    variables = jax.tree.map(
+        lambda s: jnp.asarray(0.3 * rng.standard_normal(s.shape), jnp.float32), shapes
+    )
+
+    # One jitted program for both forwards: CPU compiles dominate this file's runtime.
+    @jax.jit
+    def run(variables):
+        return module.apply(variables, x, t, cond), module.apply(variables, x, jnp.float32(7.5), cond)
+
+    out, scalar_t = run(variables)
+    assert out.shape == (3, 8, 3)
+    assert out.dtype == jnp.float32
+    assert np.all(np.isfinite(out))
+    assert np.std(np.asarray(out)) > 0
+    # A scalar timestep broadcasts over the batch.
+    np.testing.assert_allclose(scalar_t, out, rtol=1e-6, atol=1e-6)
+
+    # The state-dict conversion works for any configuration, not only the reference one.
+    again = params_from_state_dict(params_to_state_dict(variables, module), module)
+    jax.tree.map(np.testing.assert_array_equal, again, variables)
+
+
+def test_bad_horizon_raises():
+    module = _module()
+    variables = params_from_state_dict(_state_dict(), module)
+    with pytest.raises(ValueError, match="divisible"):
+        jax.jit(module.apply)(variables, jnp.zeros((1, 62, 2)), jnp.zeros((1,)), jnp.zeros((1, 8)))
