@@ -1,0 +1,1 @@
+"""Simulated environments for itps_jax (currently only Maze2D)."""

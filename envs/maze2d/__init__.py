@@ -1,0 +1,45 @@
+"""Maze2D (D4RL maze2d-large) world: scene, collision checks, demonstrations.
+
+Example:
+    >>> from envs.maze2d import MAZE2D_LARGE, put_model, grid_collision
+    >>> mx = put_model()
+    >>> grid_collision(jnp.zeros((4, 2)))[1]
+    Array(True, dtype=bool)
+"""
+
+from envs.maze2d.collision import grid_collision, mjx_collision
+from envs.maze2d.scene import (AGENT_RADIUS, MAX_SPEED, MAZE2D_LARGE,
+                               agent_geom_id, free_cells, is_wall_cell,
+                               make_model, maze2d_mjcf, put_model, reset_data,
+                               step, wall_cells)
+
+__all__ = [
+    "AGENT_RADIUS",
+    "MAX_SPEED",
+    "MAZE2D_LARGE",
+    "agent_geom_id",
+    "free_cells",
+    "generate_demos",
+    "grid_collision",
+    "is_wall_cell",
+    "load_demos",
+    "make_model",
+    "maze2d_mjcf",
+    "mjx_collision",
+    "put_model",
+    "reset_data",
+    "save_demos",
+    "step",
+    "wall_cells",
+]
+
+_DEMOS = ("generate_demos", "load_demos", "save_demos")
+
+
+def __getattr__(name):
+    # Lazy so that ``python -m envs.maze2d.demos`` does not import the module
+    # twice (runpy warns when the package already imported it).
+    if name in _DEMOS:
+        from envs.maze2d import demos
+        return getattr(demos, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
