@@ -110,6 +110,8 @@ BAD = [
     (dict(z=None, method="ss"), ValueError, "interaction"),
     (dict(noise={"init": np.zeros((1, 64, 2))}), ValueError, "noise"),
     (dict(key=None), ValueError, "key"),
+    (dict(z=it.Nudge(np.zeros((70, 2))), method="op"), ValueError, "executes 63 steps"),
+    (dict(z=it.Nudge(np.zeros((3, 2))), method="bi"), ValueError, "BI"),
 ]
 
 

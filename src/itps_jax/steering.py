@@ -121,7 +121,12 @@ def prepare_interaction(policy, z, method: str, op_steps: int = DEFAULTS["op_ste
         corr[:k] = s[:k]
     elif isinstance(z, Nudge):
         n = _finite_array(z.points, "Nudge", 2, dim)
-        k = min(n.shape[0], t_len)
+        if n.shape[0] > t_len:
+            raise ValueError(
+                f"Nudge has {n.shape[0]} states but the policy executes {t_len} steps; "
+                f"pass at most {t_len} (the correction's first states)."
+            )
+        k = n.shape[0]
         corr[:k] = n[:k]
         act_t[:k], act_m[:k] = n[:k], True
         kk = min(k, horizon - offset)
@@ -135,8 +140,10 @@ def prepare_interaction(policy, z, method: str, op_steps: int = DEFAULTS["op_ste
 
 
 def _default_obs_fn(policy, states):
-    """In the maze the state is the observation: each input key sees the state history."""
-    return {k: states for k in policy.config.input_keys}
+    """In the maze the state is the observation; as the published OP, the robot is reset to the
+    correction's last state and held there, so every observation step sees that state."""
+    held = jnp.broadcast_to(states[-1], states.shape)
+    return {k: held for k in policy.config.input_keys}
 
 
 def _masked_cost(traj, target, mask):
@@ -385,7 +392,9 @@ def steer(
       bi_noise_std: BI's initial noise scale (0.5).
       op_steps: for OP with a Sketch, how many leading sketch points form the correction.
       obs_fn: OP only, maps the correction's last ``(n_obs_steps, D)`` states to an obs dict;
-        by default every input key sees the states (the maze's state is its observation).
+        by default every input key sees the last state, held (the maze's state is its
+        observation). It is part of the compile cache key: pass the same function object
+        each call, not a fresh lambda, or every call recompiles.
 
     Returns:
       :class:`SteerOutput` with ``actions (B, T, D)``, ``cost (B,)`` and ``plan``.

@@ -30,11 +30,14 @@ class DiffusionPolicy:
       params: the U-Net's Flax variables (``{"params": …}``).
       stats: normalisation statistics per key, ``{key: {"min"/"max" or "mean"/"std": (dim,)}}``.
       config: the static :class:`DiffusionConfig`.
+      compute_dtype: the U-Net's arithmetic dtype (static): ``"float32"`` (the reference's) or
+        ``"bfloat16"`` for speed on accelerators; parameters stay float32 either way.
     """
 
     params: Any
     stats: Mapping[str, Mapping[str, jax.Array]]
     config: DiffusionConfig = dataclasses.field(metadata=dict(static=True))
+    compute_dtype: str = dataclasses.field(default="float32", metadata=dict(static=True))
 
     @property
     def unet(self) -> ConditionalUnet1D:
@@ -47,6 +50,7 @@ class DiffusionPolicy:
             n_groups=c.n_groups,
             diffusion_step_embed_dim=c.diffusion_step_embed_dim,
             use_film_scale_modulation=c.use_film_scale_modulation,
+            dtype=jnp.dtype(self.compute_dtype),
         )
 
     @property

@@ -1,0 +1,167 @@
+"""Maze benchmark pieces: reference metrics, the ITPS trial format, shipped trials, the sweep pipeline."""
+
+import json
+
+import numpy as np
+import pytest
+
+from envs.maze2d import metrics
+from envs.maze2d.trials import (DEFAULT_PATH, Trial, gui_to_maze, load_trials, maze_to_gui, save_trials,
+                                synthesize_trials)
+
+# Row 1 of the maze is "100001000001": cells (1, 1)..(1, 4) are free, (0, *) and (1, 5) are walls.
+FREE = (1.0, 1.0)
+WALL = (0.0, 1.0)
+
+
+def _sketch(n, wall_at=()):
+    s = np.tile(np.asarray(FREE), (n, 1))
+    for i in wall_at:
+        s[i] = WALL
+    return s
+
+
+# ---------------------------------------------------------------------------------- metrics
+
+
+def test_resample_integer_indices():
+    s = np.arange(3.0)[:, None] * [1, 1]
+    # floor(linspace(0, 2, 5)) = 0 0 1 1 2: repeats points, never interpolates.
+    assert metrics.resample_sketch(s, 5)[:, 0].tolist() == [0, 0, 1, 1, 2]
+    assert metrics.resample_sketch(np.arange(5.0)[:, None], 3)[:, 0].tolist() == [0, 2, 4]
+
+
+def test_trial_metrics_hand_computed():
+    target = np.array([[3.0, 1.0], [1.0, 2.0]])  # sketch of L = 2 = T
+    a = np.array([[[[3.0, 1.0], [1.0, 2.0]],      # exact: L2 0, free
+                   [[3.0, 4.0], [1.0, 2.0]],      # 3 off at t=0: L2 (3 + 0) / 2 = 1.5; (3, 4) free
+                   [[3.0, 1.0], [0.0, 2.0]]]])    # 1 off at t=1: L2 0.5; (0, 2) is a wall
+    per = metrics.trial_metrics(a, [target], "pr")
+    np.testing.assert_allclose(per["l2"], [[0.0, 1.5, 0.5]])
+    assert per["min_l2"].tolist() == [0.0]
+    np.testing.assert_allclose(per["avg_l2"], [2 / 3])
+    assert per["collided"].tolist() == [[False, False, True]]
+    np.testing.assert_allclose(per["collision"], [1 / 3])
+    s = metrics.summarize(per)
+    np.testing.assert_allclose([s["min_l2"], s["avg_l2"], s["collision"]], [0.0, 2 / 27, 1 / 3])
+
+
+def test_rs_min_is_a_seeded_random_sample():
+    l2 = np.array([[1.0, 2.0, 3.0, 4.0], [5.0, 6.0, 7.0, 8.0]])
+    # default_rng(0).integers(4, size=2) = [3, 2]: the RS "Min" is that sample's L2, not the min.
+    assert metrics.min_l2(l2, "rs", seed=0).tolist() == [4.0, 7.0]
+    assert metrics.min_l2(l2, "rs", seed=0).tolist() == metrics.min_l2(l2, "rs", seed=0).tolist()
+    for m in ("pr", "op", "bi", "gd", "ss"):
+        assert metrics.min_l2(l2, m).tolist() == [1.0, 5.0]
+
+
+def test_grid_rule_rounds_half_to_even_and_walls_outside():
+    # 4.5 rounds to 4 (free) under np.round, to 5 (wall) under round-half-up.
+    assert metrics.collision_steps(np.array([[1.0, 4.5], [1.0, 4.51], [-3.0, 2.0], [1.0, 1.0], [np.nan, 1.0]])
+                                   ).tolist() == [False, True, True, False, True]
+
+
+def test_grid_rule_agrees_with_envs_grid_collision():
+    from envs.maze2d.collision import grid_collision
+
+    pts = np.random.default_rng(0).uniform(-1.5, 12.5, (3, 400, 2)).astype(np.float32)
+    pts[0, :50] = np.round(pts[0, :50]) + 0.5  # exact half-way points
+    step, traj = grid_collision(pts)
+    np.testing.assert_array_equal(metrics.collision_steps(pts), np.asarray(step))
+    np.testing.assert_array_equal(metrics.collides(pts), np.asarray(traj))
+
+
+@pytest.mark.parametrize("wall_at, expected", [((), 20), ((5, 9), 4), ((0,), 0), ((30,), 19), ((20,), 19), ((1,), 0)])
+def test_op_start_rule(wall_at, expected):
+    # min(first collision, 20) - 1, or 20 if it never collides (so a collision past 20 gives 19).
+    s = _sketch(40, wall_at)
+    assert metrics.op_start_index(s) == expected
+    nudge = metrics.op_nudge(s)
+    assert len(nudge.points) == expected + 1
+    np.testing.assert_array_equal(nudge.points[-1], s[expected])
+
+
+def test_op_start_rule_short_sketch_and_max_len():
+    assert metrics.op_start_index(_sketch(10)) == 9  # never collides but has no point 20
+    s = _sketch(40) + np.arange(40)[:, None] * [0, 0.01]
+    nudge = metrics.op_nudge(s, max_len=8)  # keeps the tail so the restart state stays s[20]
+    assert len(nudge.points) == 8
+    np.testing.assert_allclose(nudge.points[-1], s[20], rtol=1e-6)
+
+
+# ---------------------------------------------------------------------------------- trial format
+
+
+def test_pixel_maze_conversion():
+    # x = gui_y / 900 * 9 - 0.5, y = gui_x / 1200 * 12 - 0.5
+    np.testing.assert_allclose(gui_to_maze([150.0, 150.0]), [1.0, 1.0])
+    np.testing.assert_allclose(gui_to_maze([1150.0, 50.0]), [0.0, 11.0])
+    np.testing.assert_allclose(gui_to_maze([0.0, 900.0]), [8.5, -0.5])
+    xy = np.random.default_rng(0).uniform(0, 9, (20, 2))
+    np.testing.assert_allclose(gui_to_maze(maze_to_gui(xy)), xy, atol=1e-12)
+
+
+def test_trial_file_round_trip(tmp_path):
+    rng = np.random.default_rng(1)
+    trials = [Trial(start=rng.uniform(1, 7, 2), sketch=rng.uniform(1, 7, (int(rng.integers(1, 50)), 2)))
+              for _ in range(5)]
+    path = save_trials(tmp_path / "t.jsonl", trials)
+    back = load_trials(path)
+    assert len(back) == 5
+    for a, b in zip(trials, back):
+        np.testing.assert_allclose(b.start, a.start, atol=1e-7)
+        np.testing.assert_allclose(b.sketch, a.sketch, atol=1e-7)
+    # A second trip through the file is exact.
+    again = load_trials(save_trials(tmp_path / "u.jsonl", back))
+    for a, b in zip(back, again):
+        np.testing.assert_array_equal(a.sketch, b.sketch)
+    first = json.loads(path.read_text().splitlines()[0])
+    np.testing.assert_allclose(first["agent_pos"], maze_to_gui(trials[0].start), atol=1e-6)
+
+
+def test_loads_published_format_lines(tmp_path):
+    lines = [{"trial_idx": 0, "agent_pos": [150, 150], "guide": [[150, 150], [250, 150]],
+              "pred_traj": [[[1, 2]]], "collisions": [False]},
+             {"trial_idx": 1, "agent_pos": [150, 150], "guide": [], "pred_traj": [], "collisions": []}]
+    p = tmp_path / "pub.jsonl"
+    p.write_text("\n".join(json.dumps(x) for x in lines) + "\n")
+    trials = load_trials(p)  # the empty guide is skipped, as the reference replay does
+    assert len(trials) == 1
+    np.testing.assert_allclose(trials[0].sketch, [[1.0, 1.0], [1.0, 2.0]])
+
+
+def test_shipped_trials():
+    trials = load_trials(DEFAULT_PATH)
+    assert len(trials) == 100
+    starts = np.stack([t.start for t in trials])
+    assert not metrics.collision_steps(starts).any()
+    assert all(30 <= len(t.sketch) <= 80 for t in trials)
+    # The file is what the documented generator writes.
+    regen = synthesize_trials(100, seed=0)
+    for a, b in zip(trials, regen):
+        np.testing.assert_allclose(a.sketch, b.sketch, atol=1e-9)
+    share = np.mean([metrics.collides(t.sketch[None])[0] for t in trials])
+    assert 0.1 < share < 0.9  # a mix of corridor-following and wall-crossing sketches
+
+
+# ---------------------------------------------------------------------------------- pipeline
+
+
+def test_quick_sweep_end_to_end_tiny(tmp_path):
+    from benchmarks import maze_sweep
+
+    out = tmp_path / "sweep"
+    report = maze_sweep.main(["--quick", "--tiny", "--n-trials", "2", "--batch", "4", "--out", str(out)])
+    for f in ("table.md", "results.json", "tradeoff.png", "qualitative.png", "beta_sweep.png"):
+        assert (out / f).stat().st_size > 0, f
+    assert set(report["results"]["dp"]) == {"rs", "pr", "op", "bi", "gd", "ss"}
+    assert set(report["results"]["act"]) == {"rs", "pr", "op"}
+    for pol in report["results"].values():
+        for m, r in pol.items():
+            assert 0 <= r["collision"] <= 1 and np.isfinite(r["min_l2"]) and np.isfinite(r["avg_l2"])
+            if m != "rs":  # RS's "Min" is a random sample and may exceed the mean
+                assert r["min_l2"] <= r["avg_l2"] + 1e-9
+    table = (out / "table.md").read_text()
+    assert "| DP | Min L2" in table and "(0.10)" in table and "| ACT | Collision" in table
+    assert [r["beta"] for r in report["beta_sweep"]["ss"]] == [0.0, 60.0, 150.0]
+    assert json.loads((out / "results.json").read_text())["device"]
