@@ -19,6 +19,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -110,6 +111,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--batches", default=None, help="trials per call x 32, e.g. '1,100' (default 1,100; --quick 1)")
     ap.add_argument("--runs", type=int, default=None, help="timed calls (default 5; --quick 3)")
     ap.add_argument("--trials", type=Path, default=DEFAULT_PATH)
+    ap.add_argument("--dtypes", default="float32",
+                    help="U-Net compute dtypes to time, e.g. 'float32,bfloat16' (params stay float32)")
     args = ap.parse_args(argv)
 
     info = device_info()
@@ -127,6 +130,10 @@ def main(argv=None) -> dict:
                 policies[name] = itps_jax.load_pretrained(args.dp)
             except FileNotFoundError as e:
                 print(f"skipping shipped_dp: {e}")
+    # The compute dtype is static metadata of the policy: each one is its own program.
+    dtypes = args.dtypes.split(",")
+    policies = {(n if d == "float32" else f"{n}_{d}"): dataclasses.replace(p, compute_dtype=d)
+                for n, p in policies.items() for d in dtypes}
 
     results, t_start = {}, time.perf_counter()
     for pol_name, policy in policies.items():
