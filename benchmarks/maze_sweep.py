@@ -4,7 +4,9 @@ Every trial replays a sketch from the agent's start (``envs/maze2d/data/trials.j
 ``--trials``); each policy x method samples a batch of 32 with 10 DDIM steps, GD at β = 20 and
 SS at β = 60 with M = 4, and :mod:`envs.maze2d.metrics` scores them as the reference does. All
 trials of a method run in one compiled call, ``jit(vmap(build_steer(...)))`` over the trial axis
-(``--chunk`` splits that axis into equal calls of one compiled shape, if memory requires).
+(``--chunk`` splits that axis into equal calls of one compiled shape, if memory requires). The
+trial axis is sharded over all visible devices (a 1-D ``"trials"`` mesh; the policy is
+replicated), so a multi-GPU host splits the trials between its GPUs; on one device nothing changes.
 
 Usage::
 
@@ -30,6 +32,8 @@ from typing import Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
 import itps_jax
@@ -160,18 +164,31 @@ class Program:
     are ``split(key(seed), N)`` whatever the method, so RS and PR see the same draws (as the
     reference, which seeds every inference alike) and a β sweep changes only β.
 
+    Sharding: the trial axis of every call is split over ``devices`` (default all of
+    ``jax.devices()``) along a 1-D ``"trials"`` mesh; the per-trial inputs (interactions,
+    observations, keys) are placed with ``NamedSharding(mesh, P("trials"))`` and the policy and β
+    are replicated. A call's trial count is rounded up to a multiple of the device count, the
+    extra slots holding copies of the last trial, and their results are dropped. Trials are
+    independent under ``vmap``, so the results are those of one device (to float rounding); with
+    one device the program is the unsharded one.
+
     Attributes:
-      compile_s: compile seconds per chunk size.
+      compile_s: compile seconds per (padded) chunk size.
       compiler_options: XLA options for ``Lowered.compile`` (``--tiny`` lowers the backend
         optimisation level to save CI time; benchmarks use the defaults).
+      mesh, n_devices: the ``"trials"`` mesh and its size.
     """
 
     def __init__(self, policy, method: str, trials: Sequence[Trial], batch_size: int = 32,
                  num_inference_steps: int = 10, seed: int = 0, chunk: int = 0,
-                 compiler_options: Optional[dict] = None):
-        self.policy, self.method, self.n = policy, method, len(trials)
+                 compiler_options: Optional[dict] = None, devices: Optional[Sequence] = None):
+        self.method, self.n = method, len(trials)
         self.compiler_options = compiler_options
         self.batch_size, self.chunk = batch_size, (chunk or self.n)
+        self.mesh = Mesh(np.asarray(jax.devices() if devices is None else devices), ("trials",))
+        self.n_devices = self.mesh.size
+        self._by_trial, self._repl = NamedSharding(self.mesh, P("trials")), NamedSharding(self.mesh, P())
+        self.policy = jax.device_put(policy, self._repl)
         run = itps_jax.build_steer(policy, method, batch_size=batch_size,
                                    num_inference_steps=num_inference_steps, obs_fn=_static_obs_fn(policy))
 
@@ -181,20 +198,28 @@ class Program:
             # samples from the restart state, which are the plan's action steps.
             return {"actions": out.actions, "policy_actions": pol.unnormalize_action(pol.action_slice(out.plan))}
 
-        self._fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None)))
+        t, r = self._by_trial, self._repl
+        self._fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None)),
+                           in_shardings=(r, t, t, t, r), out_shardings=t)
         self.inter, self.obs = trial_inputs(policy, trials, method)
         self.keys = jax.random.split(jax.random.key(seed), self.n)
         self._compiled, self.compile_s = {}, {}
 
     def _args(self, idx, beta):
-        take = lambda t: jax.tree.map(lambda a: a[idx], t)  # noqa: E731
-        return self.policy, take(self.inter), take(self.obs), self.keys[idx], jnp.float32(beta)
+        put = lambda t: jax.device_put(jax.tree.map(lambda a: a[idx], t), self._by_trial)  # noqa: E731
+        return (self.policy, put(self.inter), put(self.obs), put(self.keys),
+                jax.device_put(jnp.float32(beta), self._repl))
+
+    def padded(self, size: int) -> int:
+        """``size`` rounded up to a multiple of the device count (the trials per call)."""
+        return -(-size // self.n_devices) * self.n_devices
 
     def compiled(self, size: int):
-        """The program compiled for ``size`` trials per call (timed once)."""
+        """The program compiled for ``size`` trials per call, padded to :meth:`padded` (timed once)."""
+        size = self.padded(size)
         if size not in self._compiled:
             t0 = time.perf_counter()
-            lowered = self._fn.lower(*self._args(np.arange(size), 0.0))
+            lowered = self._fn.lower(*self._args(np.minimum(np.arange(size), self.n - 1), 0.0))
             self._compiled[size] = lowered.compile(compiler_options=self.compiler_options)
             self.compile_s[size] = time.perf_counter() - t0
         return self._compiled[size]
@@ -203,11 +228,12 @@ class Program:
                  desc: Optional[str] = None, leave: bool = True) -> dict:
         """Runs the first ``n`` trials (default all); returns numpy ``(n, B, T, D)`` arrays.
 
-        A last partial chunk is padded by repeating its final trial, so one compiled shape
-        serves every call; the padding is dropped from the result.
+        The chunk size is rounded up to a multiple of the device count, and a last partial chunk
+        is padded by repeating its final trial, so one compiled shape serves every call; the
+        padding is dropped from the result.
         """
         n = self.n if n is None else n
-        size = min(chunk or self.chunk, n)
+        size = self.padded(min(chunk or self.chunk, n))
         fn = self.compiled(size)
         outs = []
         with tqdm(total=n, desc=desc, unit="trial", leave=leave, disable=desc is None) as bar:
@@ -420,7 +446,8 @@ def main(argv=None) -> dict:
     trials = trials[:n]
     n_sweep = min(args.sweep_trials or (5 if args.quick else n), n)
     info = device_info()
-    print(f"device: {info['device']} ({info['platform']}); {len(trials)} trials x batch {args.batch}")
+    print(f"device: {info['device']} ({info['platform']}) x {info['n_devices']} (trials sharded); "
+          f"{len(trials)} trials x batch {args.batch}")
 
     results, per, samples, timing, programs = {}, {}, {}, {}, {}
     for pol_name, policy in policies.items():

@@ -183,8 +183,9 @@ class TrainConfig:
       seed: seeds the initialisation and every batch.
       ckpt_every: checkpoint period in steps (a checkpoint is also written when a run stops).
       log_every: steps per log record; the host syncs with the device once per record.
-      max_seconds: wall-clock budget of this invocation; the run checkpoints and exports before
-        it would be exceeded (leave headroom for compilation of the export and for I/O).
+      max_seconds: wall-clock budget of this invocation, counted from the start of
+        :func:`train`; the run stops before a log block would exceed it, then checkpoints and
+        exports (leave headroom for interpreter start-up, that export and a slow last block).
       stop_at: stop (checkpoint and export) at this step while the schedule still spans
         ``steps``; splits a long run into invocations deterministically.
       resume: continue from ``out/checkpoint`` if there is one.
@@ -989,12 +990,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--ema", action=argparse.BooleanOptionalAction, default=None,
                      help="EMA of the weights, exported (default: on for DP, off for ACT)")
     run.add_argument("--max-seconds", type=float, default=None,
-                     help="wall-clock budget; checkpoint and export before exceeding it")
+                     help="wall-clock budget from the start of training; stop, checkpoint and export "
+                          "before exceeding it")
     run.add_argument("--stop-at", type=int, default=None, help="stop (checkpoint+export) at this step")
     run.add_argument("--resume", action="store_true", help="continue from out/checkpoint if present")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--fast-compile", action="store_true",
                      help="XLA backend optimisation off (CPU smoke runs: compiles faster, runs slower)")
+    run.add_argument("--compile-cache", type=Path, default=None,
+                     help="JAX persistent compilation cache folder: a resumed invocation that finds "
+                          "it skips recompiling the train step")
     dp = p.add_argument_group("diffusion policy")
     dp.add_argument("--down-dims", type=_int_list, default=(64, 128, 256))
     dp.add_argument("--step-embed", type=int, default=128)
@@ -1048,6 +1053,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         cfg = config_from_args(args)
     except (TypeError, ValueError) as e:
         build_parser().error(str(e))
+    if args.compile_cache is not None:
+        # Process-wide by nature; set before anything compiles.
+        jax.config.update("jax_compilation_cache_dir", str(args.compile_cache))
     args.out.mkdir(parents=True, exist_ok=True)
     command = shlex.join(["python", "-m", "itps_jax.train", *argv]) + "\n"
     cmd_path = args.out / "command.txt"
