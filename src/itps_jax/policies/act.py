@@ -9,15 +9,15 @@ import jax
 import jax.numpy as jnp
 
 from itps_jax.policies.act_model import ACTModel
-from itps_jax.policies.configs import ACTION_KEY, ENV_STATE_KEY, STATE_KEY, ACTConfig
-from itps_jax.policies.normalize import normalize, unnormalize
+from itps_jax.policies.configs import ENV_STATE_KEY, STATE_KEY, ACTConfig
+from itps_jax.policies.normalize import NormalizedIO
 
 __all__ = ["ACTPolicy"]
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class ACTPolicy:
+class ACTPolicy(NormalizedIO):
     """An action-chunking transformer without an image backbone.
 
     Attributes:
@@ -56,16 +56,6 @@ class ACTPolicy:
     @property
     def horizon(self) -> int:
         return self.config.chunk_size
-
-    def normalize_obs(self, obs: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
-        modes = self.config.input_normalization_modes
-        return {k: normalize(jnp.asarray(obs[k]), self.stats[k], modes[k]) for k in self.config.input_keys}
-
-    def normalize_action(self, a):
-        return normalize(a, self.stats[ACTION_KEY], self.config.output_normalization_modes[ACTION_KEY])
-
-    def unnormalize_action(self, a):
-        return unnormalize(a, self.stats[ACTION_KEY], self.config.output_normalization_modes[ACTION_KEY])
 
     def predict(self, obs_norm: Mapping[str, jax.Array], latent: jax.Array) -> jax.Array:
         """Normalised action chunk ``(B, chunk, D)`` from the last observation step and a latent."""

@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 
 from itps_jax import schedules as sch
-from itps_jax.policies.configs import ACTION_KEY, DiffusionConfig
-from itps_jax.policies.normalize import normalize, unnormalize
+from itps_jax.policies.configs import DiffusionConfig
+from itps_jax.policies.normalize import NormalizedIO
 from itps_jax.policies.unet import ConditionalUnet1D
 
 __all__ = ["DiffusionPolicy"]
@@ -23,7 +23,7 @@ __all__ = ["DiffusionPolicy"]
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class DiffusionPolicy:
+class DiffusionPolicy(NormalizedIO):
     """A diffusion policy (Chi et al.) in LeRobot's conventions.
 
     Attributes:
@@ -64,16 +64,6 @@ class DiffusionPolicy:
     @property
     def horizon(self) -> int:
         return self.config.horizon
-
-    def normalize_obs(self, obs: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
-        modes = self.config.input_normalization_modes
-        return {k: normalize(jnp.asarray(obs[k]), self.stats[k], modes[k]) for k in self.config.input_keys}
-
-    def normalize_action(self, a):
-        return normalize(a, self.stats[ACTION_KEY], self.config.output_normalization_modes[ACTION_KEY])
-
-    def unnormalize_action(self, a):
-        return unnormalize(a, self.stats[ACTION_KEY], self.config.output_normalization_modes[ACTION_KEY])
 
     def global_cond(self, obs_norm: Mapping[str, jax.Array]) -> jax.Array:
         """Flattens ``(B, n_obs_steps, dim)`` observations to ``[s₀, e₀, s₁, e₁, …]`` (B, C)."""

@@ -10,7 +10,7 @@ from typing import Mapping
 
 import jax.numpy as jnp
 
-__all__ = ["normalize", "unnormalize", "MODES"]
+__all__ = ["normalize", "unnormalize", "MODES", "NormalizedIO"]
 
 MODES = ("min_max", "mean_std")
 # LeRobot adds this to the denominator; matching it keeps outputs equal to the reference.
@@ -33,3 +33,20 @@ def unnormalize(x, stats: Mapping[str, jnp.ndarray], mode: str):
     if mode == "mean_std":
         return x * stats["std"] + stats["mean"]
     raise ValueError(f"Unknown normalisation mode {mode!r}; expected one of {MODES}.")
+
+
+_ACTION_KEY = "action"
+
+
+class NormalizedIO:
+    """Env-unit <-> network-space mapping shared by the policies (needs ``config`` and ``stats``)."""
+
+    def normalize_obs(self, obs: Mapping[str, jnp.ndarray]) -> dict[str, jnp.ndarray]:
+        modes = self.config.input_normalization_modes
+        return {k: normalize(jnp.asarray(obs[k]), self.stats[k], modes[k]) for k in self.config.input_keys}
+
+    def normalize_action(self, a):
+        return normalize(a, self.stats[_ACTION_KEY], self.config.output_normalization_modes[_ACTION_KEY])
+
+    def unnormalize_action(self, a):
+        return unnormalize(a, self.stats[_ACTION_KEY], self.config.output_normalization_modes[_ACTION_KEY])
