@@ -191,11 +191,12 @@ def predict_x0(schedule: Schedule, model_output: jax.Array, sample: jax.Array, t
     return x0, eps
 
 
-def ddim_step(schedule: Schedule, model_output, sample, t, prev_t) -> StepOutput:
-    """Deterministic DDIM reverse step (eta = 0) from timestep t to prev_t.
+def ddim_step(schedule: Schedule, model_output, sample, t, prev_t, eta: float = 0.0, noise=None) -> StepOutput:
+    """DDIM reverse step from timestep t to prev_t (Song et al., Eq. 12).
 
     As diffusers, the direction term uses the model's ε (not the one re-derived from the
-    clipped x̂₀), and ``prev_t < 0`` means the final step to ᾱ = 1.
+    clipped x̂₀), and ``prev_t < 0`` means the final step to ᾱ = 1. ``eta = 0`` (the default,
+    and what ITPS uses) is deterministic; ``eta > 0`` adds ``eta·σ_t·noise`` and needs ``noise``.
 
     Example:
       >>> s = make_schedule(100)
@@ -205,7 +206,14 @@ def ddim_step(schedule: Schedule, model_output, sample, t, prev_t) -> StepOutput
     """
     x0, eps = predict_x0(schedule, model_output, sample, t)
     a_prev = _alpha(schedule, prev_t)
-    prev = jnp.sqrt(a_prev) * x0 + jnp.sqrt(1.0 - a_prev) * eps
+    if eta == 0.0:
+        prev = jnp.sqrt(a_prev) * x0 + jnp.sqrt(1.0 - a_prev) * eps
+        return StepOutput(prev.astype(sample.dtype), x0.astype(sample.dtype))
+    if noise is None:
+        raise ValueError("ddim_step with eta > 0 needs standard-normal `noise` shaped like the sample.")
+    a_t = _alpha(schedule, t)
+    std = eta * jnp.sqrt((1.0 - a_prev) / (1.0 - a_t) * (1.0 - a_t / a_prev))
+    prev = jnp.sqrt(a_prev) * x0 + jnp.sqrt(1.0 - a_prev - std**2) * eps + std * noise
     return StepOutput(prev.astype(sample.dtype), x0.astype(sample.dtype))
 
 
