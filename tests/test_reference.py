@@ -1,5 +1,6 @@
 """The published ITPS implementation's vectors as the oracle (tests/data/reference/README.md)."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -35,7 +36,7 @@ def test_add_noise(dp_vectors):
 
 def test_unet_through_policy(dp_policy, dp_vectors):
     v = dp_vectors
-    eps = dp_policy.unet.apply(dp_policy.params, v["unet_x"], v["unet_t"], v["unet_global_cond"])
+    eps = jax.jit(dp_policy.unet.apply)(dp_policy.params, v["unet_x"], v["unet_t"], v["unet_global_cond"])
     assert rel_err(eps, v["unet_eps"]) <= 1e-4
 
 
