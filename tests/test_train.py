@@ -43,14 +43,14 @@ from itps_jax.train import (
 BATCH = 16
 DP_FLAGS = ["--policy", "dp", "--down-dims", "16,32", "--step-embed", "16", "--horizon", "16",
             "--n-action-steps", "15", "--steps", "200", "--batch", str(BATCH), "--lr", "1e-3",
-            "--warmup", "10", "--log-every", "5", "--ckpt-every", "20", "--no-progress", "--fast-compile"]
+            "--warmup", "10", "--log-every", "5", "--no-progress", "--fast-compile"]
 
 
 def _dp_cfg(**kw) -> TrainConfig:
     """The API twin of DP_FLAGS."""
     policy = dp_config(down_dims=(16, 32), diffusion_step_embed_dim=16, horizon=16, n_action_steps=15)
     base = dict(policy=policy, steps=200, batch=BATCH, lr=1e-3, warmup_steps=10, log_every=5,
-                ckpt_every=20, progress=False, fast_compile=True)
+                ckpt_every=10, progress=False, fast_compile=True)
     return TrainConfig(**{**base, **kw})
 
 
@@ -97,24 +97,24 @@ def demos(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def dp_runs(demos, tmp_path_factory):
-    """A: CLI run to 40 (uninterrupted), then resumed to 200. B: API run to 20, resumed to 40."""
+    """A (CLI): 0 -> 20 in one go (checkpointing at 10 on the way), later resumed to 200.
+    B (API): 0 -> 10, stopped ("killed"), then resumed 10 -> 20. All share one compiled step."""
     data, npz = demos
     root = tmp_path_factory.mktemp("dp")
     a, b = root / "a", root / "b"
     argv = DP_FLAGS + ["--data", str(npz), "--out", str(a)]
     t0 = time.perf_counter()
-    assert main(argv + ["--stop-at", "40"]) == 0
-    compile_and_40 = time.perf_counter() - t0
-    a40 = {"ckpt": load_file(next((a / "checkpoint").glob("state-*.safetensors"))),
+    assert main(argv + ["--stop-at", "20", "--ckpt-every", "10"]) == 0
+    compile_and_20 = time.perf_counter() - t0
+    a20 = {"ckpt": load_file(next((a / "checkpoint").glob("state-*.safetensors"))),
            "export": load_file(a / "pretrained_model" / "model.safetensors")}
-    b20 = train(_dp_cfg(stop_at=20), data, b)
-    b40 = train(_dp_cfg(stop_at=40, resume=True), data, b)
-    a_final = train(config_from_args(build_parser().parse_args(argv + ["--resume"])), data, a)
-    assert main(argv + ["--resume"]) == 0  # already at 200: re-exports, appends to command.txt
+    b10 = train(_dp_cfg(stop_at=10), data, b)
+    b20 = train(_dp_cfg(stop_at=20, resume=True), data, b)
+    assert main(argv + ["--resume", "--ckpt-every", "100"]) == 0  # run-control flags may change
     rec = {r["step"]: r["time_s"] for r in _log(a / "log.jsonl")}
-    rate = 150 / (rec[200] - rec[50])  # a block well after compilation and the resume
-    print(f"\ntiny DP: compile + 40 steps {compile_and_40:.1f} s, {rate:.0f} steps/s (batch {BATCH})")
-    return dict(a=a, b=b, a40=a40, b20=b20, b40=b40, a_final=a_final, data=data, argv=argv)
+    rate = 150 / (rec[200] - rec[50])  # blocks well after compilation and the resume
+    print(f"\ntiny DP: compile + 20 steps {compile_and_20:.1f} s, {rate:.0f} steps/s (batch {BATCH})")
+    return dict(a=a, b=b, a20=a20, b10=b10, b20=b20, data=data, argv=argv)
 
 
 @pytest.fixture(scope="module")
@@ -193,18 +193,18 @@ def test_act_loss_falls(act_run):
 
 
 def test_killed_and_resumed_equals_uninterrupted(dp_runs):
-    a40 = dp_runs["a40"]
+    a20 = dp_runs["a20"]
     b_ckpt = load_file(next((dp_runs["b"] / "checkpoint").glob("state-*.safetensors")))
-    assert set(b_ckpt) == set(a40["ckpt"])
+    assert int(b_ckpt["state/step"]) == 20 and set(b_ckpt) == set(a20["ckpt"])
     assert any("opt_state" in k for k in b_ckpt) and any(k.startswith("state/ema/") for k in b_ckpt)
-    for k, v in a40["ckpt"].items():  # params, EMA, optimiser moments and counts, step, key
+    for k, v in a20["ckpt"].items():  # params, EMA, optimiser moments and counts, step, key
         np.testing.assert_array_equal(b_ckpt[k], v, err_msg=k)
     b_export = load_file(dp_runs["b"] / "pretrained_model" / "model.safetensors")
-    for k, v in a40["export"].items():
+    for k, v in a20["export"].items():
         np.testing.assert_array_equal(b_export[k], v, err_msg=k)
-    # ...and the resume really continued: step-20 weights differ from step-40 ones.
+    # ...and the resume really continued: step-10 weights differ from step-20 ones.
     leaf = lambda p: np.asarray(jax.tree_util.tree_leaves(p.params)[0])  # noqa: E731
-    assert not np.array_equal(leaf(dp_runs["b20"]), leaf(dp_runs["b40"]))
+    assert not np.array_equal(leaf(dp_runs["b10"]), leaf(dp_runs["b20"]))
 
 
 def test_resume_refuses_other_settings(dp_runs):
@@ -218,7 +218,11 @@ def test_checkpoint_round_trip(tmp_path):
               "scale": np.zeros(4, np.float32)}
     opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-3))
     # Random contents in optax's own state structure (named tuples, int32 counts), built on the host.
-    fill = lambda s: rng.normal(size=s.shape).astype(s.dtype) if s.dtype == np.float32 else np.full(s.shape, 5, s.dtype)  # noqa: E731
+    def fill(s):
+        if s.dtype == np.float32:
+            return rng.normal(size=s.shape).astype(np.float32)
+        return np.full(s.shape, 5, s.dtype)
+
     state = {"step": np.asarray(7, np.int32), "params": jax.tree_util.tree_map(fill, params),
              "opt_state": jax.tree_util.tree_map(fill, jax.eval_shape(opt.init, params)), "ema": params}
     key = jax.random.key(3)
@@ -277,7 +281,12 @@ def test_exported_dp_loads(dp_runs):
     out = dp_runs["a"]
     loaded = load_pretrained(out / "pretrained_model")
     assert isinstance(loaded, DiffusionPolicy)
-    _assert_export_matches(loaded, train_result := dp_runs["a_final"])
+    # The export holds the EMA weights of the final checkpoint.
+    tree, _, meta = load_checkpoint(out / "checkpoint", checkpoint_template(_dp_cfg()))
+    assert meta["step"] == 200
+    stats = jax.tree_util.tree_map(jnp.asarray, compute_stats(dp_runs["data"]["observations"], loaded.config))
+    train_result = DiffusionPolicy(params={"params": tree["ema"]}, stats=stats, config=_dp_cfg().policy)
+    _assert_export_matches(loaded, train_result)
     cfg = json.loads((out / "pretrained_model" / "config.json").read_text())
     assert (cfg["noise_scheduler_type"], cfg["num_inference_steps"], cfg["horizon"]) == ("DDIM", 10, 16)
     weights = load_file(out / "pretrained_model" / "model.safetensors")
@@ -285,13 +294,15 @@ def test_exported_dp_loads(dp_runs):
     # Same-shaped outputs from the loaded and the trained policy (shapes only: no compilation).
     obs = {k: jnp.zeros((3, 2, 2)) for k in loaded.config.input_keys}
     x = jax.ShapeDtypeStruct((3, 16, 2), jnp.float32)
-    shape = lambda p: jax.eval_shape(lambda x: p.denoiser(p.global_cond(p.normalize_obs(obs)))(x, 50), x)  # noqa: E731
+    def shape(p):
+        return jax.eval_shape(lambda x: p.denoiser(p.global_cond(p.normalize_obs(obs)))(x, 50), x)
+
     assert shape(loaded).shape == shape(train_result).shape == (3, 16, 2)
     np.testing.assert_allclose(loaded.stats["action"]["min"], dp_runs["data"]["observations"].min(0))
     assert (out / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     lines = (out / "command.txt").read_text().splitlines()
     assert len(lines) == 2 and lines[0].startswith("python -m itps_jax.train --policy dp")
-    assert lines[1].endswith("--resume")
+    assert "--resume" in lines[1] and "--resume" not in lines[0]
     # The CLI and API configs describe the same arithmetic (so they shared one compiled step).
     cli = config_from_args(build_parser().parse_args(dp_runs["argv"]))
     assert cli.math_key() == _dp_cfg().math_key()
