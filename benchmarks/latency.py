@@ -113,6 +113,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--trials", type=Path, default=DEFAULT_PATH)
     ap.add_argument("--dtypes", default="float32",
                     help="U-Net compute dtypes to time, e.g. 'float32,bfloat16' (params stay float32)")
+    ap.add_argument("--unroll", action="store_true", help="unroll the denoising and MCMC loops")
     args = ap.parse_args(argv)
 
     info = device_info()
@@ -141,7 +142,7 @@ def main(argv=None) -> dict:
         for m in tqdm(methods, desc=pol_name, unit="method"):
             results[pol_name][m] = {}
             for n in n_list:
-                prog = Program(policy, m, trials[:n], batch_size=32)
+                prog = Program(policy, m, trials[:n], batch_size=32, unroll=args.unroll)
                 results[pol_name][m][32 * n] = time_program(prog, n, runs)
                 del prog  # frees the compiled executable before the next shape
 

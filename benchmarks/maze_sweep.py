@@ -181,7 +181,8 @@ class Program:
 
     def __init__(self, policy, method: str, trials: Sequence[Trial], batch_size: int = 32,
                  num_inference_steps: int = 10, seed: int = 0, chunk: int = 0,
-                 compiler_options: Optional[dict] = None, devices: Optional[Sequence] = None):
+                 compiler_options: Optional[dict] = None, devices: Optional[Sequence] = None,
+                 unroll: bool = False):
         self.method, self.n = method, len(trials)
         self.compiler_options = compiler_options
         self.batch_size, self.chunk = batch_size, (chunk or self.n)
@@ -190,7 +191,8 @@ class Program:
         self._by_trial, self._repl = NamedSharding(self.mesh, P("trials")), NamedSharding(self.mesh, P())
         self.policy = jax.device_put(policy, self._repl)
         run = itps_jax.build_steer(policy, method, batch_size=batch_size,
-                                   num_inference_steps=num_inference_steps, obs_fn=_static_obs_fn(policy))
+                                   num_inference_steps=num_inference_steps, obs_fn=_static_obs_fn(policy),
+                                   unroll=unroll)
 
         def one(pol, inter, obs, key, beta):
             out = run(pol, inter, obs, key, beta)

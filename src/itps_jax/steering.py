@@ -162,6 +162,7 @@ def build_steer(
     bi_start: int = DEFAULTS["bi_start"],
     bi_noise_std: float = DEFAULTS["bi_noise_std"],
     obs_fn: Optional[Callable] = None,
+    unroll: bool = False,
 ) -> Callable:
     """The pure, un-jitted steering program for fixed static settings.
 
@@ -209,6 +210,7 @@ def build_steer(
             pol.denoiser(pol.global_cond(obs_norm)), objective, pol.schedule, init,
             jnp.asarray(timesteps), guide_ratio, mcmc, c.num_train_timesteps // n_steps,
             scheduler="ddpm" if c.noise_scheduler_type == "DDPM" else "ddim", step_noise=step_noise,
+            unroll=unroll,
         )
         return plan
 
