@@ -89,3 +89,16 @@ def test_infinite_buffer_rejected(copy_dp):
     save_file(state, copy_dp / "model.safetensors")
     with pytest.raises(ValueError, match="non-finite"):
         it.load_pretrained(copy_dp)
+
+
+@pytest.mark.parametrize("name,kind,horizon", [("maze2d_dp", it.DiffusionPolicy, 64), ("maze2d_act", it.ACTPolicy, 100)])
+def test_shipped_weights_load_by_name(name, kind, horizon):
+    assert name in it.shipped_policies()
+    policy = it.load_pretrained(name)
+    assert isinstance(policy, kind) and policy.horizon == horizon
+    # Trained on the maze: the action range spans the free cells (rows 1..7, columns 1..10).
+    lo, hi = (np.asarray(policy.stats["action"][k]) for k in (("min", "max") if kind is it.DiffusionPolicy else ("mean", "std")))
+    if kind is it.DiffusionPolicy:
+        assert np.all(lo > 0.4) and np.all(lo < 1.5) and hi[0] > 6.5 and hi[1] > 9.5
+    else:
+        assert 3 < lo[0] < 5 and 4 < lo[1] < 7 and np.all(hi > 1)
