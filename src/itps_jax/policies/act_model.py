@@ -162,6 +162,13 @@ def _feed_forward(layer, x, deterministic):
     return _linear(layer.dim_model, layer.dim_feedforward, "linear2", layer.xavier)(x)
 
 
+def _sublayer(x, norm, fn, pre_norm: bool, drop):
+    """A residual sub-layer ``x + drop(fn(·))``, normalised before fn (pre-norm) or after the sum."""
+    y = norm(x) if pre_norm else x
+    x = x + drop(fn(y))
+    return x if pre_norm else norm(x)
+
+
 class _EncoderLayer(nn.Module):
     dim_model: int
     n_heads: int
@@ -179,17 +186,10 @@ class _EncoderLayer(nn.Module):
             self.dim_model, self.n_heads, self.dropout, self.xavier, name="self_attn"
         )
 
-        y = norm1(x) if self.pre_norm else x
         # DETR convention: position enters queries and keys only; values carry pure content.
-        qk = y + pos
-        x = x + drop(attn(qk, qk, y, key_padding_mask, deterministic))
-        if not self.pre_norm:
-            x = norm1(x)
-        y = norm2(x) if self.pre_norm else x
-        x = x + drop(_feed_forward(self, y, deterministic))
-        if not self.pre_norm:
-            x = norm2(x)
-        return x
+        x = _sublayer(x, norm1, lambda y: attn(y + pos, y + pos, y, key_padding_mask, deterministic),
+                      self.pre_norm, drop)
+        return _sublayer(x, norm2, lambda y: _feed_forward(self, y, deterministic), self.pre_norm, drop)
 
 
 class _Encoder(nn.Module):
@@ -228,20 +228,11 @@ class _DecoderLayer(nn.Module):
         )
         self_attn, cross_attn = mha("self_attn"), mha("multihead_attn")
 
-        y = norm1(x) if self.pre_norm else x
-        qk = y + pos
-        x = x + drop(self_attn(qk, qk, y, None, deterministic))
-        if not self.pre_norm:
-            x = norm1(x)
-        y = norm2(x) if self.pre_norm else x
-        x = x + drop(cross_attn(y + pos, memory + memory_pos, memory, None, deterministic))
-        if not self.pre_norm:
-            x = norm2(x)
-        y = norm3(x) if self.pre_norm else x
-        x = x + drop(_feed_forward(self, y, deterministic))
-        if not self.pre_norm:
-            x = norm3(x)
-        return x
+        x = _sublayer(x, norm1, lambda y: self_attn(y + pos, y + pos, y, None, deterministic),
+                      self.pre_norm, drop)
+        x = _sublayer(x, norm2, lambda y: cross_attn(y + pos, memory + memory_pos, memory, None, deterministic),
+                      self.pre_norm, drop)
+        return _sublayer(x, norm3, lambda y: _feed_forward(self, y, deterministic), self.pre_norm, drop)
 
 
 class _Decoder(nn.Module):
