@@ -150,7 +150,7 @@ def trial_inputs(policy, trials: Sequence[Trial], method: str):
     t_len = policy.config.n_action_steps
     zs = [metrics.op_nudge(t.sketch, max_len=t_len) if method == "op"
           else itps_jax.Sketch(np.asarray(t.sketch, np.float32)) for t in trials]
-    inters = [itps_jax.prepare_interaction(policy, z, method) for z in zs]
+    inters = [itps_jax.prepare_interaction(policy, z) for z in zs]
     inter = jax.tree.map(lambda *xs: jnp.stack(xs), *inters)
     starts = np.stack([np.asarray(t.start, np.float32) for t in trials])
     s = np.repeat(starts[:, None], policy.config.n_obs_steps, axis=1)

@@ -67,7 +67,7 @@ def test_zero_guide_ratio_schedule_equals_rs(dp_policy):
 def test_no_recompile_for_new_sketch_obs_beta(dp_policy):
     kw = dict(key=jax.random.key(0), batch_size=2)
     it.steer(dp_policy, it.Sketch(SKETCH), "gd", obs=OBS, **kw)
-    fn = steer_mod._compiled(dp_policy.config, "DiffusionPolicy", "gd", 2, 1, 10, 50, 0.5, None)
+    fn = steer_mod._compiled("gd", 2, 1, 10, 50, 0.5, None)
     before = fn._cache_size()
     it.steer(dp_policy, it.Sketch(SKETCH[:7] + 0.5), "gd", obs={k: START + 1 for k in KEYS}, guide_ratio=3.0, **kw)
     it.steer(dp_policy, it.Point(np.array([2.0, 3.0])), "gd", obs=OBS, guide_ratio=np.linspace(0, 9, 10), **kw)
@@ -78,7 +78,7 @@ def test_no_recompile_for_new_sketch_obs_beta(dp_policy):
 def test_vmap_over_trials_equals_loop(dp_policy):
     run = it.build_steer(dp_policy, "ss", batch_size=2, mcmc_steps=2)
     sketches = [SKETCH, SKETCH[::-1] + 0.3, SKETCH[:11]]
-    inters = [it.prepare_interaction(dp_policy, it.Sketch(s), "ss") for s in sketches]
+    inters = [it.prepare_interaction(dp_policy, it.Sketch(s)) for s in sketches]
     stacked = jax.tree.map(lambda *a: jnp.stack(a), *inters)
     obs = {k: jnp.stack([jnp.broadcast_to(START + i, (2, 2, 2)) for i in range(3)]) for k in KEYS}
     keys = jax.random.split(jax.random.key(7), 3)

@@ -16,6 +16,7 @@ import tempfile
 from pathlib import Path
 from typing import Union
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from safetensors.numpy import load as st_load
@@ -138,8 +139,6 @@ def load_pretrained(path_or_name) -> Policy:
 
 
 def _to_jax(tree):
-    import jax
-
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), tree)
 
 

@@ -100,7 +100,7 @@ def _finite_array(x, what: str, ndim: int, dim: int) -> np.ndarray:
     return a.astype(np.float32)
 
 
-def prepare_interaction(policy, z, method: str, op_steps: int = DEFAULTS["op_steps"]) -> Interaction:
+def prepare_interaction(policy, z, op_steps: int = DEFAULTS["op_steps"]) -> Interaction:
     """Turns ``Point``/``Sketch``/``Nudge``/None into the fixed-shape :class:`Interaction`."""
     c = policy.config
     dim, horizon, t_len = c.action_dim, policy.horizon, c.n_action_steps
@@ -347,8 +347,8 @@ def _check_noise(policy, noise, b, m, n_visit):
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(config, kind, method, b, m, n, bi_start, bi_noise_std, obs_fn):
-    del config, kind  # part of the cache key: the policy's static structure
+def _compiled(method, b, m, n, bi_start, bi_noise_std, obs_fn):
+    """One jitted program per static setting; jit itself retraces per policy structure."""
 
     def call(policy, inter, obs, key, guide_ratio, noise):
         run = build_steer(policy, method, batch_size=b, mcmc_steps=m, num_inference_steps=n,
@@ -417,7 +417,7 @@ def steer(
         raise ValueError(f"op_steps must be an integer >= 1, got {op_steps!r}.")
     if not (isinstance(bi_noise_std, (int, float)) and math.isfinite(bi_noise_std) and bi_noise_std >= 0):
         raise ValueError(f"bi_noise_std must be a finite number >= 0, got {bi_noise_std!r}.")
-    inter = prepare_interaction(policy, z, method, op_steps)
+    inter = prepare_interaction(policy, z, op_steps)
     obs_arr = _check_obs(policy, obs, b)
     g = _guide_schedule(method, guide_ratio, len(timesteps))
     noise_arr = _check_noise(policy, noise, b, m, len(timesteps))
@@ -425,5 +425,5 @@ def steer(
         if noise_arr is None:
             raise ValueError("Pass key=jax.random.key(seed) (or replay every draw with noise=...).")
         key = jax.random.key(0)
-    fn = _compiled(policy.config, type(policy).__name__, method, b, m, n, int(bi_start), float(bi_noise_std), obs_fn)
+    fn = _compiled(method, b, m, n, int(bi_start), float(bi_noise_std), obs_fn)
     return fn(policy, inter, obs_arr, key, g, noise_arr)

@@ -35,6 +35,7 @@ def unnormalize(x, stats: Mapping[str, jnp.ndarray], mode: str):
     raise ValueError(f"Unknown normalisation mode {mode!r}; expected one of {MODES}.")
 
 
+# configs.ACTION_KEY; configs imports this module, so the name is repeated rather than imported.
 _ACTION_KEY = "action"
 
 

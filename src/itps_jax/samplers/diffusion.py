@@ -132,7 +132,7 @@ def sample(
     step = build_kernel(denoiser, objective, schedule, scheduler, unroll)
     timesteps = jnp.asarray(timesteps, jnp.int32)
     if step_noise is None:
-        step_noise = jnp.zeros((timesteps.shape[0],) + init.shape[:0], init.dtype)
+        step_noise = jnp.zeros(timesteps.shape[0], init.dtype)  # a placeholder the DDIM step ignores
     guide_ratio = jnp.asarray(guide_ratio, init.dtype)
     if not guide_final_step:
         guide_ratio = jnp.where(timesteps > 0, guide_ratio, 0.0)
