@@ -333,3 +333,22 @@ def test_batch_is_sharded_over_devices(dp_runs):
     assert meta["n_devices"] == len(jax.devices())
     with pytest.raises(ValueError, match="divisible"):
         train(_dp_cfg(batch=len(jax.devices()) + 1), dp_runs["data"], dp_runs["b"] / "odd")
+
+
+def test_init_from_starts_at_the_given_weights(dp_runs, tmp_path):
+    """Fine-tuning: the run starts from the exported weights and keeps their statistics, even on
+    data whose own statistics differ; a policy of another shape is refused by name."""
+    start = dp_runs["a"] / "pretrained_model"
+    init = load_pretrained(start)
+    shifted = {**dp_runs["data"], "observations": dp_runs["data"]["observations"] + 1.0}
+    # lr ~0: one step leaves the weights where they started (the EMA mixes two equal vectors).
+    tuned = train(_dp_cfg(steps=1, lr=1e-12, warmup_steps=0, init_from=start), shifted, tmp_path / "ft")
+    for a, b in zip(jax.tree_util.tree_leaves(tuned.params), jax.tree_util.tree_leaves(init.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b, np.float32), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(tuned.stats["action"]["min"], init.stats["action"]["min"])
+    assert not np.allclose(init.stats["action"]["min"], shifted["observations"].min(0))
+    meta = json.loads((tmp_path / "ft" / "checkpoint" / "checkpoint.json").read_text())
+    assert meta["train_config_math"]["init_from"] == str(start)
+    other = dp_config(down_dims=(16, 64), diffusion_step_embed_dim=16, horizon=16, n_action_steps=15)
+    with pytest.raises(ValueError, match="down_dims"):
+        train(_dp_cfg(policy=other, init_from=start), dp_runs["data"], tmp_path / "bad")

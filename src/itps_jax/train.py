@@ -55,7 +55,7 @@ from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
 from itps_jax import schedules as sch
-from itps_jax.checkpoints import atomic_write_bytes, save_pretrained
+from itps_jax.checkpoints import atomic_write_bytes, load_pretrained, save_pretrained
 from itps_jax.policies.act import ACTPolicy
 from itps_jax.policies.act_model import kl_divergence
 from itps_jax.policies.configs import ACTION_KEY, ENV_STATE_KEY, STATE_KEY, ACTConfig, DiffusionConfig
@@ -188,6 +188,10 @@ class TrainConfig:
         exports (leave headroom for interpreter start-up, that export and a slow last block).
       stop_at: stop (checkpoint and export) at this step while the schedule still spans
         ``steps``; splits a long run into invocations deterministically.
+      init_from: a ``pretrained_model`` folder or shipped policy name (see
+        :func:`itps_jax.load_pretrained`) whose weights start the run instead of a random
+        initialisation (fine-tuning); its normalisation statistics are kept and exported, and
+        its config must equal ``policy``. The optimiser state starts fresh.
       resume: continue from ``out/checkpoint`` if there is one.
       progress: show a tqdm progress bar.
       fast_compile: compile with XLA's backend optimisation off: several times faster to
@@ -218,6 +222,7 @@ class TrainConfig:
     resume: bool = False
     progress: bool = True
     fast_compile: bool = False
+    init_from: Optional[str] = None
 
     def __post_init__(self):
         if not isinstance(self.policy, (DiffusionConfig, ACTConfig)):
@@ -235,6 +240,8 @@ class TrainConfig:
             raise ValueError(f"stop_at must be in [1, steps={self.steps}], got {self.stop_at}.")
         if self.max_seconds is not None and not self.max_seconds > 0:
             raise ValueError(f"max_seconds must be > 0, got {self.max_seconds}.")
+        if self.init_from is not None:
+            object.__setattr__(self, "init_from", str(self.init_from))  # a Path stays hashable and JSON-ready
         if not 0.0 <= self.ema_max < 1.0:
             raise ValueError(f"ema_max must be in [0, 1), got {self.ema_max}.")
 
@@ -525,7 +532,7 @@ def init_state(cfg: TrainConfig, key: jax.Array) -> tuple[dict, dict]:
     ``state`` holds ``step``, ``params`` (packed, see :class:`ParamLayout`), ``opt_state`` and
     (with EMA) ``ema``; every leaf is an array, so it round-trips through a checkpoint.
     """
-    return _compiled_init(cfg.math_key())(key)
+    return _compiled_init(_arith_key(cfg))(key)
 
 
 @functools.lru_cache(maxsize=16)
@@ -787,6 +794,25 @@ def _export_policy(cfg: TrainConfig, state: dict, consts: dict, stats: dict) -> 
 # ------------------------------------------------------------------------------------------------
 
 
+def _arith_key(cfg: TrainConfig) -> TrainConfig:
+    """The key of the compiled init and step: the starting weights do not change the program."""
+    return dataclasses.replace(cfg.math_key(), init_from=None)
+
+
+def _init_policy(cfg: TrainConfig) -> Optional[Policy]:
+    """The policy ``cfg.init_from`` names, checked against ``cfg.policy`` (None without one)."""
+    if cfg.init_from is None:
+        return None
+    policy = load_pretrained(cfg.init_from)
+    want = json.loads(json.dumps({"type": cfg.kind, **cfg.policy.to_dict()}))
+    have = json.loads(json.dumps({"type": policy.config.policy_type, **policy.config.to_dict()}))
+    diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+    if diff:
+        raise ValueError(f"init_from={cfg.init_from!r} has a different policy config: {diff} "
+                         f"(this run {[want.get(k) for k in diff]}, the weights {[have.get(k) for k in diff]}).")
+    return policy
+
+
 def _check_resume(meta: Mapping[str, Any], cfg: TrainConfig, data_hash: str, n_dev: int) -> None:
     """Refuses to continue a checkpoint whose arithmetic differs from this run's."""
     saved = meta.get("train_config_math", {})
@@ -808,8 +834,10 @@ def _next_stop(step: int, cfg: TrainConfig, end: int) -> int:
     return min(nxt(cfg.log_every), nxt(cfg.ckpt_every), end)
 
 
-def _device_dataset(cfg: TrainConfig, data: Mapping[str, np.ndarray], sharding):
-    """Validates the demonstrations; returns ``(on-device dataset, host stats, data hash)``."""
+def _device_dataset(cfg: TrainConfig, data: Mapping[str, np.ndarray], sharding, stats=None):
+    """Validates the demonstrations; returns ``(on-device dataset, host stats, data hash)``.
+
+    ``stats`` (a fine-tuned policy's) replace the statistics of ``data`` when given."""
     positions, ends = _check_data(data, cfg.policy.action_dim)
     for key in cfg.policy.input_keys:
         if int(cfg.policy.input_shapes[key][0]) != positions.shape[1]:
@@ -818,13 +846,15 @@ def _device_dataset(cfg: TrainConfig, data: Mapping[str, np.ndarray], sharding):
     starts = window_starts(ends, length)
     if starts.size == 0:
         raise ValueError(f"No episode is at least {length} frames long; nothing to train on.")
-    stats = compute_stats(positions, cfg.policy)
+    if stats is None:
+        stats = compute_stats(positions, cfg.policy)
     dataset = _place({"positions": positions, "starts": starts, "stats": stats}, sharding)
     return dataset, stats, _data_hash(positions, ends)
 
 
-def _start_state(cfg: TrainConfig, out: Path, data_hash: str, n_dev: int):
-    """``(state, consts, base_key, prior_time)``: fresh, or restored from ``out/checkpoint``."""
+def _start_state(cfg: TrainConfig, out: Path, data_hash: str, n_dev: int, init: Optional[Policy] = None):
+    """``(state, consts, base_key, prior_time)``: fresh (from ``init``'s weights when given), or
+    restored from ``out/checkpoint``."""
     ckpt_dir, log_path = out / CKPT_DIR, out / LOG_NAME
     resuming = cfg.resume and (ckpt_dir / CKPT_META).is_file()
     if resuming:  # refuse a mismatched run before spending time on compilation
@@ -839,6 +869,10 @@ def _start_state(cfg: TrainConfig, out: Path, data_hash: str, n_dev: int):
         return state, consts, base_key, _truncate_log(log_path, meta["step"])
     if cfg.resume:
         print(f"No checkpoint in {ckpt_dir}; starting from scratch.", file=sys.stderr)
+    if init is not None:
+        weights = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float32), init.params["params"])
+        params = param_layout(cfg.policy).ravel(weights)
+        state = {**state, "params": params, **({"ema": params} if "ema" in state else {})}
     log_path.unlink(missing_ok=True)
     return state, consts, base_key, 0.0
 
@@ -873,8 +907,10 @@ def train(cfg: TrainConfig, data: Mapping[str, np.ndarray], out,
     if cfg.batch % len(devices):
         raise ValueError(f"batch ({cfg.batch}) must be divisible by the number of devices ({len(devices)}).")
     repl = NamedSharding(_mesh(devices), PartitionSpec())
-    dataset, stats, data_hash = _device_dataset(cfg, data, repl)
-    state, consts, base_key, prior_time = _start_state(cfg, out, data_hash, len(devices))
+    init = _init_policy(cfg)
+    init_stats = None if init is None else jax.tree_util.tree_map(np.asarray, init.stats)
+    dataset, stats, data_hash = _device_dataset(cfg, data, repl, init_stats)
+    state, consts, base_key, prior_time = _start_state(cfg, out, data_hash, len(devices), init)
     state, consts = _place(state, repl), _place(consts, repl)
     # The batch stream uses a key independent of the one that initialised the network.
     loop_key = jax.device_put(jax.random.fold_in(base_key, 1), repl)
@@ -885,7 +921,7 @@ def train(cfg: TrainConfig, data: Mapping[str, np.ndarray], out,
         tree = state_to_tree(jax.device_get(s), param_layout(cfg.policy))
         save_checkpoint(out / CKPT_DIR, tree, base_key, meta)
 
-    step_fn = _compiled_step(cfg.math_key(), devices)
+    step_fn = _compiled_step(_arith_key(cfg), devices)
     clock = lambda: prior_time + time.monotonic() - t_start  # noqa: E731
     with warnings.catch_warnings():
         # CPU cannot donate buffers; that costs memory there, not correctness.
@@ -994,6 +1030,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "before exceeding it")
     run.add_argument("--stop-at", type=int, default=None, help="stop (checkpoint+export) at this step")
     run.add_argument("--resume", action="store_true", help="continue from out/checkpoint if present")
+    run.add_argument("--init-from", default=None,
+                     help="start from these weights (a pretrained_model folder or shipped name, e.g. "
+                          "maze2d_dp) and keep their normalisation statistics: fine-tuning")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
     run.add_argument("--fast-compile", action="store_true",
                      help="XLA backend optimisation off (CPU smoke runs: compiles faster, runs slower)")
@@ -1042,7 +1081,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         lr_schedule=args.lr_schedule, weight_decay=args.weight_decay, ema=args.ema, seed=args.seed,
         ckpt_every=args.ckpt_every, log_every=args.log_every, max_seconds=args.max_seconds,
         stop_at=args.stop_at, resume=args.resume, progress=not args.no_progress,
-        fast_compile=args.fast_compile)
+        fast_compile=args.fast_compile, init_from=args.init_from)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
