@@ -7,6 +7,15 @@ Example:
     Array(True, dtype=bool)
 """
 
+import contextlib
+import io
+
+# MJX prints a notice at import when its optional Warp backend is missing; this package only
+# uses MJX's JAX backend, so the notice is noise (imported here, before any submodule needs it).
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
+del mjx
+
 from envs.maze2d.collision import grid_collision, mjx_collision
 from envs.maze2d.scene import (AGENT_RADIUS, MAX_SPEED, MAZE2D_LARGE,
                                agent_geom_id, free_cells, is_wall_cell,
