@@ -43,7 +43,7 @@ from envs.maze2d.trials import DEFAULT_PATH, Trial, load_trials
 
 __all__ = [
     "PAPER", "POLICY_METHODS", "DEFAULT_BETA", "tiny_policies", "load_policies", "trial_inputs",
-    "Program", "evaluate", "markdown_table", "plot_tradeoff", "plot_qualitative", "plot_beta_sweep",
+    "Program", "evaluate", "markdown_table", "collision_by_sketch", "by_sketch_table", "plot_tradeoff", "plot_qualitative", "plot_beta_sweep",
     "device_info", "main",
 ]
 
@@ -262,6 +262,29 @@ def evaluate(method: str, out: dict, trials: Sequence[Trial], seed: int = 0) -> 
 
 
 # ------------------------------------------------------------------------------------ reporting
+
+
+def collision_by_sketch(per: dict, crossing: np.ndarray) -> dict:
+    """Collision rate per policy x method over the trials whose sketch crosses a wall and over
+    the rest (``None`` for an empty group): tells a sketch that leads into walls from a policy
+    that leaves its manifold."""
+    def mean(x):
+        return float(np.mean(x)) if x.size else None
+
+    return {p: {m: {"crossing": mean(r["collision"][crossing]), "free": mean(r["collision"][~crossing])}
+                for m, r in d.items()} for p, d in per.items()}
+
+
+def by_sketch_table(by_sketch: dict, crossing: np.ndarray) -> str:
+    """Markdown for :func:`collision_by_sketch`."""
+    fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    lines = [f"Collision by sketch: {int(crossing.sum())} trials whose sketch crosses a wall, "
+             f"{int((~crossing).sum())} whose sketch stays free.", "",
+             "| Policy | Method | Crossing sketches | Free sketches |", "|---|---|---|---|"]
+    for p, d in by_sketch.items():
+        for m, r in d.items():
+            lines.append(f"| {p.upper()} | {m.upper()} | {fmt(r['crossing'])} | {fmt(r['free'])} |")
+    return "\n".join(lines) + "\n"
 
 
 def device_info() -> dict:
@@ -486,7 +509,9 @@ def main(argv=None) -> dict:
     caption = (f"Maze2D sketch steering: ours (paper). {len(trials)} trials x {args.batch} samples, "
                f"{args.steps} DDIM steps, GD β={DEFAULT_BETA['gd']:g}, SS β={DEFAULT_BETA['ss']:g} M=4; "
                f"L2 in maze units / 9; device {info['device']}.")
-    table = markdown_table(results, caption)
+    crossing = np.array([bool(metrics.collides(t.sketch[None])[0]) for t in trials])
+    by_sketch = collision_by_sketch(per, crossing)
+    table = markdown_table(results, caption) + "\n" + by_sketch_table(by_sketch, crossing)
     plot_tradeoff(results, args.out / "tradeoff.png")
     plot_qualitative(samples, trials, args.out / "qualitative.png", per)
     if sweep:
@@ -504,7 +529,8 @@ def main(argv=None) -> dict:
         "results": results, "paper": {p: {m: dict(zip(("min_l2", "avg_l2", "collision"), v)) for m, v in d.items()}
                                       for p, d in PAPER.items()},
         "beta_sweep": sweep, "timing": timing, "beta_sweep_s": sweep_timing, "wall_s": round(wall, 3),
-        "sketch_collision_share": float(np.mean([metrics.collides(t.sketch[None])[0] for t in trials])),
+        "sketch_collision_share": float(crossing.mean()),
+        "collision_by_sketch": by_sketch,
     }
     _write(args.out / "table.md", table)
     _write(args.out / "results.json", json.dumps(report, indent=2) + "\n")

@@ -165,3 +165,14 @@ def test_quick_sweep_end_to_end_tiny(tmp_path):
     assert "| DP | Min L2" in table and "(0.10)" in table and "| ACT | Collision" in table
     assert [r["beta"] for r in report["beta_sweep"]["ss"]] == [0.0, 60.0, 150.0]
     assert json.loads((out / "results.json").read_text())["device"]
+
+
+def test_collision_by_sketch_splits_trials():
+    from benchmarks.maze_sweep import by_sketch_table, collision_by_sketch
+
+    per = {"dp": {"ss": {"collision": np.array([0.5, 0.0, 0.25, 1.0])}}}
+    split = collision_by_sketch(per, np.array([True, False, True, False]))
+    assert split == {"dp": {"ss": {"crossing": 0.375, "free": 0.5}}}
+    none = collision_by_sketch(per, np.zeros(4, bool))["dp"]["ss"]
+    assert none["crossing"] is None and none["free"] == pytest.approx(0.4375)
+    assert "| DP | SS | - | 0.438 |" in by_sketch_table({"dp": {"ss": none}}, np.zeros(4, bool))
