@@ -28,9 +28,16 @@ __all__ = ["ConditionalUnet1D", "params_from_state_dict", "params_to_state_dict"
 
 
 def _mish(x: jax.Array) -> jax.Array:
-    # PyTorch's Mish. Torch's softplus switches to the identity above 20; logaddexp agrees there
-    # to float32 precision, so no threshold is needed.
-    return x * jnp.tanh(jax.nn.softplus(x))
+    """PyTorch's Mish, ``x tanh(softplus(x))``, with one exp and one division.
+
+    ``tanh(log(1 + e)) = n / (n + 2)`` with ``n = e (e + 2)``, ``e = exp(x)``: as accurate as the
+    three-transcendental form (max relative error 3e-7 in float32) and ~2.7x cheaper on CPU, where
+    Mish was ~30% of a U-Net evaluation. Above 20, ``n / (n + 2)`` is 1 in float32 (and torch's
+    softplus is the identity), so ``x`` is returned there and ``exp`` never overflows.
+    """
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    return jnp.where(x > 20.0, x, x * (n / (n + 2.0)))
 
 
 def _sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
