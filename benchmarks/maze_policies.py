@@ -2,6 +2,8 @@
 
 * Collision: from ``--n-starts`` random free starts (uniform free cell, jittered by up to 0.3)
   x 32 samples, the share of samples with a state whose rounded cell is a wall (grid rule).
+  The default is 500 starts: for a rate near 2%, 50-start estimates of the shipped DP ranged
+  1.8-2.1% between seeds, 500-start ones 1.5-1.8%.
 * Multimodality: from junction cells (free cells with >= 3 free 4-neighbours), each seeded
   ``--per-junction`` times with a start jittered by up to 0.25 inside the cell, the share of
   starts whose 32 samples end (rounded final state) in >= 2 distinct cells -- a policy that
@@ -90,7 +92,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=Path("results/maze_policies"))
     ap.add_argument("--dp", default="maze2d_dp")
     ap.add_argument("--act", default="maze2d_act")
-    ap.add_argument("--n-starts", type=int, default=50)
+    ap.add_argument("--n-starts", type=int, default=500)
     ap.add_argument("--per-junction", type=int, default=8)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--seed", type=int, default=0)
