@@ -39,12 +39,12 @@ from tqdm import tqdm
 import itps_jax
 from envs.maze2d import metrics
 from envs.maze2d.scene import MAZE2D_LARGE
-from envs.maze2d.trials import DEFAULT_PATH, Trial, load_trials
+from envs.maze2d.trials import DEFAULT_PATH, Trial, load_trials, sketch_collides
 
 __all__ = [
     "PAPER", "POLICY_METHODS", "DEFAULT_BETA", "tiny_policies", "load_policies", "trial_inputs",
-    "Program", "evaluate", "markdown_table", "collision_by_sketch", "by_sketch_table", "plot_tradeoff", "plot_qualitative", "plot_beta_sweep",
-    "device_info", "main",
+    "Program", "evaluate", "markdown_table", "collision_by_sketch", "by_sketch_table", "plot_tradeoff",
+    "plot_qualitative", "plot_beta_sweep", "device_info", "main",
 ]
 
 #: The paper's Table "Maze2D Results": (Min L2, Avg L2, collision), L2 in maze units / 9.
@@ -389,7 +389,7 @@ def plot_qualitative(samples: dict, trials: Sequence[Trial], path: Path, per: di
     samples are drawn thicker the closer they are to the sketch (the reference GUI's ranking).
     """
     plt = _plt()
-    hit = [bool(metrics.collides(t.sketch[None])[0]) for t in trials]
+    hit = [sketch_collides(t.sketch) for t in trials]
     pick = [i for i, h in enumerate(hit) if h][: n_show // 2]
     pick += [i for i in range(len(trials)) if i not in pick][: n_show - len(pick)]
     cols = [(p, m) for p in samples for m in samples[p]]
@@ -509,7 +509,7 @@ def main(argv=None) -> dict:
     caption = (f"Maze2D sketch steering: ours (paper). {len(trials)} trials x {args.batch} samples, "
                f"{args.steps} DDIM steps, GD β={DEFAULT_BETA['gd']:g}, SS β={DEFAULT_BETA['ss']:g} M=4; "
                f"L2 in maze units / 9; device {info['device']}.")
-    crossing = np.array([bool(metrics.collides(t.sketch[None])[0]) for t in trials])
+    crossing = np.array([sketch_collides(t.sketch) for t in trials])
     by_sketch = collision_by_sketch(per, crossing)
     table = markdown_table(results, caption) + "\n" + by_sketch_table(by_sketch, crossing)
     plot_tradeoff(results, args.out / "tradeoff.png")
