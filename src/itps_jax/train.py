@@ -794,6 +794,13 @@ def _export_policy(cfg: TrainConfig, state: dict, consts: dict, stats: dict) -> 
 # ------------------------------------------------------------------------------------------------
 
 
+def _differing_keys(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[str]:
+    """Sorted keys whose values differ between two JSON-ready dicts, compared as JSON reads them
+    back (tuples as lists), so a dict read from a file compares equal to the one that wrote it."""
+    a, b = json.loads(json.dumps(a)), json.loads(json.dumps(b))
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
 def _arith_key(cfg: TrainConfig) -> TrainConfig:
     """The key of the compiled init and step: the starting weights do not change the program."""
     return dataclasses.replace(cfg.math_key(), init_from=None)
@@ -804,9 +811,9 @@ def _init_policy(cfg: TrainConfig) -> Optional[Policy]:
     if cfg.init_from is None:
         return None
     policy = load_pretrained(cfg.init_from)
-    want = json.loads(json.dumps({"type": cfg.kind, **cfg.policy.to_dict()}))
-    have = json.loads(json.dumps({"type": policy.config.policy_type, **policy.config.to_dict()}))
-    diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+    want = {"type": cfg.kind, **cfg.policy.to_dict()}
+    have = {"type": policy.config.policy_type, **policy.config.to_dict()}
+    diff = _differing_keys(want, have)
     if diff:
         raise ValueError(f"init_from={cfg.init_from!r} has a different policy config: {diff} "
                          f"(this run {[want.get(k) for k in diff]}, the weights {[have.get(k) for k in diff]}).")
@@ -815,9 +822,7 @@ def _init_policy(cfg: TrainConfig) -> Optional[Policy]:
 
 def _check_resume(meta: Mapping[str, Any], cfg: TrainConfig, data_hash: str, n_dev: int) -> None:
     """Refuses to continue a checkpoint whose arithmetic differs from this run's."""
-    saved = meta.get("train_config_math", {})
-    now = json.loads(json.dumps(cfg.math_key().to_dict()))
-    diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+    diff = _differing_keys(meta.get("train_config_math", {}), cfg.math_key().to_dict())
     if diff:
         raise ValueError(f"--resume: the checkpoint was trained with different settings: {diff}. "
                          "Pass the original flags (see command.txt) or use a new --out.")
