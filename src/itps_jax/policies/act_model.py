@@ -169,7 +169,9 @@ def _sublayer(x, norm, fn, pre_norm: bool, drop):
     return x if pre_norm else norm(x)
 
 
-class _EncoderLayer(nn.Module):
+class _TransformerLayer(nn.Module):
+    """The settings an encoder and a decoder layer share (``_Encoder``/``_Decoder`` pass them)."""
+
     dim_model: int
     n_heads: int
     dim_feedforward: int
@@ -178,9 +180,14 @@ class _EncoderLayer(nn.Module):
     pre_norm: bool
     xavier: bool
 
+    def _dropper(self, deterministic):
+        return lambda y: nn.Dropout(self.dropout)(y, deterministic=deterministic)
+
+
+class _EncoderLayer(_TransformerLayer):
     @nn.compact
     def __call__(self, x, pos, key_padding_mask, deterministic):
-        drop = lambda y: nn.Dropout(self.dropout)(y, deterministic=deterministic)  # noqa: E731
+        drop = self._dropper(deterministic)
         norm1, norm2 = _layer_norm("norm1"), _layer_norm("norm2")
         attn = _MultiheadAttention(
             self.dim_model, self.n_heads, self.dropout, self.xavier, name="self_attn"
@@ -210,18 +217,10 @@ class _Encoder(nn.Module):
         return x
 
 
-class _DecoderLayer(nn.Module):
-    dim_model: int
-    n_heads: int
-    dim_feedforward: int
-    activation: str
-    dropout: float
-    pre_norm: bool
-    xavier: bool
-
+class _DecoderLayer(_TransformerLayer):
     @nn.compact
     def __call__(self, x, memory, pos, memory_pos, deterministic):
-        drop = lambda y: nn.Dropout(self.dropout)(y, deterministic=deterministic)  # noqa: E731
+        drop = self._dropper(deterministic)
         norm1, norm2, norm3 = _layer_norm("norm1"), _layer_norm("norm2"), _layer_norm("norm3")
         mha = lambda name: _MultiheadAttention(  # noqa: E731
             self.dim_model, self.n_heads, self.dropout, self.xavier, name=name
