@@ -6,7 +6,9 @@ Perfetto JSON the profiler writes, and reports per call: wall time, the number o
 events, their summed duration ("busy"), the idle share (wall − busy: launch gaps, host syncs),
 and the kernels that take the most time, grouped by name. It also counts the kernels XLA
 scheduled in the compiled HLO (fusions, library calls) so the launch count can be checked
-against the program.
+against the program. The wall time is measured under the profiler, whose tracing adds host
+overhead (an SS call at B = 32 on an H100: 56 ms traced, 28 ms in ``benchmarks.latency``), so
+the idle share is an upper bound; kernel durations are the device's own.
 
 On a CPU there are no device kernel events; the report then carries only the HLO counts and the
 wall time.
@@ -108,9 +110,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=Path("results/profile"))
     args = ap.parse_args(argv)
 
+    trials = load_trials(DEFAULT_PATH)
+    if not 1 <= args.trials <= len(trials):
+        ap.error(f"--trials must be in 1..{len(trials)} (the shipped trials), got {args.trials}")
     policy = paper_dp() if args.policy == "paper_dp" else itps_jax.load_pretrained(args.policy)
     policy = dataclasses.replace(policy, compute_dtype=args.dtype)
-    prog = Program(policy, args.method, load_trials(DEFAULT_PATH)[:args.trials], batch_size=32,
+    prog = Program(policy, args.method, trials[:args.trials], batch_size=32,
                    unroll=args.unroll)
     fn = prog.compiled(args.trials)
     fn_args = prog._args(np.arange(args.trials), DEFAULT_BETA.get(args.method, 0.0))

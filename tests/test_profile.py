@@ -76,3 +76,14 @@ def test_host_only_trace_has_no_kernels():
     t = {"traceEvents": [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/host:CPU"}},
                          {"ph": "X", "pid": 1, "tid": 1, "name": "f", "ts": 0, "dur": 3.0}]}
     assert kernel_events(t) == [] and summarize([], calls=3)["kernels_per_call"] == 0
+
+
+def test_main_writes_a_report_on_cpu(tmp_path):
+    from benchmarks.profile_steer import main
+
+    rep = main(["--policy", "maze2d_dp", "--method", "bi", "--runs", "1", "--out", str(tmp_path)])
+    assert (tmp_path / "profile.json").exists()
+    assert rep["batch"] == 32 and rep["wall_ms_median"] > 0
+    assert rep["hlo_op_counts"].get("while", 0) >= 1  # the denoising loop stays one while
+    if rep["platform"] == "cpu":
+        assert rep["kernels_per_call"] == 0 and "idle_share" not in rep
