@@ -42,3 +42,17 @@ def test_report_end_to_end_tiny(tmp_path):
     assert json.loads((out / "policies.json").read_text())["results"] == report["results"]
     assert "| DP |" in (out / "policies.md").read_text()
     assert (out / "samples.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_shipped_dp_stays_off_walls_and_branches():
+    """A guard on the shipped weights: the report's two DP properties on a small start set
+    (shipped DP, 500 starts: 0.5% collisions, every junction branches)."""
+    import itps_jax
+    from envs.maze2d import metrics
+
+    policy = itps_jax.load_pretrained("maze2d_dp")
+    rng = np.random.default_rng(0)
+    starts, jstarts = mp.random_starts(12, rng), mp.junction_starts(1, rng)[:12]
+    assert metrics.collides(mp._rs(policy, starts, 16, seed=0)).mean() <= 0.05
+    ends = mp.end_cells(mp._rs(policy, jstarts, 16, seed=0))
+    assert np.mean([len({tuple(c) for c in e}) >= 2 for e in ends]) >= 0.75
