@@ -15,7 +15,7 @@ wall time.
 
 Usage::
 
-    python -m benchmarks.profile_steer [--policy paper_dp|shipped_dp] [--method ss] [--trials 1]
+    python -m benchmarks.profile_steer [--policy paper_dp|maze2d_dp|FOLDER] [--method ss] [--trials 1]
                                        [--dtype float32] [--unroll] [--out results/profile]
 """
 
@@ -53,11 +53,9 @@ def hlo_op_counts(hlo_text: str) -> dict:
     counts = collections.Counter()
     pat = re.compile(r"=\s*[^=]*?\s(" + "|".join(re.escape(o) for o in _HLO_OPS) + r")\(")
     for line in hlo_text.splitlines():
-        line = line.strip()
-        if line.startswith(("ROOT ", "%")) or re.match(r"^[\w.\-]+\s*=", line):
-            m = pat.search(line)
-            if m:
-                counts[m.group(1)] += 1
+        m = pat.search(line)
+        if m:
+            counts[m.group(1)] += 1
     return dict(counts)
 
 
@@ -91,11 +89,10 @@ def summarize(events: list, calls: int, top: int = 15) -> dict:
         by_name[k][1] += float(e["dur"])
     busy_us = sum(float(e["dur"]) for e in events)
     rows = sorted(by_name.items(), key=lambda kv: -kv[1][1])[:top]
-    return {"kernels_per_call": len(events) / max(calls, 1),
-            "busy_ms_per_call": busy_us / 1e3 / max(calls, 1),
+    n = max(calls, 1)
+    return {"kernels_per_call": len(events) / n, "busy_ms_per_call": busy_us / 1e3 / n,
             "mean_kernel_us": busy_us / max(len(events), 1),
-            "top": [{"name": k, "count_per_call": c / max(calls, 1), "ms_per_call": t / 1e3 / max(calls, 1)}
-                    for k, (c, t) in rows]}
+            "top": [{"name": k, "count_per_call": c / n, "ms_per_call": t / 1e3 / n} for k, (c, t) in rows]}
 
 
 def main(argv=None) -> dict:
