@@ -113,6 +113,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--trials", type=Path, default=DEFAULT_PATH)
     ap.add_argument("--dtypes", default="float32",
                     help="U-Net compute dtypes to time, e.g. 'float32,bfloat16' (params stay float32)")
+    ap.add_argument("--impls", default="reference",
+                    help="U-Net implementations to time, e.g. 'reference,gemm' (see ConditionalUnet1D.impl)")
     ap.add_argument("--unroll", action="store_true", help="unroll the denoising and MCMC loops")
     args = ap.parse_args(argv)
 
@@ -131,10 +133,14 @@ def main(argv=None) -> dict:
                 policies[name] = itps_jax.load_pretrained(args.dp)
             except FileNotFoundError as e:
                 print(f"skipping shipped_dp: {e}")
-    # The compute dtype is static metadata of the policy: each one is its own program.
-    dtypes = args.dtypes.split(",")
-    policies = {(n if d == "float32" else f"{n}_{d}"): dataclasses.replace(p, compute_dtype=d)
-                for n, p in policies.items() for d in dtypes}
+    # The compute dtype and the U-Net implementation are static metadata of the policy: each
+    # combination is its own program, named like paper_dp_gemm_bfloat16.
+    def variant(name, impl, dtype):
+        return "_".join([name] + [x for x in (impl, dtype) if x not in ("reference", "float32")])
+
+    policies = {variant(n, i, d): dataclasses.replace(p, compute_dtype=d, unet_impl=i)
+                for n, p in policies.items() for i in args.impls.split(",")
+                for d in args.dtypes.split(",")}
 
     results, t_start = {}, time.perf_counter()
     for pol_name, policy in policies.items():

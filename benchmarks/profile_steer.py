@@ -16,7 +16,7 @@ wall time.
 Usage::
 
     python -m benchmarks.profile_steer [--policy paper_dp|maze2d_dp|FOLDER] [--method ss] [--trials 1]
-                                       [--dtype float32] [--unroll] [--out results/profile]
+                                       [--dtype float32] [--impl reference] [--unroll] [--out results/profile]
 """
 
 from __future__ import annotations
@@ -102,6 +102,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--method", default="ss")
     ap.add_argument("--trials", type=int, default=1, help="trials per call (x 32 samples)")
     ap.add_argument("--dtype", default="float32")
+    ap.add_argument("--impl", default="reference", help="U-Net implementation (ConditionalUnet1D.impl)")
     ap.add_argument("--unroll", action="store_true")
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--out", type=Path, default=Path("results/profile"))
@@ -111,7 +112,7 @@ def main(argv=None) -> dict:
     if not 1 <= args.trials <= len(trials):
         ap.error(f"--trials must be in 1..{len(trials)} (the shipped trials), got {args.trials}")
     policy = paper_dp() if args.policy == "paper_dp" else itps_jax.load_pretrained(args.policy)
-    policy = dataclasses.replace(policy, compute_dtype=args.dtype)
+    policy = dataclasses.replace(policy, compute_dtype=args.dtype, unet_impl=args.impl)
     prog = Program(policy, args.method, trials[:args.trials], batch_size=32,
                    unroll=args.unroll)
     fn = prog.compiled(args.trials)
@@ -136,7 +137,7 @@ def main(argv=None) -> dict:
         summary = summarize(kernel_events(trace), args.runs)
     wall_ms = 1e3 * float(np.median(walls))
     report = {**device_info(), "policy": args.policy, "method": args.method, "batch": 32 * args.trials,
-              "dtype": args.dtype, "unroll": args.unroll, "wall_ms_median": round(wall_ms, 3),
+              "dtype": args.dtype, "impl": args.impl, "unroll": args.unroll, "wall_ms_median": round(wall_ms, 3),
               "hlo_op_counts": hlo, "trace_file": files[-1] if files else None, **summary}
     if summary.get("kernels_per_call"):
         report["idle_share"] = round(1 - summary["busy_ms_per_call"] / wall_ms, 3)

@@ -1,6 +1,8 @@
 """The published ITPS implementation's vectors as the oracle (tests/data/reference/README.md)."""
 
 import jax
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -65,6 +67,18 @@ def test_sampler_traces_replay(dp_policy, dp_vectors, method):
     obs = {k: v["obs_state"] for k in OBS_KEYS}
     z = None if method == "rs" else it.Sketch(v["guide"])
     out = it.steer(dp_policy, z, method, obs=obs, batch_size=4, noise=_replay_noise(v, method))
+    assert rel_err(out.plan, v[f"{method}_sample_normalized"]) <= 1e-4
+    assert rel_err(out.actions, v[f"{method}_actions"]) <= 1e-4
+
+
+# The faster U-Nets must replay the traces too (Pallas runs interpreted on CPU: SS only, ~15 s).
+@pytest.mark.parametrize("impl, method", [("gemm", "gd"), ("gemm", "ss"), ("pallas", "ss")])
+def test_sampler_traces_replay_fast_unets(dp_policy, dp_vectors, impl, method):
+    v = dp_vectors
+    policy = dataclasses.replace(dp_policy, unet_impl=impl)
+    obs = {k: v["obs_state"] for k in OBS_KEYS}
+    out = it.steer(policy, it.Sketch(v["guide"]), method, obs=obs, batch_size=4,
+                   noise=_replay_noise(v, method))
     assert rel_err(out.plan, v[f"{method}_sample_normalized"]) <= 1e-4
     assert rel_err(out.actions, v[f"{method}_actions"]) <= 1e-4
 

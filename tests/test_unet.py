@@ -64,6 +64,26 @@ def test_forward_matches_reference():
     assert err <= 1e-4
 
 
+@pytest.mark.parametrize("impl", ["gemm", "pallas"])
+def test_fast_impls_match_reference(impl):
+    # Same parameters, other arithmetic: convolutions as one GEMM per layer (+ one Pallas kernel
+    # per conv block, interpreted on CPU); the output must still match the torch reference.
+    module = _module().clone(impl=impl)
+    variables = params_from_state_dict(_state_dict(), module)
+    v = _vectors()
+    out = jax.jit(module.apply)(variables, v["unet_x"], v["unet_t"], v["unet_global_cond"])
+    assert out.dtype == jnp.float32
+    assert _rel_err(out, v["unet_eps"]) <= 1e-4
+
+
+def test_unknown_impl_raises():
+    module = _module().clone(impl="cudnn")
+    variables = params_from_state_dict(_state_dict(), _module())
+    v = _vectors()
+    with pytest.raises(ValueError, match="impl must be one of"):
+        module.apply(variables, v["unet_x"], v["unet_t"], v["unet_global_cond"])
+
+
 def test_state_dict_round_trip_is_exact():
     module = _module()
     sd = _state_dict()

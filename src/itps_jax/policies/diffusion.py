@@ -32,12 +32,18 @@ class DiffusionPolicy(NormalizedIO):
       config: the static :class:`DiffusionConfig`.
       compute_dtype: the U-Net's arithmetic dtype (static): ``"float32"`` (the reference's) or
         ``"bfloat16"`` for speed on accelerators; parameters stay float32 either way.
+      unet_impl: how the U-Net computes (static; same parameters): ``"reference"`` (XLA
+        convolutions, two-pass GroupNorm: the published arithmetic), ``"gemm"`` (convolutions
+        as single matrix products, one-pass GroupNorm) or ``"pallas"`` (the GEMMs plus one fused
+        GPU kernel per conv block; inference-fast, interpreted off GPUs). See
+        :class:`~itps_jax.policies.unet.ConditionalUnet1D`.
     """
 
     params: Any
     stats: Mapping[str, Mapping[str, jax.Array]]
     config: DiffusionConfig = dataclasses.field(metadata=dict(static=True))
     compute_dtype: str = dataclasses.field(default="float32", metadata=dict(static=True))
+    unet_impl: str = dataclasses.field(default="reference", metadata=dict(static=True))
 
     @property
     def unet(self) -> ConditionalUnet1D:
@@ -51,6 +57,7 @@ class DiffusionPolicy(NormalizedIO):
             diffusion_step_embed_dim=c.diffusion_step_embed_dim,
             use_film_scale_modulation=c.use_film_scale_modulation,
             dtype=jnp.dtype(self.compute_dtype),
+            impl=self.unet_impl,
         )
 
     @property

@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from itps_jax.policies import fused
+
 __all__ = ["ConditionalUnet1D", "params_from_state_dict", "params_to_state_dict"]
 
 
@@ -58,34 +60,114 @@ def _sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
     return jnp.concatenate([jnp.sin(emb), jnp.cos(emb)], axis=-1)
 
 
+IMPLS = ("reference", "gemm", "pallas")
+
+
+class _Conv1d(nn.Module):
+    """``torch.nn.Conv1d`` with same padding in NWC, parameters laid out as ``flax.linen.Conv``'s.
+
+    ``impl="reference"`` is XLA's convolution (what ``nn.Conv`` runs). ``impl="gemm"`` computes
+    the same sum as one matrix product and a shifted sum: ``Z = x @ [W_0 | … | W_{K-1}]`` gives
+    every tap's contribution for every input step, and ``y_t = b + Σ_k Z[t + k - K//2, k]``.
+    The product is a single GEMM (cuBLAS on a GPU, far faster than a small-batch convolution
+    there) and the shifted sum is elementwise, so XLA fuses it into whatever reads ``y``.
+    """
+
+    features: int
+    kernel_size: int
+    impl: str = "reference"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, taps: bool = False):
+        """``y`` (B, T, features); with ``taps``, the unsummed ``(Z (B, T, K, features), bias)``."""
+        k, c_in = self.kernel_size, x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, c_in, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        x, kernel, bias = x.astype(self.dtype), kernel.astype(self.dtype), bias.astype(self.dtype)
+        pad = k // 2
+        if self.impl == "reference":
+            y = jax.lax.conv_general_dilated(
+                x, kernel, (1,), [(pad, pad)], dimension_numbers=("NWC", "WIO", "NWC"))
+            return y + bias
+        if k == 1:
+            return jnp.einsum("btc,cd->btd", x, kernel[0]) + bias
+        batch, horizon = x.shape[:2]
+        w = kernel.transpose(1, 0, 2).reshape(c_in, k * self.features)
+        z = jnp.dot(x.reshape(batch * horizon, c_in), w).reshape(batch, horizon, k, self.features)
+        if taps:
+            return z, bias
+        z = jnp.pad(z, ((0, 0), (pad, pad), (0, 0), (0, 0)))
+        return sum(z[:, j : j + horizon, j] for j in range(k)) + bias
+
+
+def _group_norm_one_pass(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps: float):
+    """GroupNorm whose two statistics, ``E[x]`` and ``E[x²]``, come from one fused reduction."""
+    b, t, c = x.shape
+    xg = x.astype(jnp.float32).reshape(b, t, groups, c // groups)
+    mean = jnp.mean(xg, axis=(1, 3), keepdims=True)
+    var = jnp.maximum(jnp.mean(jnp.square(xg), axis=(1, 3), keepdims=True) - jnp.square(mean), 0.0)
+    y = ((xg - mean) * jax.lax.rsqrt(var + eps)).reshape(b, t, c)
+    return (y * scale + bias).astype(x.dtype)
+
+
+class _GroupNorm(nn.Module):
+    """``nn.GroupNorm``'s parameters (``scale``, ``bias``) with a one-pass variance."""
+
+    n_groups: int
+    epsilon: float = 1e-5
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def affine(self, channels: int) -> tuple[jax.Array, jax.Array]:
+        """The (scale, bias) parameters, for callers that normalise elsewhere."""
+        return (self.param("scale", nn.initializers.ones, (channels,), jnp.float32),
+                self.param("bias", nn.initializers.zeros, (channels,), jnp.float32))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        scale, bias = self.affine(x.shape[-1])
+        return _group_norm_one_pass(x, scale, bias, self.n_groups, self.epsilon).astype(self.dtype)
+
+
 class _Conv1dBlock(nn.Module):
-    """Conv1d (same padding) -> GroupNorm -> Mish."""
+    """Conv1d (same padding) -> GroupNorm -> Mish [-> FiLM] [+ residual].
+
+    FiLM and the residual belong to the enclosing residual block; they are taken here so that the
+    ``"pallas"`` implementation can apply them inside its single kernel.
+    """
 
     features: int
     kernel_size: int
     n_groups: int
     dtype: Any = jnp.float32
+    impl: str = "reference"
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
-        pad = self.kernel_size // 2
-        x = nn.Conv(
-            self.features,
-            (self.kernel_size,),
-            padding=[(pad, pad)],
-            dtype=self.dtype,
-            name="block_0",
-        )(x)
-        # Torch's GroupNorm default eps is 1e-5 (Flax defaults to 1e-6); the two-pass variance
-        # keeps float32 agreement tight.
-        x = nn.GroupNorm(
-            num_groups=self.n_groups,
-            epsilon=1e-5,
-            use_fast_variance=False,
-            dtype=self.dtype,
-            name="block_1",
-        )(x)
-        return _mish(x)
+    def __call__(self, x: jax.Array, film=None, residual=None) -> jax.Array:
+        conv = _Conv1d(self.features, self.kernel_size, self.impl, self.dtype, name="block_0")
+        if self.impl == "pallas":
+            z, bias = conv(x, taps=True)
+            gamma, beta = _GroupNorm(self.n_groups, 1e-5, self.dtype, name="block_1").affine(self.features)
+            return fused.taps_group_norm_mish(z, bias, gamma, beta, self.n_groups, 1e-5, film, residual)
+        x = conv(x)
+        if self.impl == "reference":
+            # Torch's GroupNorm default eps is 1e-5 (Flax defaults to 1e-6); the two-pass variance
+            # keeps float32 agreement tight.
+            x = nn.GroupNorm(
+                num_groups=self.n_groups,
+                epsilon=1e-5,
+                use_fast_variance=False,
+                dtype=self.dtype,
+                name="block_1",
+            )(x)
+        else:
+            x = _GroupNorm(self.n_groups, 1e-5, self.dtype, name="block_1")(x)
+        x = _mish(x)
+        if film is not None:
+            x = film[0][:, None, :] * x + film[1][:, None, :]
+        if residual is not None:
+            x = x + residual
+        return x
 
 
 class _ConditionalResidualBlock1D(nn.Module):
@@ -96,26 +178,26 @@ class _ConditionalResidualBlock1D(nn.Module):
     n_groups: int
     use_film_scale_modulation: bool
     dtype: Any = jnp.float32
+    impl: str = "reference"
 
     @nn.compact
     def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:
-        out = _Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="conv1")(x)
+        block = functools.partial(_Conv1dBlock, self.features, self.kernel_size, self.n_groups,
+                                  self.dtype, self.impl)
         cond_channels = 2 * self.features if self.use_film_scale_modulation else self.features
         # The torch cond_encoder is Sequential(Mish, Linear); the Linear is index 1.
         emb = nn.Dense(cond_channels, dtype=self.dtype, name="cond_encoder_1")(_mish(cond))
-        emb = emb[:, None, :]  # broadcast over time
         if self.use_film_scale_modulation:
             # Scale is the first half of the channels, bias the second (reference order).
-            scale, bias = emb[..., : self.features], emb[..., self.features :]
-            out = scale * out + bias
+            film = (emb[:, : self.features], emb[:, self.features :])
         else:
-            out = out + emb
-        out = _Conv1dBlock(self.features, self.kernel_size, self.n_groups, self.dtype, name="conv2")(out)
+            film = (jnp.ones_like(emb), emb)
+        out = block(name="conv1")(x, film=film)
         if x.shape[-1] != self.features:
-            residual = nn.Conv(self.features, (1,), dtype=self.dtype, name="residual_conv")(x)
+            residual = _Conv1d(self.features, 1, self.impl, self.dtype, name="residual_conv")(x)
         else:
             residual = x
-        return out + residual
+        return block(name="conv2")(out, residual=residual)
 
 
 class _ConvTranspose1d(nn.Module):
@@ -167,6 +249,14 @@ class ConditionalUnet1D(nn.Module):
         use_film_scale_modulation: If True, FiLM applies a per-channel scale and bias; otherwise
             only a bias.
         dtype: Computation dtype. Parameters are always float32.
+        impl: How convolutions and GroupNorms are computed (the parameters are the same):
+            ``"reference"`` — XLA convolutions and a two-pass GroupNorm variance, the published
+            network's float32 arithmetic; ``"gemm"`` — each convolution as one matrix product
+            plus a fused shifted sum (see ``_Conv1d``) and one-pass GroupNorm statistics;
+            ``"pallas"`` — the same GEMMs, each followed by one Pallas kernel doing the shifted
+            sum, bias, two-pass GroupNorm, Mish and FiLM/residual (:mod:`itps_jax.policies.fused`;
+            needs a power-of-two horizon and channels per group; interpreted, slowly, off GPUs).
+            All three replay the published sampler traces to ~1e-6 in float32.
     """
 
     action_dim: int
@@ -177,6 +267,7 @@ class ConditionalUnet1D(nn.Module):
     diffusion_step_embed_dim: int = 128
     use_film_scale_modulation: bool = True
     dtype: Any = jnp.float32
+    impl: str = "reference"
 
     @property
     def horizon_multiple(self) -> int:
@@ -210,6 +301,8 @@ class ConditionalUnet1D(nn.Module):
             raise ValueError(
                 f"global_cond must have shape ({batch}, {self.global_cond_dim}), got {global_cond.shape}"
             )
+        if self.impl not in IMPLS:
+            raise ValueError(f"impl must be one of {IMPLS}, got {self.impl!r}")
         timestep = jnp.broadcast_to(jnp.asarray(timestep), (batch,))
 
         dsed = self.diffusion_step_embed_dim
@@ -226,6 +319,7 @@ class ConditionalUnet1D(nn.Module):
                 self.n_groups,
                 self.use_film_scale_modulation,
                 self.dtype,
+                self.impl,
                 name=name,
             )
 
@@ -261,9 +355,10 @@ class ConditionalUnet1D(nn.Module):
             h = _ConvTranspose1d(dim_out, dtype=self.dtype, name=f"up_modules_{j}_2")(h)
 
         h = _Conv1dBlock(
-            self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, name="final_conv_0"
+            self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, self.impl,
+            name="final_conv_0",
         )(h)
-        h = nn.Conv(self.action_dim, (1,), dtype=self.dtype, name="final_conv_1")(h)
+        h = _Conv1d(self.action_dim, 1, self.impl, self.dtype, name="final_conv_1")(h)
         return h.astype(jnp.float32)
 
 

@@ -1,0 +1,159 @@
+"""One GPU kernel for the U-Net's "shifted sum → bias → GroupNorm → Mish → FiLM / residual" chain.
+
+The ``"pallas"`` U-Net computes each convolution as a single matrix product that leaves the K
+taps unsummed, ``z[b, s, k] = x[b, s] @ W_k`` (``(B, T, K, C)``), and hands ``z`` to
+:func:`taps_group_norm_mish`, a Pallas (Triton) kernel with one program per (sample, group): it
+sums the taps at their offsets (``y_t = Σ_k z[t + k - K//2, k]``, zero outside the sequence),
+adds the bias, normalises with the exact two-pass GroupNorm statistics, applies the affine
+parameters and Mish, then optionally the FiLM scale/shift of the residual block's conditioning or
+the residual branch. On the XLA path the same chain is 4–6 kernels, most of them tiny at the
+batch sizes of steering; here it is one.
+
+The forward pass is the Pallas kernel; the gradient is that of :func:`taps_group_norm_mish_xla`,
+the same function written in ``jax.numpy``. Off a GPU the kernel runs in Pallas' interpreter
+(correct, slow), which is what the CPU tests exercise.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plgpu
+
+__all__ = ["taps_group_norm_mish", "taps_group_norm_mish_xla", "check_shapes"]
+
+
+def _mish(x):
+    # Same formula as unet._mish (kept local: the kernel body may only use what Triton lowers).
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    return jnp.where(x > 20.0, x, x * (n / (n + 2.0)))
+
+
+def _is_pow2(n: int) -> bool:
+    return n > 0 and n & (n - 1) == 0
+
+
+def check_shapes(horizon: int, channels: int, groups: int) -> None:
+    """Raises ValueError unless the kernel's tile (horizon × channels/groups) is Triton-shaped."""
+    if channels % groups:
+        raise ValueError(f"channels {channels} must be divisible by n_groups {groups}")
+    if not (_is_pow2(horizon) and _is_pow2(channels // groups) and channels // groups >= 2):
+        raise ValueError(
+            f"the pallas U-Net needs a power-of-two horizon and channels per group; got horizon "
+            f"{horizon}, {channels} channels / {groups} groups (use impl='gemm' or 'reference')"
+        )
+
+
+def taps_group_norm_mish_xla(z, bias, gamma, beta, groups: int, eps: float = 1e-5,
+                             film=None, residual=None):
+    """The fused chain in ``jax.numpy`` (the kernel's specification and its gradient).
+
+    Args:
+      z: ``(B, T, K, C)`` per-tap products of a same-padded convolution.
+      bias, gamma, beta: ``(C,)`` convolution bias and GroupNorm scale and offset.
+      groups: GroupNorm groups.
+      eps: GroupNorm epsilon.
+      film: optional ``(scale, shift)``, each ``(B, C)``: ``scale * mish(...) + shift``.
+      residual: optional ``(B, T, C)`` added last.
+
+    Returns:
+      ``(B, T, C)`` in ``z``'s dtype.
+    """
+    b, t, k, c = z.shape
+    p = k // 2
+    zp = jnp.pad(z.astype(jnp.float32), ((0, 0), (p, p), (0, 0), (0, 0)))
+    y = sum(zp[:, j : j + t, j] for j in range(k)) + bias.astype(jnp.float32)
+    yg = y.reshape(b, t, groups, c // groups)
+    mean = jnp.mean(yg, axis=(1, 3), keepdims=True)
+    var = jnp.mean(jnp.square(yg - mean), axis=(1, 3), keepdims=True)
+    y = ((yg - mean) * jax.lax.rsqrt(var + eps)).reshape(b, t, c) * gamma + beta
+    y = _mish(y)
+    if film is not None:
+        y = film[0][:, None].astype(jnp.float32) * y + film[1][:, None].astype(jnp.float32)
+    if residual is not None:
+        y = y + residual.astype(jnp.float32)
+    return y.astype(z.dtype)
+
+
+def _kernel(z_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, taps, width, eps, film, residual):
+    out_ref = refs[-1]
+    b, g = pl.program_id(0), pl.program_id(1)
+    t = jnp.arange(horizon)
+    c = g * width + jnp.arange(width)
+    acc = jnp.zeros((horizon, width), jnp.float32)
+    for k in range(taps):
+        rows = t + (k - taps // 2)
+        inside = (rows >= 0) & (rows < horizon)
+        rows = jnp.clip(rows, 0, horizon - 1)
+        zk = plgpu.load(z_ref.at[b, rows[:, None], k, c[None, :]], mask=inside[:, None], other=0.0)
+        acc += zk.astype(jnp.float32)
+    acc += plgpu.load(bias_ref.at[c])[None, :].astype(jnp.float32)
+    n = horizon * width
+    mean = jnp.sum(acc) / n
+    d = acc - mean
+    var = jnp.sum(d * d) / n
+    y = d * jax.lax.rsqrt(var + eps)
+    y = y * plgpu.load(gamma_ref.at[c])[None, :] + plgpu.load(beta_ref.at[c])[None, :]
+    y = _mish(y)
+    i = 0
+    if film:
+        scale = plgpu.load(refs[0].at[b, c])[None, :].astype(jnp.float32)
+        shift = plgpu.load(refs[1].at[b, c])[None, :].astype(jnp.float32)
+        y = scale * y + shift
+        i = 2
+    if residual:
+        y = y + plgpu.load(refs[i].at[b, t[:, None], c[None, :]]).astype(jnp.float32)
+    plgpu.store(out_ref.at[b, t[:, None], c[None, :]], y.astype(out_ref.dtype))
+
+
+def _pallas(z, bias, gamma, beta, film, residual, groups, eps):
+    b, t, k, c = z.shape
+    check_shapes(t, c, groups)
+    args = [z, bias, gamma, beta]
+    if film is not None:
+        args += [film[0], film[1]]
+    if residual is not None:
+        args.append(residual)
+    body = functools.partial(_kernel, horizon=t, taps=k, width=c // groups, eps=eps,
+                             film=film is not None, residual=residual is not None)
+    return pl.pallas_call(
+        body,
+        out_shape=jax.ShapeDtypeStruct((b, t, c), z.dtype),
+        grid=(b, groups),
+        interpret=jax.default_backend() != "gpu",
+        name="taps_group_norm_mish",
+    )(*args)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(6, 7))
+def _fused(z, bias, gamma, beta, film, residual, groups, eps):
+    return _pallas(z, bias, gamma, beta, film, residual, groups, eps)
+
+
+def _fused_fwd(z, bias, gamma, beta, film, residual, groups, eps):
+    return _pallas(z, bias, gamma, beta, film, residual, groups, eps), (z, bias, gamma, beta, film, residual)
+
+
+def _fused_bwd(groups, eps, saved, ct):
+    def f(*a):
+        return taps_group_norm_mish_xla(*a[:4], groups, eps, a[4], a[5])
+
+    return jax.vjp(f, *saved)[1](ct)
+
+
+_fused.defvjp(_fused_fwd, _fused_bwd)
+
+
+def taps_group_norm_mish(z, bias, gamma, beta, groups: int, eps: float = 1e-5,
+                         film: Optional[tuple] = None, residual: Optional[jax.Array] = None):
+    """:func:`taps_group_norm_mish_xla` as one Pallas kernel (same arguments and result).
+
+    Raises:
+      ValueError: unless the horizon and the channels per group are powers of two.
+    """
+    return _fused(z, bias, gamma, beta, film, residual, groups, eps)
