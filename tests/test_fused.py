@@ -13,10 +13,10 @@ from itps_jax.policies import fused
 def _inputs(b=2, t=8, k=5, c=16, seed=0):
     rng = np.random.default_rng(seed)
     a = lambda *s: jnp.asarray(rng.standard_normal(s), jnp.float32)  # noqa: E731
-    return a(b, t, k, c), a(c), a(c), a(c), (a(b, c), a(b, c)), a(b, t, c)
+    return a(b, t, k, c), a(c), a(c), a(c), a(b, 2 * c), a(b, t, c)
 
 
-def _direct(z, bias, gamma, beta, groups, eps=1e-5):
+def _direct(z, bias, gamma, beta, groups, eps=1e-5, film=None, residual=None, residual_bias=None):
     """Hand-written loops: tap k at step t reads input step t + k - K//2 (zero outside)."""
     z = np.asarray(z, np.float64)
     b, t, k, c = z.shape
@@ -30,19 +30,34 @@ def _direct(z, bias, gamma, beta, groups, eps=1e-5):
     mean = yg.mean(axis=(1, 3), keepdims=True)
     var = ((yg - mean) ** 2).mean(axis=(1, 3), keepdims=True)
     y = ((yg - mean) / np.sqrt(var + eps)).reshape(b, t, c) * np.asarray(gamma) + np.asarray(beta)
-    return y * np.tanh(np.log1p(np.exp(y)))
+    y = y * np.tanh(np.log1p(np.exp(y)))
+    if film is not None:
+        film = np.asarray(film, np.float64)[:, None]
+        y = film[..., :c] * y + film[..., c:] if film.shape[-1] == 2 * c else y + film
+    if residual is not None:
+        y = y + np.asarray(residual)
+    if residual_bias is not None:
+        y = y + np.asarray(residual_bias)
+    return y
 
 
-def test_spec_matches_hand_computed():
-    z, bias, gamma, beta, _, _ = _inputs()
-    got = fused.taps_group_norm_mish_xla(z, bias, gamma, beta, groups=4)
-    np.testing.assert_allclose(got, _direct(z, bias, gamma, beta, 4), rtol=2e-5, atol=2e-5)
+def _extras(extra, film, residual, bias):
+    return {"none": {}, "film": {"film": film}, "shift": {"film": film[:, :16]},
+            "residual": {"residual": residual, "residual_bias": bias}}[extra]
 
 
-@pytest.mark.parametrize("extra", ["none", "film", "residual"])
+@pytest.mark.parametrize("extra", ["none", "film", "shift", "residual"])
+def test_spec_matches_hand_computed(extra):
+    z, bias, gamma, beta, film, residual = _inputs()
+    kw = _extras(extra, film, residual, gamma)
+    got = fused.taps_group_norm_mish_xla(z, bias, gamma, beta, 4, **kw)
+    np.testing.assert_allclose(got, _direct(z, bias, gamma, beta, 4, **kw), rtol=2e-5, atol=2e-5)
+
+
+@pytest.mark.parametrize("extra", ["none", "film", "shift", "residual"])
 def test_kernel_matches_spec(extra):
     z, bias, gamma, beta, film, residual = _inputs()
-    kw = {"film": film} if extra == "film" else {"residual": residual} if extra == "residual" else {}
+    kw = _extras(extra, film, residual, gamma)
     got = jax.jit(lambda *a: fused.taps_group_norm_mish(*a, 4, **kw))(z, bias, gamma, beta)
     want = fused.taps_group_norm_mish_xla(z, bias, gamma, beta, 4, **kw)
     assert got.shape == (2, 8, 16) and got.dtype == jnp.float32
@@ -53,10 +68,10 @@ def test_kernel_gradient_is_the_specs():
     z, bias, gamma, beta, film, residual = _inputs()
 
     def loss(f):
-        return lambda z, s: jnp.sum(jnp.sin(f(z, bias, gamma, beta, 4, film=(s, film[1]), residual=residual)))
+        return lambda z, s: jnp.sum(jnp.sin(f(z, bias, gamma, beta, 4, film=s, residual=residual)))
 
-    g_kernel = jax.grad(loss(fused.taps_group_norm_mish), argnums=(0, 1))(z, film[0])
-    g_spec = jax.grad(loss(fused.taps_group_norm_mish_xla), argnums=(0, 1))(z, film[0])
+    g_kernel = jax.grad(loss(fused.taps_group_norm_mish), argnums=(0, 1))(z, film)
+    g_spec = jax.grad(loss(fused.taps_group_norm_mish_xla), argnums=(0, 1))(z, film)
     for a, b in zip(g_kernel, g_spec):
         assert float(jnp.max(jnp.abs(b))) > 0
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
@@ -68,3 +83,6 @@ def test_non_power_of_two_tile_is_refused():
         fused.taps_group_norm_mish(z, bias, gamma, beta, 4)
     with pytest.raises(ValueError, match="divisible"):
         fused.check_shapes(8, 16, 3)
+    z, bias, gamma, beta, film, _ = _inputs()
+    with pytest.raises(ValueError, match="film must have shape"):
+        fused.taps_group_norm_mish(z, bias, gamma, beta, 4, film=film[:, :5])

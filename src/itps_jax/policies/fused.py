@@ -50,7 +50,7 @@ def check_shapes(horizon: int, channels: int, groups: int) -> None:
 
 
 def taps_group_norm_mish_xla(z, bias, gamma, beta, groups: int, eps: float = 1e-5,
-                             film=None, residual=None):
+                             film=None, residual=None, residual_bias=None):
     """The fused chain in ``jax.numpy`` (the kernel's specification and its gradient).
 
     Args:
@@ -58,8 +58,10 @@ def taps_group_norm_mish_xla(z, bias, gamma, beta, groups: int, eps: float = 1e-
       bias, gamma, beta: ``(C,)`` convolution bias and GroupNorm scale and offset.
       groups: GroupNorm groups.
       eps: GroupNorm epsilon.
-      film: optional ``(scale, shift)``, each ``(B, C)``: ``scale * mish(...) + shift``.
-      residual: optional ``(B, T, C)`` added last.
+      film: optional FiLM conditioning, ``(B, 2C)`` = ``[scale | shift]`` (the residual block's
+        ``cond_encoder`` output as is) for ``scale * mish(...) + shift``, or ``(B, C)`` = shift.
+      residual: optional ``(B, T, C)`` added last,
+      residual_bias: optional ``(C,)`` added with it (the bias of a 1×1 residual convolution).
 
     Returns:
       ``(B, T, C)`` in ``z``'s dtype.
@@ -74,13 +76,17 @@ def taps_group_norm_mish_xla(z, bias, gamma, beta, groups: int, eps: float = 1e-
     y = ((yg - mean) * jax.lax.rsqrt(var + eps)).reshape(b, t, c) * gamma + beta
     y = _mish(y)
     if film is not None:
-        y = film[0][:, None].astype(jnp.float32) * y + film[1][:, None].astype(jnp.float32)
+        film = film[:, None].astype(jnp.float32)
+        y = film[..., :c] * y + film[..., c:] if film.shape[-1] == 2 * c else y + film
     if residual is not None:
         y = y + residual.astype(jnp.float32)
+    if residual_bias is not None:
+        y = y + residual_bias.astype(jnp.float32)
     return y.astype(z.dtype)
 
 
-def _kernel(z_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, taps, width, eps, film, residual):
+def _kernel(z_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, taps, width, channels, eps, film,
+            residual, residual_bias):
     out_ref = refs[-1]
     b, g = pl.program_id(0), pl.program_id(1)
     t = jnp.arange(horizon)
@@ -100,48 +106,52 @@ def _kernel(z_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, taps, width, e
     y = d * jax.lax.rsqrt(var + eps)
     y = y * plgpu.load(gamma_ref.at[c])[None, :] + plgpu.load(beta_ref.at[c])[None, :]
     y = _mish(y)
-    i = 0
-    if film:
-        scale = plgpu.load(refs[0].at[b, c])[None, :].astype(jnp.float32)
-        shift = plgpu.load(refs[1].at[b, c])[None, :].astype(jnp.float32)
-        y = scale * y + shift
-        i = 2
+    refs = list(refs[:-1])
+    if film:  # "scale" or "shift"
+        film_ref = refs.pop(0)
+        if film == "scale":
+            scale = plgpu.load(film_ref.at[b, c])[None, :].astype(jnp.float32)
+            y = scale * y + plgpu.load(film_ref.at[b, channels + c])[None, :].astype(jnp.float32)
+        else:
+            y = y + plgpu.load(film_ref.at[b, c])[None, :].astype(jnp.float32)
     if residual:
-        y = y + plgpu.load(refs[i].at[b, t[:, None], c[None, :]]).astype(jnp.float32)
+        y = y + plgpu.load(refs.pop(0).at[b, t[:, None], c[None, :]]).astype(jnp.float32)
+    if residual_bias:
+        y = y + plgpu.load(refs.pop(0).at[c])[None, :].astype(jnp.float32)
     plgpu.store(out_ref.at[b, t[:, None], c[None, :]], y.astype(out_ref.dtype))
 
 
-def _pallas(z, bias, gamma, beta, film, residual, groups, eps):
+def _pallas(z, bias, gamma, beta, film, residual, residual_bias, groups, eps):
     b, t, k, c = z.shape
     check_shapes(t, c, groups)
-    args = [z, bias, gamma, beta]
-    if film is not None:
-        args += [film[0], film[1]]
-    if residual is not None:
-        args.append(residual)
-    body = functools.partial(_kernel, horizon=t, taps=k, width=c // groups, eps=eps,
-                             film=film is not None, residual=residual is not None)
+    if film is not None and film.shape not in ((b, c), (b, 2 * c)):
+        raise ValueError(f"film must have shape ({b}, {c}) or ({b}, {2 * c}), got {film.shape}")
+    extra = [a for a in (film, residual, residual_bias) if a is not None]
+    body = functools.partial(
+        _kernel, horizon=t, taps=k, width=c // groups, channels=c, eps=eps,
+        film=None if film is None else "scale" if film.shape[-1] == 2 * c else "shift",
+        residual=residual is not None, residual_bias=residual_bias is not None)
     return pl.pallas_call(
         body,
         out_shape=jax.ShapeDtypeStruct((b, t, c), z.dtype),
         grid=(b, groups),
         interpret=jax.default_backend() != "gpu",
         name="taps_group_norm_mish",
-    )(*args)
+    )(z, bias, gamma, beta, *extra)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(6, 7))
-def _fused(z, bias, gamma, beta, film, residual, groups, eps):
-    return _pallas(z, bias, gamma, beta, film, residual, groups, eps)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8))
+def _fused(z, bias, gamma, beta, film, residual, residual_bias, groups, eps):
+    return _pallas(z, bias, gamma, beta, film, residual, residual_bias, groups, eps)
 
 
-def _fused_fwd(z, bias, gamma, beta, film, residual, groups, eps):
-    return _pallas(z, bias, gamma, beta, film, residual, groups, eps), (z, bias, gamma, beta, film, residual)
+def _fused_fwd(*args):
+    return _pallas(*args), args[:7]
 
 
 def _fused_bwd(groups, eps, saved, ct):
-    def f(*a):
-        return taps_group_norm_mish_xla(*a[:4], groups, eps, a[4], a[5])
+    def f(z, bias, gamma, beta, film, residual, residual_bias):
+        return taps_group_norm_mish_xla(z, bias, gamma, beta, groups, eps, film, residual, residual_bias)
 
     return jax.vjp(f, *saved)[1](ct)
 
@@ -150,10 +160,12 @@ _fused.defvjp(_fused_fwd, _fused_bwd)
 
 
 def taps_group_norm_mish(z, bias, gamma, beta, groups: int, eps: float = 1e-5,
-                         film: Optional[tuple] = None, residual: Optional[jax.Array] = None):
+                         film: Optional[jax.Array] = None, residual: Optional[jax.Array] = None,
+                         residual_bias: Optional[jax.Array] = None):
     """:func:`taps_group_norm_mish_xla` as one Pallas kernel (same arguments and result).
 
     Raises:
-      ValueError: unless the horizon and the channels per group are powers of two.
+      ValueError: unless the horizon and the channels per group are powers of two, or if
+        ``film`` has neither ``C`` nor ``2C`` channels.
     """
-    return _fused(z, bias, gamma, beta, film, residual, groups, eps)
+    return _fused(z, bias, gamma, beta, film, residual, residual_bias, groups, eps)

@@ -90,7 +90,7 @@ class _Conv1d(nn.Module):
             y = jax.lax.conv_general_dilated(
                 x, kernel, (1,), [(pad, pad)], dimension_numbers=("NWC", "WIO", "NWC"))
             return y + bias
-        if k == 1:
+        if k == 1 and not taps:
             return jnp.einsum("btc,cd->btd", x, kernel[0]) + bias
         batch, horizon = x.shape[:2]
         w = kernel.transpose(1, 0, 2).reshape(c_in, k * self.features)
@@ -143,12 +143,14 @@ class _Conv1dBlock(nn.Module):
     impl: str = "reference"
 
     @nn.compact
-    def __call__(self, x: jax.Array, film=None, residual=None) -> jax.Array:
+    def __call__(self, x: jax.Array, film=None, residual=None, residual_bias=None) -> jax.Array:
+        """``film``: (B, 2C) ``[scale | shift]`` or (B, C) shift; ``residual (+ residual_bias)``."""
         conv = _Conv1d(self.features, self.kernel_size, self.impl, self.dtype, name="block_0")
         if self.impl == "pallas":
             z, bias = conv(x, taps=True)
             gamma, beta = _GroupNorm(self.n_groups, 1e-5, self.dtype, name="block_1").affine(self.features)
-            return fused.taps_group_norm_mish(z, bias, gamma, beta, self.n_groups, 1e-5, film, residual)
+            return fused.taps_group_norm_mish(z, bias, gamma, beta, self.n_groups, 1e-5, film,
+                                              residual, residual_bias)
         x = conv(x)
         if self.impl == "reference":
             # Torch's GroupNorm default eps is 1e-5 (Flax defaults to 1e-6); the two-pass variance
@@ -164,9 +166,16 @@ class _Conv1dBlock(nn.Module):
             x = _GroupNorm(self.n_groups, 1e-5, self.dtype, name="block_1")(x)
         x = _mish(x)
         if film is not None:
-            x = film[0][:, None, :] * x + film[1][:, None, :]
+            film = film[:, None, :]
+            if film.shape[-1] == 2 * self.features:
+                # Scale is the first half of the channels, bias the second (reference order).
+                x = film[..., : self.features] * x + film[..., self.features :]
+            else:
+                x = x + film
         if residual is not None:
             x = x + residual
+        if residual_bias is not None:
+            x = x + residual_bias
         return x
 
 
@@ -186,18 +195,17 @@ class _ConditionalResidualBlock1D(nn.Module):
                                   self.dtype, self.impl)
         cond_channels = 2 * self.features if self.use_film_scale_modulation else self.features
         # The torch cond_encoder is Sequential(Mish, Linear); the Linear is index 1.
-        emb = nn.Dense(cond_channels, dtype=self.dtype, name="cond_encoder_1")(_mish(cond))
-        if self.use_film_scale_modulation:
-            # Scale is the first half of the channels, bias the second (reference order).
-            film = (emb[:, : self.features], emb[:, self.features :])
-        else:
-            film = (jnp.ones_like(emb), emb)
+        film = nn.Dense(cond_channels, dtype=self.dtype, name="cond_encoder_1")(_mish(cond))
         out = block(name="conv1")(x, film=film)
+        residual, residual_bias = x, None
         if x.shape[-1] != self.features:
-            residual = _Conv1d(self.features, 1, self.impl, self.dtype, name="residual_conv")(x)
-        else:
-            residual = x
-        return block(name="conv2")(out, residual=residual)
+            conv = _Conv1d(self.features, 1, self.impl, self.dtype, name="residual_conv")
+            if self.impl == "pallas":  # the kernel adds the bias: the GEMM's output goes in as is
+                z, residual_bias = conv(x, taps=True)
+                residual = z[:, :, 0]
+            else:
+                residual = conv(x)
+        return block(name="conv2")(out, residual=residual, residual_bias=residual_bias)
 
 
 class _ConvTranspose1d(nn.Module):
