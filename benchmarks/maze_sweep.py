@@ -43,7 +43,8 @@ from envs.maze2d.trials import DEFAULT_PATH, Trial, load_trials, sketch_collides
 
 __all__ = [
     "PAPER", "POLICY_METHODS", "DEFAULT_BETA", "tiny_policies", "load_policies", "trial_inputs",
-    "Program", "evaluate", "markdown_table", "collision_by_sketch", "by_sketch_table", "plot_tradeoff",
+    "Program", "evaluate", "markdown_table", "collision_by_sketch", "by_sketch_table", "paired_difference",
+    "paired_findings", "paired_table", "plot_tradeoff",
     "plot_qualitative", "plot_beta_sweep", "device_info", "main",
 ]
 
@@ -287,6 +288,44 @@ def by_sketch_table(by_sketch: dict, crossing: np.ndarray) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: The paper's collision findings as (method, baseline) pairs: "SS collides no more than GD and BI".
+PAIRED_FINDINGS = (("ss", "bi"), ("ss", "gd"), ("pr", "rs"))
+
+
+def paired_difference(a: np.ndarray, b: np.ndarray, n_boot: int = 10000, seed: int = 0) -> dict:
+    """Mean of ``a - b`` over trials with a 95% paired-bootstrap interval (trials resampled).
+
+    Both methods ran on the same trials, so the trial-to-trial spread (some sketches are just
+    harder) cancels in the difference; resampling trials, not samples, respects that the 32
+    samples of one trial are not independent.
+    """
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.ndim != 1 or a.shape != b.shape or a.size == 0:
+        raise ValueError(f"need two equal-length per-trial arrays, got shapes {a.shape} and {b.shape}")
+    d = a - b
+    idx = np.random.default_rng(seed).integers(0, d.size, (n_boot, d.size))
+    lo, hi = np.percentile(d[idx].mean(axis=1), [2.5, 97.5])
+    return {"mean": float(d.mean()), "ci95": [float(lo), float(hi)], "n_trials": int(d.size)}
+
+
+def paired_findings(per: dict) -> dict:
+    """:func:`paired_difference` of collision for each pair in :data:`PAIRED_FINDINGS` the DP ran."""
+    dp = per.get("dp", {})
+    return {f"{m}-{b}": paired_difference(dp[m]["collision"], dp[b]["collision"])
+            for m, b in PAIRED_FINDINGS if m in dp and b in dp}
+
+
+def paired_table(paired: dict) -> str:
+    """Markdown for :func:`paired_findings` (percentage points)."""
+    lines = ["Collision differences on the same trials (DP; percentage points, 95% paired bootstrap "
+             "over trials):", "", "| Pair | Difference | 95% interval |", "|---|---|---|"]
+    for k, r in paired.items():
+        lo, hi = r["ci95"]
+        lines.append(f"| {k.upper().replace('-', ' − ')} | {100 * r['mean']:+.2f} | "
+                     f"[{100 * lo:+.2f}, {100 * hi:+.2f}] |")
+    return "\n".join(lines) + "\n"
+
+
 def device_info() -> dict:
     """What ran the benchmark: JAX device, host, versions, date."""
     d = jax.devices()[0]
@@ -511,7 +550,10 @@ def main(argv=None) -> dict:
                f"L2 in maze units / 9; device {info['device']}.")
     crossing = np.array([sketch_collides(t.sketch) for t in trials])
     by_sketch = collision_by_sketch(per, crossing)
+    paired = paired_findings(per)
     table = markdown_table(results, caption) + "\n" + by_sketch_table(by_sketch, crossing)
+    if paired:
+        table += "\n" + paired_table(paired)
     plot_tradeoff(results, args.out / "tradeoff.png")
     plot_qualitative(samples, trials, args.out / "qualitative.png", per)
     if sweep:
@@ -531,6 +573,9 @@ def main(argv=None) -> dict:
         "beta_sweep": sweep, "timing": timing, "beta_sweep_s": sweep_timing, "wall_s": round(wall, 3),
         "sketch_collision_share": float(crossing.mean()),
         "collision_by_sketch": by_sketch,
+        "paired_collision": paired,
+        "per_trial_collision": {p: {m: [round(float(x), 6) for x in r["collision"]] for m, r in d.items()}
+                                for p, d in per.items()},
     }
     _write(args.out / "table.md", table)
     _write(args.out / "results.json", json.dumps(report, indent=2) + "\n")

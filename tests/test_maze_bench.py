@@ -176,3 +176,20 @@ def test_collision_by_sketch_splits_trials():
     none = collision_by_sketch(per, np.zeros(4, bool))["dp"]["ss"]
     assert none["crossing"] is None and none["free"] == pytest.approx(0.4375)
     assert "| DP | SS | - | 0.438 |" in by_sketch_table({"dp": {"ss": none}}, np.zeros(4, bool))
+
+
+def test_paired_difference():
+    from benchmarks.maze_sweep import paired_difference, paired_findings, paired_table
+
+    a, b = np.array([0.1, 0.0, 0.3, 0.2]), np.array([0.0, 0.0, 0.1, 0.2])
+    r = paired_difference(a, b)
+    assert r["mean"] == pytest.approx(0.075) and r["n_trials"] == 4
+    # Resampled means of {0.1, 0, 0.2, 0} lie between their min and max, and bracket the mean.
+    assert 0.0 <= r["ci95"][0] <= 0.075 <= r["ci95"][1] <= 0.2
+    # Identical per-trial rates: no difference and a zero-width interval.
+    assert paired_difference(a, a) == {"mean": 0.0, "ci95": [0.0, 0.0], "n_trials": 4}
+    per = {"dp": {m: {"collision": a if m == "ss" else b} for m in ("ss", "bi", "rs")}}
+    assert set(paired_findings(per)) == {"ss-bi"}  # GD and PR did not run
+    assert "| SS − BI | +7.50 |" in paired_table(paired_findings(per))
+    with pytest.raises(ValueError, match="equal-length"):
+        paired_difference(a, b[:3])
