@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from itps_jax import schedules as sch
 from itps_jax.policies.configs import DiffusionConfig
 from itps_jax.policies.normalize import NormalizedIO
-from itps_jax.policies.unet import ConditionalUnet1D
+from itps_jax.policies.unet import ConditionalUnet1D, gemm_weights
 
 __all__ = ["DiffusionPolicy"]
 
@@ -80,6 +80,10 @@ class DiffusionPolicy(NormalizedIO):
     def denoiser(self, global_cond: jax.Array):
         """``eps(x (B, H, D), t) -> (B, H, D)`` for fixed conditioning."""
         unet, params = self.unet, self.params
+        if unet.impl != "reference":  # GEMM-layout weights once, not per evaluation
+            b = global_cond.shape[0]
+            x0 = jnp.zeros((b, self.horizon, self.config.action_dim), global_cond.dtype)
+            params = gemm_weights(unet, params, x0, jnp.zeros((b,), jnp.int32), global_cond)
 
         def eps(x, t):
             tt = jnp.broadcast_to(jnp.asarray(t), x.shape[:1])

@@ -26,7 +26,7 @@ import numpy as np
 
 from itps_jax.policies import fused
 
-__all__ = ["ConditionalUnet1D", "params_from_state_dict", "params_to_state_dict"]
+__all__ = ["ConditionalUnet1D", "gemm_weights", "params_from_state_dict", "params_to_state_dict"]
 
 
 def _mish(x: jax.Array) -> jax.Array:
@@ -93,12 +93,40 @@ class _Conv1d(nn.Module):
         if k == 1 and not taps:
             return jnp.einsum("btc,cd->btd", x, kernel[0]) + bias
         batch, horizon = x.shape[:2]
-        w = kernel.transpose(1, 0, 2).reshape(c_in, k * self.features)
+        w = self._gemm_weight(kernel)
         z = jnp.dot(x.reshape(batch * horizon, c_in), w).reshape(batch, horizon, k, self.features)
         if taps:
             return z, bias
         z = jnp.pad(z, ((0, 0), (pad, pad), (0, 0), (0, 0)))
         return sum(z[:, j : j + horizon, j] for j in range(k)) + bias
+
+
+    def _gemm_weight(self, kernel: jax.Array) -> jax.Array:
+        """``[W_0 | … | W_{K-1}]`` (C_in, K·C_out), from the ``"gemm_weights"`` collection if given.
+
+        The rearrangement is a transpose, i.e. a kernel launch per layer per evaluation if left
+        inside a sampler's loop (XLA does not hoist it); :func:`gemm_weights` computes the whole
+        collection once, outside.
+        """
+        def rearrange():
+            return kernel.transpose(1, 0, 2).reshape(kernel.shape[1], -1)
+
+        if self.is_mutable_collection("gemm_weights") or self.has_variable("gemm_weights", "w"):
+            return self.variable("gemm_weights", "w", rearrange).value
+        return rearrange()
+
+
+def gemm_weights(module: "ConditionalUnet1D", variables: dict, x, timestep, global_cond) -> dict:
+    """``variables`` plus the ``"gemm_weights"`` collection for a ``"gemm"``/``"pallas"`` module.
+
+    Pass the result to ``module.apply`` in place of ``variables`` to read the GEMM-layout weights
+    instead of rearranging them on every call. Only the shapes of the inputs matter; the forward
+    pass this traces is dead code and compiles away.
+    """
+    if module.impl == "reference":
+        return variables
+    _, extra = module.apply(variables, x, timestep, global_cond, mutable=["gemm_weights"])
+    return {**variables, **extra}
 
 
 def _group_norm_one_pass(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps: float):
