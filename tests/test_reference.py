@@ -1,8 +1,9 @@
 """The published ITPS implementation's vectors as the oracle (tests/data/reference/README.md)."""
 
-import jax
 import dataclasses
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -88,3 +89,14 @@ def test_act_inference_replay(act_policy, act_vectors):
     obs = {k: v["obs_state"] for k in OBS_KEYS}
     out = it.steer(act_policy, None, "rs", obs=obs, batch_size=4, noise={"init": v["infer_latent"]})
     assert rel_err(out.actions, v["infer_actions"]) <= 1e-4
+
+
+@pytest.mark.parametrize("impl", ["reference", "pallas"])
+def test_bfloat16_unet_stays_close(dp_policy, dp_vectors, impl):
+    # bf16 arithmetic (weights cast once per call): ~1e-2 of the float32 reference, not 1e-6.
+    v = dp_vectors
+    policy = dataclasses.replace(dp_policy, compute_dtype="bfloat16", unet_impl=impl)
+    eps = jax.jit(lambda c, x, t: policy.denoiser(c)(x, t))(v["unet_global_cond"], v["unet_x"], v["unet_t"])
+    assert eps.dtype == jnp.float32
+    err = rel_err(eps, v["unet_eps"])
+    assert 1e-5 < err <= 5e-2

@@ -80,6 +80,8 @@ class DiffusionPolicy(NormalizedIO):
     def denoiser(self, global_cond: jax.Array):
         """``eps(x (B, H, D), t) -> (B, H, D)`` for fixed conditioning."""
         unet, params = self.unet, self.params
+        if unet.dtype != jnp.float32:  # cast once here, not once per layer per evaluation
+            params = jax.tree.map(lambda p: p.astype(unet.dtype), params)
         if unet.impl != "reference":  # GEMM-layout weights once, not per evaluation
             b = global_cond.shape[0]
             x0 = jnp.zeros((b, self.horizon, self.config.action_dim), global_cond.dtype)
