@@ -11,7 +11,8 @@ batch sizes of steering; here it is one.
 
 The forward pass is the Pallas kernel; the gradient is that of :func:`taps_group_norm_mish_xla`,
 the same function written in ``jax.numpy``. Off a GPU the kernel runs in Pallas' interpreter
-(correct, slow), which is what the CPU tests exercise.
+(correct, slow), which is what the CPU tests exercise. :func:`mish` is the U-Net's activation
+for both paths.
 """
 
 from __future__ import annotations
@@ -24,11 +25,18 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-__all__ = ["taps_group_norm_mish", "taps_group_norm_mish_xla", "check_shapes"]
+__all__ = ["taps_group_norm_mish", "taps_group_norm_mish_xla", "check_shapes", "mish"]
 
 
-def _mish(x):
-    # Same formula as unet._mish (kept local: the kernel body may only use what Triton lowers).
+def mish(x: jax.Array) -> jax.Array:
+    """PyTorch's Mish, ``x tanh(softplus(x))``, with one exp and one division.
+
+    ``tanh(log(1 + e)) = n / (n + 2)`` with ``n = e (e + 2)``, ``e = exp(x)``: as accurate as the
+    three-transcendental form (max relative error 3e-7 in float32) and ~2.7x cheaper on CPU, where
+    Mish was ~30% of a U-Net evaluation. Above 20, ``n / (n + 2)`` is 1 in float32 (and torch's
+    softplus is the identity), so ``x`` is returned there and ``exp`` never overflows. Only
+    ``jax.numpy`` ops that Triton lowers, so the kernel below uses it too.
+    """
     e = jnp.exp(jnp.minimum(x, 20.0))
     n = e * (e + 2.0)
     return jnp.where(x > 20.0, x, x * (n / (n + 2.0)))
@@ -74,7 +82,7 @@ def taps_group_norm_mish_xla(z, bias, gamma, beta, groups: int, eps: float = 1e-
     mean = jnp.mean(yg, axis=(1, 3), keepdims=True)
     var = jnp.mean(jnp.square(yg - mean), axis=(1, 3), keepdims=True)
     y = ((yg - mean) * jax.lax.rsqrt(var + eps)).reshape(b, t, c) * gamma + beta
-    y = _mish(y)
+    y = mish(y)
     if film is not None:
         film = film[:, None].astype(jnp.float32)
         y = film[..., :c] * y + film[..., c:] if film.shape[-1] == 2 * c else y + film
@@ -105,7 +113,7 @@ def _kernel(z_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, taps, width, c
     var = jnp.sum(d * d) / n
     y = d * jax.lax.rsqrt(var + eps)
     y = y * plgpu.load(gamma_ref.at[c])[None, :] + plgpu.load(beta_ref.at[c])[None, :]
-    y = _mish(y)
+    y = mish(y)
     refs = list(refs[:-1])
     if film:  # "scale" or "shift"
         film_ref = refs.pop(0)

@@ -25,21 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from itps_jax.policies import fused
+from itps_jax.policies.fused import mish as _mish
 
 __all__ = ["ConditionalUnet1D", "gemm_weights", "params_from_state_dict", "params_to_state_dict"]
-
-
-def _mish(x: jax.Array) -> jax.Array:
-    """PyTorch's Mish, ``x tanh(softplus(x))``, with one exp and one division.
-
-    ``tanh(log(1 + e)) = n / (n + 2)`` with ``n = e (e + 2)``, ``e = exp(x)``: as accurate as the
-    three-transcendental form (max relative error 3e-7 in float32) and ~2.7x cheaper on CPU, where
-    Mish was ~30% of a U-Net evaluation. Above 20, ``n / (n + 2)`` is 1 in float32 (and torch's
-    softplus is the identity), so ``x`` is returned there and ``exp`` never overflows.
-    """
-    e = jnp.exp(jnp.minimum(x, 20.0))
-    n = e * (e + 2.0)
-    return jnp.where(x > 20.0, x, x * (n / (n + 2.0)))
 
 
 def _sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
@@ -99,7 +87,6 @@ class _Conv1d(nn.Module):
             return z, bias
         z = jnp.pad(z, ((0, 0), (pad, pad), (0, 0), (0, 0)))
         return sum(z[:, j : j + horizon, j] for j in range(k)) + bias
-
 
     def _gemm_weight(self, kernel: jax.Array) -> jax.Array:
         """``[W_0 | … | W_{K-1}]`` (C_in, K·C_out), from the ``"gemm_weights"`` collection if given.
