@@ -76,6 +76,32 @@ def test_fast_impls_match_reference(impl):
     assert _rel_err(out, v["unet_eps"]) <= 1e-4
 
 
+def test_gemm_weights_are_the_rearranged_kernels():
+    # The collection holds [W_0 | ... | W_4] for every K=5 conv, and applying with it changes nothing.
+    from itps_jax.policies.unet import gemm_weights
+
+    module = _module().clone(impl="gemm")
+    variables = params_from_state_dict(_state_dict(), module)
+    v = _vectors()
+    args = (v["unet_x"], v["unet_t"], v["unet_global_cond"])
+    prepared = gemm_weights(module, variables, *args)
+    flat = jax.tree_util.tree_flatten_with_path(prepared["gemm_weights"])[0]
+    # 2 res blocks per down level, 2 mid, 2 per up level (one level fewer): 2 convs each, + final.
+    assert len(flat) == 2 * (2 * len(module.down_dims) + 2 + 2 * (len(module.down_dims) - 1)) + 1
+    for path, w in flat:
+        mod = [k.key for k in path][:-1]
+        kernel = variables["params"]
+        for name in mod:
+            kernel = kernel[name]
+        kernel = kernel["kernel"]
+        k, c_in, c_out = kernel.shape
+        np.testing.assert_array_equal(w[:, 2 * c_out : 3 * c_out], kernel[2])
+        assert w.shape == (c_in, k * c_out)
+    out = jax.jit(module.apply)(prepared, *args)
+    np.testing.assert_array_equal(out, jax.jit(module.apply)(variables, *args))
+    assert gemm_weights(_module(), variables, *args) is variables  # reference: nothing to prepare
+
+
 def test_unknown_impl_raises():
     module = _module().clone(impl="cudnn")
     variables = params_from_state_dict(_state_dict(), _module())
