@@ -30,6 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 import itps_jax
+from itps_jax.policies.unet import IMPLS
 from benchmarks.maze_sweep import (_MAZE_MIN_MAX, DEFAULT_BETA, Program, _random_variables, _write,
                                    device_info)
 from envs.maze2d.trials import DEFAULT_PATH, load_trials
@@ -117,6 +118,9 @@ def main(argv=None) -> dict:
                     help="U-Net implementations to time, e.g. 'reference,gemm' (see ConditionalUnet1D.impl)")
     ap.add_argument("--unroll", action="store_true", help="unroll the denoising and MCMC loops")
     args = ap.parse_args(argv)
+    bad = [i for i in args.impls.split(",") if i not in IMPLS]
+    if bad:
+        ap.error(f"--impls: unknown {bad}; choose from {list(IMPLS)}")
 
     info = device_info()
     print("device:", jax.devices()[0].device_kind, f"({info['platform']})")

@@ -35,6 +35,7 @@ import jax
 import numpy as np
 
 import itps_jax
+from itps_jax.policies.unet import IMPLS
 from benchmarks.latency import paper_dp
 from benchmarks.maze_sweep import DEFAULT_BETA, Program, _write, device_info
 from envs.maze2d.trials import DEFAULT_PATH, load_trials
@@ -102,7 +103,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--method", default="ss")
     ap.add_argument("--trials", type=int, default=1, help="trials per call (x 32 samples)")
     ap.add_argument("--dtype", default="float32")
-    ap.add_argument("--impl", default="reference", help="U-Net implementation (ConditionalUnet1D.impl)")
+    ap.add_argument("--impl", default="reference", choices=IMPLS, help="U-Net implementation (ConditionalUnet1D.impl)")
     ap.add_argument("--unroll", action="store_true")
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--out", type=Path, default=Path("results/profile"))

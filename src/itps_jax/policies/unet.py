@@ -27,7 +27,7 @@ import numpy as np
 from itps_jax.policies import fused
 from itps_jax.policies.fused import mish as _mish
 
-__all__ = ["ConditionalUnet1D", "gemm_weights", "params_from_state_dict", "params_to_state_dict"]
+__all__ = ["IMPLS", "ConditionalUnet1D", "gemm_weights", "params_from_state_dict", "params_to_state_dict"]
 
 
 def _sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
