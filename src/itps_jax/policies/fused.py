@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-__all__ = ["taps_group_norm_mish", "taps_group_norm_mish_xla", "check_shapes", "mish"]
+__all__ = ["taps_group_norm_mish", "taps_group_norm_mish_xla", "check_shapes", "film_and_residual", "mish"]
 
 
 def mish(x: jax.Array) -> jax.Array:
@@ -83,14 +83,25 @@ def taps_group_norm_mish_xla(z, bias, gamma, beta, groups: int, eps: float = 1e-
     var = jnp.mean(jnp.square(yg - mean), axis=(1, 3), keepdims=True)
     y = ((yg - mean) * jax.lax.rsqrt(var + eps)).reshape(b, t, c) * gamma + beta
     y = mish(y)
+    return film_and_residual(y, film, residual, residual_bias).astype(z.dtype)
+
+
+def film_and_residual(y, film=None, residual=None, residual_bias=None):
+    """The residual block's tail on a conv block's output ``y`` (B, T, C).
+
+    ``film`` is the cond encoder's output, ``(B, 2C)`` = ``[scale | shift]`` (the reference's
+    order) giving ``scale * y + shift``, or ``(B, C)`` giving ``y + shift``; then
+    ``+ residual (+ residual_bias)``. Mixed dtypes promote as in ``jax.numpy``.
+    """
+    c = y.shape[-1]
     if film is not None:
-        film = film[:, None].astype(jnp.float32)
+        film = film[:, None]
         y = film[..., :c] * y + film[..., c:] if film.shape[-1] == 2 * c else y + film
     if residual is not None:
-        y = y + residual.astype(jnp.float32)
+        y = y + residual
     if residual_bias is not None:
-        y = y + residual_bias.astype(jnp.float32)
-    return y.astype(z.dtype)
+        y = y + residual_bias
+    return y
 
 
 def _kernel(z_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, taps, width, channels, eps, film,

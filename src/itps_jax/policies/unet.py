@@ -179,19 +179,7 @@ class _Conv1dBlock(nn.Module):
             )(x)
         else:
             x = _GroupNorm(self.n_groups, 1e-5, self.dtype, name="block_1")(x)
-        x = _mish(x)
-        if film is not None:
-            film = film[:, None, :]
-            if film.shape[-1] == 2 * self.features:
-                # Scale is the first half of the channels, bias the second (reference order).
-                x = film[..., : self.features] * x + film[..., self.features :]
-            else:
-                x = x + film
-        if residual is not None:
-            x = x + residual
-        if residual_bias is not None:
-            x = x + residual_bias
-        return x
+        return fused.film_and_residual(_mish(x), film, residual, residual_bias)
 
 
 class _ConditionalResidualBlock1D(nn.Module):
