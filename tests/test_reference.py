@@ -62,24 +62,15 @@ def _replay_noise(v, method):
     return noise
 
 
-@pytest.mark.parametrize("method", ["rs", "bi", "gd", "ss"])
-def test_sampler_traces_replay(dp_policy, dp_vectors, method):
-    v = dp_vectors
-    obs = {k: v["obs_state"] for k in OBS_KEYS}
-    z = None if method == "rs" else it.Sketch(v["guide"])
-    out = it.steer(dp_policy, z, method, obs=obs, batch_size=4, noise=_replay_noise(v, method))
-    assert rel_err(out.plan, v[f"{method}_sample_normalized"]) <= 1e-4
-    assert rel_err(out.actions, v[f"{method}_actions"]) <= 1e-4
-
-
 # The faster U-Nets must replay the traces too (Pallas runs interpreted on CPU: SS only, ~15 s).
-@pytest.mark.parametrize("impl, method", [("gemm", "gd"), ("gemm", "ss"), ("pallas", "ss")])
-def test_sampler_traces_replay_fast_unets(dp_policy, dp_vectors, impl, method):
+@pytest.mark.parametrize("impl, method", [("reference", m) for m in ("rs", "bi", "gd", "ss")]
+                         + [("gemm", "gd"), ("gemm", "ss"), ("pallas", "ss")])
+def test_sampler_traces_replay(dp_policy, dp_vectors, impl, method):
     v = dp_vectors
     policy = dataclasses.replace(dp_policy, unet_impl=impl)
     obs = {k: v["obs_state"] for k in OBS_KEYS}
-    out = it.steer(policy, it.Sketch(v["guide"]), method, obs=obs, batch_size=4,
-                   noise=_replay_noise(v, method))
+    z = None if method == "rs" else it.Sketch(v["guide"])
+    out = it.steer(policy, z, method, obs=obs, batch_size=4, noise=_replay_noise(v, method))
     assert rel_err(out.plan, v[f"{method}_sample_normalized"]) <= 1e-4
     assert rel_err(out.actions, v[f"{method}_actions"]) <= 1e-4
 

@@ -25,7 +25,8 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-__all__ = ["taps_group_norm_mish", "taps_group_norm_mish_xla", "check_shapes", "film_and_residual", "mish"]
+__all__ = ["taps_group_norm_mish", "taps_group_norm_mish_xla", "check_shapes", "film_and_residual", "mish",
+           "shifted_sum"]
 
 
 def mish(x: jax.Array) -> jax.Array:
@@ -74,16 +75,22 @@ def taps_group_norm_mish_xla(z, bias, gamma, beta, groups: int, eps: float = 1e-
     Returns:
       ``(B, T, C)`` in ``z``'s dtype.
     """
-    b, t, k, c = z.shape
-    p = k // 2
-    zp = jnp.pad(z.astype(jnp.float32), ((0, 0), (p, p), (0, 0), (0, 0)))
-    y = sum(zp[:, j : j + t, j] for j in range(k)) + bias.astype(jnp.float32)
+    b, t, _, c = z.shape
+    y = shifted_sum(z.astype(jnp.float32)) + bias.astype(jnp.float32)
     yg = y.reshape(b, t, groups, c // groups)
     mean = jnp.mean(yg, axis=(1, 3), keepdims=True)
     var = jnp.mean(jnp.square(yg - mean), axis=(1, 3), keepdims=True)
     y = ((yg - mean) * jax.lax.rsqrt(var + eps)).reshape(b, t, c) * gamma + beta
     y = mish(y)
     return film_and_residual(y, film, residual, residual_bias).astype(z.dtype)
+
+
+def shifted_sum(z: jax.Array) -> jax.Array:
+    """``y_t = Σ_k z[t + k - K//2, k]`` (zero outside the sequence): per-tap products ``z``
+    (B, T, K, C) of a same-padded convolution summed into its output (B, T, C)."""
+    t, k = z.shape[1], z.shape[2]
+    zp = jnp.pad(z, ((0, 0), (k // 2, k // 2), (0, 0), (0, 0)))
+    return sum(zp[:, j : j + t, j] for j in range(k))
 
 
 def film_and_residual(y, film=None, residual=None, residual_bias=None):

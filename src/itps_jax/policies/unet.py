@@ -73,8 +73,8 @@ class _Conv1d(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, c_in, self.features), jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
         x, kernel, bias = x.astype(self.dtype), kernel.astype(self.dtype), bias.astype(self.dtype)
-        pad = k // 2
         if self.impl == "reference":
+            pad = k // 2
             y = jax.lax.conv_general_dilated(
                 x, kernel, (1,), [(pad, pad)], dimension_numbers=("NWC", "WIO", "NWC"))
             return y + bias
@@ -83,10 +83,7 @@ class _Conv1d(nn.Module):
         batch, horizon = x.shape[:2]
         w = self._gemm_weight(kernel)
         z = jnp.dot(x.reshape(batch * horizon, c_in), w).reshape(batch, horizon, k, self.features)
-        if taps:
-            return z, bias
-        z = jnp.pad(z, ((0, 0), (pad, pad), (0, 0), (0, 0)))
-        return sum(z[:, j : j + horizon, j] for j in range(k)) + bias
+        return (z, bias) if taps else fused.shifted_sum(z) + bias
 
     def _gemm_weight(self, kernel: jax.Array) -> jax.Array:
         """``[W_0 | … | W_{K-1}]`` (C_in, K·C_out), from the ``"gemm_weights"`` collection if given.
@@ -141,7 +138,7 @@ class _GroupNorm(nn.Module):
 
     def __call__(self, x: jax.Array) -> jax.Array:
         scale, bias = self.affine(x.shape[-1])
-        return _group_norm_one_pass(x, scale, bias, self.n_groups, self.epsilon).astype(self.dtype)
+        return _group_norm_one_pass(x, scale, bias, self.n_groups, self.epsilon)
 
 
 class _Conv1dBlock(nn.Module):
