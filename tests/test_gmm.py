@@ -59,3 +59,26 @@ def test_unrolled_loops_equal_scanned():
     a = jax.jit(lambda: samplers.sample(*args)[0])()
     b = jax.jit(lambda: samplers.sample(*args, unroll=True)[0])()
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_step_conditioned_denoiser_is_conditioned_once_before_the_loop():
+    # Splitting ε at its timestep (here: ᾱ_t) changes nothing in the samples, and the sampler
+    # evaluates condition(t) once, vmapped over all visited steps, not per pass.
+    s = sch.make_schedule(100, clip_sample=False)
+    ts = jnp.asarray(sch.inference_timesteps(100, 10))
+    plain = _gmm_denoiser(s)
+    traced = []
+
+    def condition(t):
+        traced.append(t)
+        return t
+
+    split = samplers.StepConditioned(condition, plain)
+    init = jax.random.normal(jax.random.key(3), (8, 1, 2))
+    mcmc = jax.random.normal(jax.random.key(4), (10, 3, 8, 1, 2))
+    rest = (objectives.point(TARGET), s, init, ts, jnp.full(10, 5.0), mcmc, 10)
+    a = jax.jit(lambda: samplers.sample(plain, *rest)[0])()
+    b = jax.jit(lambda: samplers.sample(split, *rest)[0])()
+    np.testing.assert_array_equal(a, b)
+    assert len(traced) == 1
+    np.testing.assert_array_equal(split(init, ts[0]), plain(init, ts[0]))  # still a plain denoiser

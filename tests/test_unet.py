@@ -77,7 +77,8 @@ def test_fast_impls_match_reference(impl):
 
 
 def test_gemm_weights_are_the_rearranged_kernels():
-    # The collection holds [W_0 | ... | W_4] for every K=5 conv, and applying with it changes nothing.
+    # The collection holds [W_0 | ... | W_4] for every K=5 conv (and a GEMM-layout weight for
+    # each down/up-sampling conv), and applying with it changes nothing.
     from itps_jax.policies.unet import gemm_weights
 
     module = _module().clone(impl="gemm")
@@ -86,8 +87,10 @@ def test_gemm_weights_are_the_rearranged_kernels():
     args = (v["unet_x"], v["unet_t"], v["unet_global_cond"])
     prepared = gemm_weights(module, variables, *args)
     flat = jax.tree_util.tree_flatten_with_path(prepared["gemm_weights"])[0]
-    # 2 res blocks per down level, 2 mid, 2 per up level (one level fewer): 2 convs each, + final.
-    assert len(flat) == 2 * (2 * len(module.down_dims) + 2 + 2 * (len(module.down_dims) - 1)) + 1
+    # 2 res blocks per down level, 2 mid, 2 per up level (one level fewer): 2 convs each, + final;
+    # one down- and one up-sampling conv per level but the last.
+    n = len(module.down_dims)
+    assert len(flat) == 2 * (2 * n + 2 + 2 * (n - 1)) + 1 + 2 * (n - 1)
     for path, w in flat:
         mod = [k.key for k in path][:-1]
         kernel = variables["params"]
@@ -95,11 +98,53 @@ def test_gemm_weights_are_the_rearranged_kernels():
             kernel = kernel[name]
         kernel = kernel["kernel"]
         k, c_in, c_out = kernel.shape
+        if k == 3:  # downsampling: [[W_1, 0], [W_2, W_0]] on [x_2t | x_2t+1]
+            assert w.shape == (2 * c_in, 2 * c_out)
+            np.testing.assert_array_equal(w[c_in:, c_out:], kernel[0])
+            continue
         np.testing.assert_array_equal(w[:, 2 * c_out : 3 * c_out], kernel[2])
         assert w.shape == (c_in, k * c_out)
     out = jax.jit(module.apply)(prepared, *args)
     np.testing.assert_array_equal(out, jax.jit(module.apply)(variables, *args))
     assert gemm_weights(_module(), variables, *args) is variables  # reference: nothing to prepare
+
+
+def test_precomputed_films_give_the_same_eps():
+    # conditioning() is the timestep/observation half of the network: feeding its FiLM vectors
+    # back must reproduce the one-call output (to float32 rounding: the two programs fuse
+    # differently), and a wrong set of blocks is refused.
+    module = _module()
+    variables = params_from_state_dict(_state_dict(), module)
+    v = _vectors()
+    films = jax.jit(lambda t, c: module.apply(variables, t, c, method=ConditionalUnet1D.conditioning))(
+        v["unet_t"], v["unet_global_cond"])
+    names = [n for n, _ in module._residual_blocks()]
+    assert sorted(films) == sorted(names) and len(names) == 4 * len(module.down_dims)
+    for name, width in module._residual_blocks():
+        assert films[name].shape == (v["unet_x"].shape[0], 2 * width)
+    direct = jax.jit(module.apply)(variables, v["unet_x"], v["unet_t"], v["unet_global_cond"])
+    split = jax.jit(lambda x, f: module.apply(variables, x, films=f))(v["unet_x"], films)
+    np.testing.assert_allclose(split, direct, rtol=0, atol=1e-5)
+    assert _rel_err(split, direct) <= 1e-6
+    del films[names[0]]
+    with pytest.raises(ValueError, match="one vector per residual block"):
+        module.apply(variables, v["unet_x"], films=films)
+
+
+@pytest.mark.parametrize("kind", ["down", "up"])
+def test_gemm_resampling_convs_match_xla(kind):
+    # The strided (down) and transposed (up) convolutions as one GEMM each: same parameters, same
+    # output as XLA's convolutions, including both sequence ends.
+    from itps_jax.policies.unet import _ConvTranspose1d, _Downsample1d
+
+    make = (lambda impl: _Downsample1d(24, impl)) if kind == "down" else (lambda impl: _ConvTranspose1d(24, impl=impl))
+    x = jax.random.normal(jax.random.key(0), (3, 8, 16))
+    params = make("reference").init(jax.random.key(1), x)
+    params = jax.tree.map(lambda p: p + 0.1 * jax.random.normal(jax.random.key(2), p.shape), params)  # bias != 0
+    ref = make("reference").apply(params, x)
+    out = make("gemm").apply(params, x)
+    assert ref.shape == out.shape == (3, 4 if kind == "down" else 16, 24)
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
 
 
 def test_unknown_impl_raises():

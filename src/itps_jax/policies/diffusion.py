@@ -17,6 +17,7 @@ from itps_jax import schedules as sch
 from itps_jax.policies.configs import DiffusionConfig
 from itps_jax.policies.normalize import NormalizedIO
 from itps_jax.policies.unet import ConditionalUnet1D, gemm_weights
+from itps_jax.samplers.diffusion import StepConditioned
 
 __all__ = ["DiffusionPolicy"]
 
@@ -77,8 +78,13 @@ class DiffusionPolicy(NormalizedIO):
         feats = jnp.concatenate([obs_norm[k] for k in self.config.input_keys], axis=-1)
         return feats.reshape(feats.shape[0], -1)
 
-    def denoiser(self, global_cond: jax.Array):
-        """``eps(x (B, H, D), t) -> (B, H, D)`` for fixed conditioning."""
+    def denoiser(self, global_cond: jax.Array) -> StepConditioned:
+        """``eps(x (B, H, D), t) -> (B, H, D)`` for fixed conditioning.
+
+        Returned split at the timestep (:class:`~itps_jax.samplers.StepConditioned`): the FiLM
+        vectors are computed per timestep, the convolutions per call, so the sampler computes
+        the former once per visited step before its loop.
+        """
         unet, params = self.unet, self.params
         if unet.dtype != jnp.float32:  # cast once here, not once per layer per evaluation
             params = jax.tree.map(lambda p: p.astype(unet.dtype), params)
@@ -87,11 +93,14 @@ class DiffusionPolicy(NormalizedIO):
             x0 = jnp.zeros((b, self.horizon, self.config.action_dim), global_cond.dtype)
             params = gemm_weights(unet, params, x0, jnp.zeros((b,), jnp.int32), global_cond)
 
-        def eps(x, t):
-            tt = jnp.broadcast_to(jnp.asarray(t), x.shape[:1])
-            return unet.apply(params, x, tt, global_cond)
+        def condition(t):  # every residual block's FiLM vector: depends on t and obs only
+            tt = jnp.broadcast_to(jnp.asarray(t), global_cond.shape[:1])
+            return unet.apply(params, tt, global_cond, method=ConditionalUnet1D.conditioning)
 
-        return eps
+        def eps(x, films):
+            return unet.apply(params, x, films=films)
+
+        return StepConditioned(condition, eps)
 
     def action_slice(self, plan: jax.Array) -> jax.Array:
         """The executed actions: steps ``n_obs_steps − 1 … n_obs_steps − 2 + n_action_steps``."""

@@ -17,7 +17,7 @@ import functools
 import math
 import re
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Optional
 
 import flax.linen as nn
 import jax
@@ -81,23 +81,68 @@ class _Conv1d(nn.Module):
         if k == 1 and not taps:
             return jnp.einsum("btc,cd->btd", x, kernel[0]) + bias
         batch, horizon = x.shape[:2]
-        w = self._gemm_weight(kernel)
+        w = _prepared(self, lambda: _taps_side_by_side(kernel))
         z = jnp.dot(x.reshape(batch * horizon, c_in), w).reshape(batch, horizon, k, self.features)
         return (z, bias) if taps else fused.shifted_sum(z) + bias
 
-    def _gemm_weight(self, kernel: jax.Array) -> jax.Array:
-        """``[W_0 | … | W_{K-1}]`` (C_in, K·C_out), from the ``"gemm_weights"`` collection if given.
 
-        The rearrangement is a transpose, i.e. a kernel launch per layer per evaluation if left
-        inside a sampler's loop (XLA does not hoist it); :func:`gemm_weights` computes the whole
-        collection once, outside.
-        """
-        def rearrange():
-            return kernel.transpose(1, 0, 2).reshape(kernel.shape[1], -1)
+def _taps_side_by_side(kernel: jax.Array) -> jax.Array:
+    """A (K, C_in, C_out) kernel as the (C_in, K·C_out) matrix ``[W_0 | … | W_{K-1}]``."""
+    return kernel.transpose(1, 0, 2).reshape(kernel.shape[1], -1)
 
-        if self.is_mutable_collection("gemm_weights") or self.has_variable("gemm_weights", "w"):
-            return self.variable("gemm_weights", "w", rearrange).value
-        return rearrange()
+
+def _prepared(module: nn.Module, rearrange) -> jax.Array:
+    """A layer's GEMM-layout weight, from the ``"gemm_weights"`` collection when it holds one.
+
+    The rearrangement is a transpose, i.e. a kernel launch per layer per evaluation if left
+    inside a sampler's loop (XLA does not hoist it); :func:`gemm_weights` computes the whole
+    collection once, outside.
+    """
+    if module.is_mutable_collection("gemm_weights") or module.has_variable("gemm_weights", "w"):
+        return module.variable("gemm_weights", "w", rearrange).value
+    return rearrange()
+
+
+def _shift_time(z: jax.Array, d: int) -> jax.Array:
+    """``out[:, t] = z[:, t - d]``, zero where ``t - d`` falls outside (B, T, …)."""
+    pad = [(0, 0)] * z.ndim
+    pad[1] = (d, 0) if d > 0 else (0, -d)
+    zp = jnp.pad(z, pad)
+    return zp[:, : z.shape[1]] if d > 0 else zp[:, -d:]
+
+
+class _Downsample1d(nn.Module):
+    """``torch.nn.Conv1d(c, c, 3, stride=2, padding=1)``, parameters as ``flax.linen.Conv``'s.
+
+    ``impl="reference"`` is XLA's strided convolution. Otherwise the input is read as pairs
+    ``[x_2t | x_2t+1]`` (B, T/2, 2C) and multiplied once by ``[[W_1, 0], [W_2, W_0]]``, giving
+    ``P_0 = x_2t W_1 + x_2t+1 W_2`` and ``P_1 = x_2t+1 W_0``; then ``y_t = P_0[t] + P_1[t-1] + b``.
+    """
+
+    features: int
+    impl: str = "reference"
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c_in = x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, c_in, self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        x, kernel, bias = x.astype(self.dtype), kernel.astype(self.dtype), bias.astype(self.dtype)
+        if self.impl == "reference":
+            y = jax.lax.conv_general_dilated(
+                x, kernel, (2,), [(1, 1)], dimension_numbers=("NWC", "WIO", "NWC"))
+            return y + bias
+
+        def pair_weight():
+            zero = jnp.zeros_like(kernel[0])
+            return jnp.concatenate([jnp.concatenate([kernel[1], zero], 1),
+                                    jnp.concatenate([kernel[2], kernel[0]], 1)], 0)
+
+        b, t = x.shape[:2]
+        p = jnp.dot(x.reshape(b * (t // 2), 2 * c_in), _prepared(self, pair_weight))
+        p = p.reshape(b, t // 2, 2, self.features)
+        return p[:, :, 0] + _shift_time(p[:, :, 1], 1) + bias
 
 
 def gemm_weights(module: "ConditionalUnet1D", variables: dict, x, timestep, global_cond) -> dict:
@@ -190,12 +235,20 @@ class _ConditionalResidualBlock1D(nn.Module):
     impl: str = "reference"
 
     @nn.compact
-    def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:
+    def __call__(self, x: Optional[jax.Array], cond: Optional[jax.Array], film=None) -> jax.Array:
+        """The block's output; with ``x=None``, only its FiLM vector (B, 2C or C) from ``cond``.
+
+        ``film`` given (from an ``x=None`` call) replaces the conditioning encoder, so ``cond``
+        may be None.
+        """
         block = functools.partial(_Conv1dBlock, self.features, self.kernel_size, self.n_groups,
                                   self.dtype, self.impl)
-        cond_channels = 2 * self.features if self.use_film_scale_modulation else self.features
-        # The torch cond_encoder is Sequential(Mish, Linear); the Linear is index 1.
-        film = nn.Dense(cond_channels, dtype=self.dtype, name="cond_encoder_1")(_mish(cond))
+        if film is None:
+            cond_channels = 2 * self.features if self.use_film_scale_modulation else self.features
+            # The torch cond_encoder is Sequential(Mish, Linear); the Linear is index 1.
+            film = nn.Dense(cond_channels, dtype=self.dtype, name="cond_encoder_1")(_mish(cond))
+        if x is None:
+            return film
         out = block(name="conv1")(x, film=film)
         residual, residual_bias = x, None
         if x.shape[-1] != self.features:
@@ -221,6 +274,7 @@ class _ConvTranspose1d(nn.Module):
     stride: int = 2
     padding: int = 1
     dtype: Any = jnp.float32
+    impl: str = "reference"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -232,6 +286,15 @@ class _ConvTranspose1d(nn.Module):
             jnp.float32,
         )
         bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        if self.impl != "reference" and (self.kernel_size, self.stride, self.padding) == (4, 2, 1):
+            # y_2t = x_t W_1 + x_t-1 W_3 and y_2t+1 = x_t W_2 + x_t+1 W_0: one GEMM for all four
+            # taps, then an interleave.
+            b, t = x.shape[:2]
+            w = _prepared(self, lambda: _taps_side_by_side(kernel).astype(self.dtype))
+            z = jnp.dot(x.astype(self.dtype).reshape(b * t, in_features), w).reshape(b, t, 4, self.features)
+            even = z[:, :, 1] + _shift_time(z[:, :, 3], 1)
+            odd = z[:, :, 2] + _shift_time(z[:, :, 0], -1)
+            return jnp.stack([even, odd], 2).reshape(b, 2 * t, self.features) + bias.astype(self.dtype)
         pad = self.kernel_size - 1 - self.padding
         y = jax.lax.conv_general_dilated(
             x.astype(self.dtype),
@@ -260,7 +323,8 @@ class ConditionalUnet1D(nn.Module):
         impl: How convolutions and GroupNorms are computed (the parameters are the same):
             ``"reference"`` — XLA convolutions and a two-pass GroupNorm variance, the published
             network's float32 arithmetic; ``"gemm"`` — each convolution as one matrix product
-            plus a fused shifted sum (see ``_Conv1d``) and one-pass GroupNorm statistics;
+            plus a fused shifted sum (see ``_Conv1d``; the down- and up-sampling convolutions
+            likewise, see ``_Downsample1d``, ``_ConvTranspose1d``) and one-pass GroupNorm statistics;
             ``"pallas"`` — the same GEMMs, each followed by one Pallas kernel doing the shifted
             sum, bias, two-pass GroupNorm, Mish and FiLM/residual (:mod:`itps_jax.policies.fused`;
             needs a power-of-two horizon and channels per group; interpreted, slowly, off GPUs).
@@ -282,14 +346,36 @@ class ConditionalUnet1D(nn.Module):
         """The horizon must be a multiple of this (one halving per level below the top)."""
         return 2 ** (len(self.down_dims) - 1)
 
+    def _residual_blocks(self) -> list[tuple[str, int]]:
+        """(name, width) of every FiLM-conditioned residual block, in evaluation order."""
+        down = [(f"down_modules_{i}_{k}", d) for i, d in enumerate(self.down_dims) for k in (0, 1)]
+        mid = [(f"mid_modules_{k}", self.down_dims[-1]) for k in (0, 1)]
+        up = [(f"up_modules_{j}_{k}", d) for j, d in enumerate(reversed(self.down_dims[:-1])) for k in (0, 1)]
+        return down + mid + up
+
+    def conditioning(self, timestep: jax.Array, global_cond: jax.Array) -> dict[str, jax.Array]:
+        """Every residual block's FiLM vector, ``{block name: (B, 2C) [scale | shift]}``.
+
+        They depend on the timestep and the observation only, not on the noisy sample, so a
+        sampler that evaluates the network several times at one timestep (SS's M passes, or
+        every step of a fixed schedule) computes them once and passes them to ``__call__`` as
+        ``films``. (B, C) shifts without scale modulation.
+        """
+        return self(None, timestep, global_cond)
+
     @nn.compact
-    def __call__(self, x: jax.Array, timestep: jax.Array, global_cond: jax.Array) -> jax.Array:
+    def __call__(self, x: Optional[jax.Array], timestep: Optional[jax.Array] = None,
+                 global_cond: Optional[jax.Array] = None,
+                 films: Optional[Mapping[str, jax.Array]] = None):
         """Predict the noise.
 
         Args:
-            x: Noisy (normalised) actions, shape (B, T, action_dim).
+            x: Noisy (normalised) actions, shape (B, T, action_dim); None returns the FiLM
+                vectors instead (what :meth:`conditioning` does).
             timestep: Diffusion timesteps, shape (B,) or scalar (broadcast), int or float.
             global_cond: Global conditioning, shape (B, global_cond_dim).
+            films: The FiLM vectors from :meth:`conditioning` for these inputs; when given,
+                ``timestep`` and ``global_cond`` are not used.
 
         Returns:
             Predicted noise, shape (B, T, action_dim), float32.
@@ -297,60 +383,59 @@ class ConditionalUnet1D(nn.Module):
         Raises:
             ValueError: If the input shapes are inconsistent with the configuration.
         """
-        if x.ndim != 3 or x.shape[-1] != self.action_dim:
-            raise ValueError(f"x must have shape (B, T, {self.action_dim}), got {x.shape}")
-        batch, horizon = x.shape[0], x.shape[1]
-        if horizon % self.horizon_multiple != 0:
-            raise ValueError(
-                f"horizon {horizon} must be divisible by 2**(len(down_dims)-1) = "
-                f"{self.horizon_multiple} (down_dims={tuple(self.down_dims)})"
-            )
-        if global_cond.shape != (batch, self.global_cond_dim):
-            raise ValueError(
-                f"global_cond must have shape ({batch}, {self.global_cond_dim}), got {global_cond.shape}"
-            )
         if self.impl not in IMPLS:
             raise ValueError(f"impl must be one of {IMPLS}, got {self.impl!r}")
-        timestep = jnp.broadcast_to(jnp.asarray(timestep), (batch,))
+        blocks = self._residual_blocks()
+        if x is not None:
+            if x.ndim != 3 or x.shape[-1] != self.action_dim:
+                raise ValueError(f"x must have shape (B, T, {self.action_dim}), got {x.shape}")
+            if x.shape[1] % self.horizon_multiple != 0:
+                raise ValueError(
+                    f"horizon {x.shape[1]} must be divisible by 2**(len(down_dims)-1) = "
+                    f"{self.horizon_multiple} (down_dims={tuple(self.down_dims)})"
+                )
+        if films is not None:
+            if set(films) != {name for name, _ in blocks}:
+                raise ValueError(f"films must hold one vector per residual block {[n for n, _ in blocks]}, "
+                                 f"got {sorted(films)}")
+            cond = None
+        else:
+            batch = x.shape[0] if x is not None else jnp.shape(global_cond)[0]
+            if global_cond is None or global_cond.shape != (batch, self.global_cond_dim):
+                got = None if global_cond is None else global_cond.shape
+                raise ValueError(f"global_cond must have shape ({batch}, {self.global_cond_dim}), got {got}")
+            timestep = jnp.broadcast_to(jnp.asarray(timestep), (batch,))
+            dsed = self.diffusion_step_embed_dim
+            emb = _sinusoidal_embedding(timestep, dsed)
+            # Torch indices: Sequential(SinusoidalPosEmb, Linear, Mish, Linear) -> Linear at 1 and 3.
+            emb = nn.Dense(4 * dsed, dtype=self.dtype, name="diffusion_step_encoder_1")(emb)
+            emb = nn.Dense(dsed, dtype=self.dtype, name="diffusion_step_encoder_3")(_mish(emb))
+            cond = jnp.concatenate([emb, global_cond.astype(self.dtype)], axis=-1)
 
-        dsed = self.diffusion_step_embed_dim
-        emb = _sinusoidal_embedding(timestep, dsed)
-        # Torch indices: Sequential(SinusoidalPosEmb, Linear, Mish, Linear) -> Linear at 1 and 3.
-        emb = nn.Dense(4 * dsed, dtype=self.dtype, name="diffusion_step_encoder_1")(emb)
-        emb = nn.Dense(dsed, dtype=self.dtype, name="diffusion_step_encoder_3")(_mish(emb))
-        cond = jnp.concatenate([emb, global_cond.astype(self.dtype)], axis=-1)
+        modules = {
+            name: _ConditionalResidualBlock1D(features, self.kernel_size, self.n_groups,
+                                              self.use_film_scale_modulation, self.dtype, self.impl,
+                                              name=name)
+            for name, features in blocks
+        }
+        if x is None:
+            return {name: module(None, cond) for name, module in modules.items()}
 
-        def res_block(features: int, name: str) -> _ConditionalResidualBlock1D:
-            return _ConditionalResidualBlock1D(
-                features,
-                self.kernel_size,
-                self.n_groups,
-                self.use_film_scale_modulation,
-                self.dtype,
-                self.impl,
-                name=name,
-            )
+        def res_block(name: str):
+            return lambda h: modules[name](h, cond, None if films is None else films[name])
 
         h = x.astype(self.dtype)
         n_levels = len(self.down_dims)
         skips = []
         for i, dim_out in enumerate(self.down_dims):
-            h = res_block(dim_out, f"down_modules_{i}_0")(h, cond)
-            h = res_block(dim_out, f"down_modules_{i}_1")(h, cond)
+            h = res_block(f"down_modules_{i}_0")(h)
+            h = res_block(f"down_modules_{i}_1")(h)
             skips.append(h)
             if i < n_levels - 1:
-                h = nn.Conv(
-                    dim_out,
-                    (3,),
-                    strides=(2,),
-                    padding=[(1, 1)],
-                    dtype=self.dtype,
-                    name=f"down_modules_{i}_2",
-                )(h)
+                h = _Downsample1d(dim_out, self.impl, self.dtype, name=f"down_modules_{i}_2")(h)
 
-        mid = self.down_dims[-1]
-        h = res_block(mid, "mid_modules_0")(h, cond)
-        h = res_block(mid, "mid_modules_1")(h, cond)
+        h = res_block("mid_modules_0")(h)
+        h = res_block("mid_modules_1")(h)
 
         # Each up level consumes the skip of the matching down level, deepest first, then upsamples;
         # there is one up level fewer than down levels, so the top-level skip is never used (as in
@@ -358,9 +443,9 @@ class ConditionalUnet1D(nn.Module):
         for j, dim_out in enumerate(reversed(self.down_dims[:-1])):
             # Concatenation order is [current, skip] along channels, as in the reference.
             h = jnp.concatenate([h, skips.pop()], axis=-1)
-            h = res_block(dim_out, f"up_modules_{j}_0")(h, cond)
-            h = res_block(dim_out, f"up_modules_{j}_1")(h, cond)
-            h = _ConvTranspose1d(dim_out, dtype=self.dtype, name=f"up_modules_{j}_2")(h)
+            h = res_block(f"up_modules_{j}_0")(h)
+            h = res_block(f"up_modules_{j}_1")(h)
+            h = _ConvTranspose1d(dim_out, dtype=self.dtype, impl=self.impl, name=f"up_modules_{j}_2")(h)
 
         h = _Conv1dBlock(
             self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, self.impl,

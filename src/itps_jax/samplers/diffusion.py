@@ -12,22 +12,47 @@ settings, which is how the paper presents them:
   implementation), the M-th pass takes the reverse step to i − 1 (line 9).
 
 The kernels are pure functions of arrays and of two callables, ``denoiser(x, t) -> ε`` and
-``objective(x) -> cost (B,)``, so any ε-network and any alignment objective plug in.
+``objective(x) -> cost (B,)``, so any ε-network and any alignment objective plug in. A denoiser
+whose timestep dependence can be computed apart from the sample (a U-Net's FiLM vectors) comes as
+a :class:`StepConditioned`; the loop then computes that part once per visited timestep, before
+the loop, instead of once per network evaluation.
 """
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple, Optional
+from typing import Callable, NamedTuple, Optional, Union
 
 import jax
 import jax.numpy as jnp
 
 from itps_jax import schedules as sch
 
-__all__ = ["StepInfo", "guided_eps", "build_kernel", "sample", "biased_init"]
+__all__ = ["StepInfo", "StepConditioned", "guided_eps", "build_kernel", "sample", "biased_init"]
 
 Denoiser = Callable[[jax.Array, jax.Array], jax.Array]
 Objective = Callable[[jax.Array], jax.Array]
+
+
+class StepConditioned(NamedTuple):
+    """A denoiser split at its timestep: ``eps(x, condition(t))`` is ``ε(x, t)``.
+
+    ``condition(t)`` maps a scalar timestep to any pytree (it may close over the observation);
+    ``eps(x, c)`` evaluates the network with it. Calling the pair as ``denoiser(x, t)`` works
+    like any plain denoiser.
+    """
+
+    condition: Callable[[jax.Array], object]
+    eps: Callable[[jax.Array, object], jax.Array]
+
+    def __call__(self, x: jax.Array, t: jax.Array) -> jax.Array:
+        return self.eps(x, self.condition(t))
+
+
+def _split(denoiser) -> StepConditioned:
+    """Any denoiser as a StepConditioned (a plain one is conditioned on t itself)."""
+    if isinstance(denoiser, StepConditioned):
+        return denoiser
+    return StepConditioned(lambda t: t, denoiser)
 
 
 class StepInfo(NamedTuple):
@@ -39,6 +64,8 @@ class StepInfo(NamedTuple):
 
 def guided_eps(denoiser: Denoiser, objective: Optional[Objective], x, t, guide_ratio):
     """ε_θ(τ_i, i) + β_i ∇ξ(τ_i, z) (Algorithm 1, lines 4–5) and ξ(τ_i) per sample.
+
+    ``t`` is whatever ``denoiser`` takes second: the timestep, or a StepConditioned's condition.
 
     The gradient is taken of the batch sum, so each sample gets its own ∇ξ; it flows into the
     noisy sample only, not through the network, as in the published code.
@@ -52,29 +79,34 @@ def guided_eps(denoiser: Denoiser, objective: Optional[Objective], x, t, guide_r
 
 
 def build_kernel(
-    denoiser: Denoiser,
+    denoiser: Union[Denoiser, StepConditioned],
     objective: Optional[Objective],
     schedule: sch.Schedule,
     scheduler: str = "ddim",
     unroll: bool = False,
 ):
-    """Returns ``step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise) -> (x, StepInfo)``.
+    """Returns ``step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise, cond) -> (x, StepInfo)``.
 
     ``mcmc_noise`` has shape ``(M − 1, B, …)``: its leading length sets the number of extra
-    MCMC passes (0 for RS, BI and GD). ``step_noise`` is used by the DDPM step only.
+    MCMC passes (0 for RS, BI and GD). ``step_noise`` is used by the DDPM step only. ``cond`` is
+    a :class:`StepConditioned` denoiser's ``condition(t)`` if already computed (else computed
+    once here, for all M passes).
     """
     if scheduler not in ("ddim", "ddpm"):
         raise ValueError(f"scheduler must be 'ddim' or 'ddpm', got {scheduler!r}.")
+    split = _split(denoiser)
 
-    def mcmc_pass(x, noise, t, guide_ratio):
-        eps, _ = guided_eps(denoiser, objective, x, t, guide_ratio)
+    def mcmc_pass(x, noise, t, cond, guide_ratio):
+        eps, _ = guided_eps(split.eps, objective, x, cond, guide_ratio)
         x0, _ = sch.predict_x0(schedule, eps, x, t)
         return sch.add_noise(schedule, x0, noise, t)
 
-    def step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise=None):
-        x, _ = jax.lax.scan(lambda y, n: (mcmc_pass(y, n, t, guide_ratio), None), x, mcmc_noise,
-                            unroll=bool(unroll))
-        eps, cost = guided_eps(denoiser, objective, x, t, guide_ratio)
+    def step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise=None, cond=None):
+        if cond is None:
+            cond = split.condition(t)
+        x, _ = jax.lax.scan(lambda y, n: (mcmc_pass(y, n, t, cond, guide_ratio), None), x,
+                            mcmc_noise, unroll=bool(unroll))
+        eps, cost = guided_eps(split.eps, objective, x, cond, guide_ratio)
         if scheduler == "ddim":
             out = sch.ddim_step(schedule, eps, x, t, prev_t)
         else:
@@ -103,7 +135,8 @@ def sample(
     """Runs the reverse loop from ``init`` over ``timesteps`` in one ``lax.scan``.
 
     Args:
-      denoiser: ``eps(x (B, H, D), t scalar int) -> (B, H, D)``.
+      denoiser: ``eps(x (B, H, D), t scalar int) -> (B, H, D)``, or a :class:`StepConditioned`
+        (its ``condition`` is evaluated for all S timesteps before the loop).
       objective: ``cost(x) -> (B,)`` or None (no guidance).
       schedule: the noise schedule.
       init: τ at the first timestep, ``(B, H, D)``.
@@ -136,11 +169,13 @@ def sample(
     guide_ratio = jnp.asarray(guide_ratio, init.dtype)
     if not guide_final_step:
         guide_ratio = jnp.where(timesteps > 0, guide_ratio, 0.0)
-    xs = (timesteps, timesteps - step_ratio, guide_ratio, mcmc_noise, step_noise)
+    # The timestep-only part of the network, for every visited step at once, outside the loop.
+    conds = jax.vmap(_split(denoiser).condition)(timesteps)
+    xs = (timesteps, timesteps - step_ratio, guide_ratio, mcmc_noise, step_noise, conds)
 
     def body(x, inp):
-        t, prev_t, beta, mn, sn = inp
-        return step(x, t, prev_t, beta, mn, sn)
+        t, prev_t, beta, mn, sn, cond = inp
+        return step(x, t, prev_t, beta, mn, sn, cond)
 
     return jax.lax.scan(body, init, xs, unroll=bool(unroll))
 
