@@ -86,3 +86,35 @@ def test_non_power_of_two_tile_is_refused():
     z, bias, gamma, beta, film, _ = _inputs()
     with pytest.raises(ValueError, match="film must have shape"):
         fused.taps_group_norm_mish(z, bias, gamma, beta, 4, film=film[:, :5])
+
+
+def test_extra_tap_and_in_place_residual():
+    # A 6-tap GEMM output: the first 5 taps are the convolution, the 6th a residual 1x1
+    # convolution's product. taps=5 must ignore the 6th, residual_tap=5 must add exactly it —
+    # the same as slicing first, in the spec, the kernel and the kernel's gradient.
+    z6, bias, gamma, beta, film, _ = _inputs(k=6)
+    r6 = _inputs(k=6, seed=1)[0]
+    kw = dict(film=film, residual=r6, residual_bias=gamma, taps=5, residual_tap=5)
+    sliced = dict(film=film, residual=r6[:, :, 5], residual_bias=gamma)
+    want = _direct(z6[:, :, :5], bias, gamma, beta, 4, **sliced)
+    np.testing.assert_allclose(fused.taps_group_norm_mish_xla(z6, bias, gamma, beta, 4, **kw), want,
+                               rtol=2e-5, atol=2e-5)
+    got = jax.jit(lambda *a: fused.taps_group_norm_mish(*a, 4, **kw))(z6, bias, gamma, beta)
+    np.testing.assert_allclose(got, want, rtol=2e-5, atol=2e-5)
+
+    def loss(f):
+        return lambda z, r: jnp.sum(jnp.sin(f(z, bias, gamma, beta, 4, film=film, residual=r,
+                                              taps=5, residual_tap=5)))
+
+    g_kernel = jax.grad(loss(fused.taps_group_norm_mish), argnums=(0, 1))(z6, r6)
+    g_spec = jax.grad(loss(fused.taps_group_norm_mish_xla), argnums=(0, 1))(z6, r6)
+    for a, b in zip(g_kernel, g_spec):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    assert float(jnp.max(jnp.abs(g_spec[0][:, :, 5]))) == 0  # the ignored tap gets no gradient
+    assert float(jnp.max(jnp.abs(g_spec[1][:, :, :5]))) == 0
+    with pytest.raises(ValueError, match="taps must be in"):
+        fused.taps_group_norm_mish(z6, bias, gamma, beta, 4, taps=7)
+    with pytest.raises(ValueError, match="does not fit"):
+        fused.taps_group_norm_mish(z6, bias, gamma, beta, 4, residual=r6, residual_tap=6)
+    with pytest.raises(ValueError, match="does not fit"):
+        fused.taps_group_norm_mish(z6, bias, gamma, beta, 4, residual=r6)  # 4-D needs a tap

@@ -59,24 +59,32 @@ def check_shapes(horizon: int, channels: int, groups: int) -> None:
 
 
 def taps_group_norm_mish_xla(z, bias, gamma, beta, groups: int, eps: float = 1e-5,
-                             film=None, residual=None, residual_bias=None):
+                             film=None, residual=None, residual_bias=None, taps=None, residual_tap=None):
     """The fused chain in ``jax.numpy`` (the kernel's specification and its gradient).
 
     Args:
-      z: ``(B, T, K, C)`` per-tap products of a same-padded convolution.
+      z: ``(B, T, K', C)`` per-tap products of a same-padded convolution; its first ``taps`` are
+        the convolution's (all K' by default; the others, e.g. a residual 1×1 convolution's
+        product from the same GEMM, are ignored here).
       bias, gamma, beta: ``(C,)`` convolution bias and GroupNorm scale and offset.
       groups: GroupNorm groups.
       eps: GroupNorm epsilon.
       film: optional FiLM conditioning, ``(B, 2C)`` = ``[scale | shift]`` (the residual block's
         ``cond_encoder`` output as is) for ``scale * mish(...) + shift``, or ``(B, C)`` = shift.
-      residual: optional ``(B, T, C)`` added last,
+      residual: optional ``(B, T, C)`` added last, or ``(B, T, K'', C)`` whose tap
+        ``residual_tap`` is added (read in place: no slice of the GEMM's output is copied),
       residual_bias: optional ``(C,)`` added with it (the bias of a 1×1 residual convolution).
+      taps: how many leading taps of ``z`` to sum (default: all).
+      residual_tap: see ``residual``.
 
     Returns:
       ``(B, T, C)`` in ``z``'s dtype.
     """
-    b, t, _, c = z.shape
-    y = shifted_sum(z.astype(jnp.float32)) + bias.astype(jnp.float32)
+    b, t, k, c = z.shape
+    taps = k if taps is None else taps
+    if residual_tap is not None:
+        residual = residual[:, :, residual_tap]
+    y = shifted_sum(z[:, :, :taps].astype(jnp.float32)) + bias.astype(jnp.float32)
     yg = y.reshape(b, t, groups, c // groups)
     mean = jnp.mean(yg, axis=(1, 3), keepdims=True)
     var = jnp.mean(jnp.square(yg - mean), axis=(1, 3), keepdims=True)
@@ -112,7 +120,7 @@ def film_and_residual(y, film=None, residual=None, residual_bias=None):
 
 
 def _kernel(z_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, taps, width, channels, eps, film,
-            residual, residual_bias):
+            residual, residual_tap, residual_bias):
     out_ref = refs[-1]
     b, g = pl.program_id(0), pl.program_id(1)
     t = jnp.arange(horizon)
@@ -141,22 +149,31 @@ def _kernel(z_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, taps, width, c
         else:
             y = y + plgpu.load(film_ref.at[b, c])[None, :].astype(jnp.float32)
     if residual:
-        y = y + plgpu.load(refs.pop(0).at[b, t[:, None], c[None, :]]).astype(jnp.float32)
+        res_ref = refs.pop(0)
+        at = (b, t[:, None], c[None, :]) if residual_tap is None else (b, t[:, None], residual_tap, c[None, :])
+        y = y + plgpu.load(res_ref.at[at]).astype(jnp.float32)
     if residual_bias:
         y = y + plgpu.load(refs.pop(0).at[c])[None, :].astype(jnp.float32)
     plgpu.store(out_ref.at[b, t[:, None], c[None, :]], y.astype(out_ref.dtype))
 
 
-def _pallas(z, bias, gamma, beta, film, residual, residual_bias, groups, eps):
+def _pallas(z, bias, gamma, beta, film, residual, residual_bias, groups, eps, taps, residual_tap):
     b, t, k, c = z.shape
     check_shapes(t, c, groups)
     if film is not None and film.shape not in ((b, c), (b, 2 * c)):
         raise ValueError(f"film must have shape ({b}, {c}) or ({b}, {2 * c}), got {film.shape}")
+    if taps is not None and not 1 <= taps <= k:
+        raise ValueError(f"taps must be in [1, {k}] for z of shape {z.shape}, got {taps}")
+    if residual is not None:
+        want = (b, t, c) if residual_tap is None else (b, t, residual.shape[2], c)
+        if residual.shape != want or (residual_tap is not None and not 0 <= residual_tap < want[2]):
+            raise ValueError(f"residual of shape {residual.shape} (tap {residual_tap}) does not fit "
+                             f"an output of shape {(b, t, c)}")
     extra = [a for a in (film, residual, residual_bias) if a is not None]
     body = functools.partial(
-        _kernel, horizon=t, taps=k, width=c // groups, channels=c, eps=eps,
+        _kernel, horizon=t, taps=k if taps is None else taps, width=c // groups, channels=c, eps=eps,
         film=None if film is None else "scale" if film.shape[-1] == 2 * c else "shift",
-        residual=residual is not None, residual_bias=residual_bias is not None)
+        residual=residual is not None, residual_tap=residual_tap, residual_bias=residual_bias is not None)
     return pl.pallas_call(
         body,
         out_shape=jax.ShapeDtypeStruct((b, t, c), z.dtype),
@@ -166,18 +183,19 @@ def _pallas(z, bias, gamma, beta, film, residual, residual_bias, groups, eps):
     )(z, bias, gamma, beta, *extra)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8))
-def _fused(z, bias, gamma, beta, film, residual, residual_bias, groups, eps):
-    return _pallas(z, bias, gamma, beta, film, residual, residual_bias, groups, eps)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(7, 8, 9, 10))
+def _fused(z, bias, gamma, beta, film, residual, residual_bias, groups, eps, taps, residual_tap):
+    return _pallas(z, bias, gamma, beta, film, residual, residual_bias, groups, eps, taps, residual_tap)
 
 
 def _fused_fwd(*args):
     return _pallas(*args), args[:7]
 
 
-def _fused_bwd(groups, eps, saved, ct):
+def _fused_bwd(groups, eps, taps, residual_tap, saved, ct):
     def f(z, bias, gamma, beta, film, residual, residual_bias):
-        return taps_group_norm_mish_xla(z, bias, gamma, beta, groups, eps, film, residual, residual_bias)
+        return taps_group_norm_mish_xla(z, bias, gamma, beta, groups, eps, film, residual, residual_bias,
+                                        taps, residual_tap)
 
     return jax.vjp(f, *saved)[1](ct)
 
@@ -187,11 +205,12 @@ _fused.defvjp(_fused_fwd, _fused_bwd)
 
 def taps_group_norm_mish(z, bias, gamma, beta, groups: int, eps: float = 1e-5,
                          film: Optional[jax.Array] = None, residual: Optional[jax.Array] = None,
-                         residual_bias: Optional[jax.Array] = None):
+                         residual_bias: Optional[jax.Array] = None, taps: Optional[int] = None,
+                         residual_tap: Optional[int] = None):
     """:func:`taps_group_norm_mish_xla` as one Pallas kernel (same arguments and result).
 
     Raises:
-      ValueError: unless the horizon and the channels per group are powers of two, or if
-        ``film`` has neither ``C`` nor ``2C`` channels.
+      ValueError: unless the horizon and the channels per group are powers of two, if ``film``
+        has neither ``C`` nor ``2C`` channels, or if ``taps``/``residual`` do not fit ``z``.
     """
-    return _fused(z, bias, gamma, beta, film, residual, residual_bias, groups, eps)
+    return _fused(z, bias, gamma, beta, film, residual, residual_bias, groups, eps, taps, residual_tap)

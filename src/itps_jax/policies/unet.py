@@ -67,11 +67,14 @@ class _Conv1d(nn.Module):
     dtype: Any = jnp.float32
 
     @nn.compact
-    def __call__(self, x: jax.Array, taps: bool = False):
-        """``y`` (B, T, features); with ``taps``, the unsummed ``(Z (B, T, K, features), bias)``."""
+    def __call__(self, x: jax.Array, taps: bool = False, extra: Optional[jax.Array] = None):
+        """``y`` (B, T, features); with ``taps``, the unsummed ``(Z (B, T, K, features), bias)``.
+
+        ``extra`` (C_in, features), with ``taps``: one more matrix the same GEMM applies to ``x``
+        (a residual 1×1 convolution's), returned as ``Z``'s tap ``K``.
+        """
         k, c_in = self.kernel_size, x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, c_in, self.features), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        kernel, bias = _conv_params(self, k, c_in, self.features)
         x, kernel, bias = x.astype(self.dtype), kernel.astype(self.dtype), bias.astype(self.dtype)
         if self.impl == "reference":
             pad = k // 2
@@ -80,10 +83,31 @@ class _Conv1d(nn.Module):
             return y + bias
         if k == 1 and not taps:
             return jnp.einsum("btc,cd->btd", x, kernel[0]) + bias
+        if extra is not None:
+            if not taps or extra.shape != (c_in, self.features):
+                raise ValueError(f"extra must be a ({c_in}, {self.features}) matrix, with taps=True")
+            kernel = jnp.concatenate([kernel, extra.astype(self.dtype)[None]], 0)
         batch, horizon = x.shape[:2]
         w = _prepared(self, lambda: _taps_side_by_side(kernel))
-        z = jnp.dot(x.reshape(batch * horizon, c_in), w).reshape(batch, horizon, k, self.features)
+        z = jnp.dot(x.reshape(batch * horizon, c_in), w).reshape(batch, horizon, -1, self.features)
         return (z, bias) if taps else fused.shifted_sum(z) + bias
+
+
+def _conv_params(module: nn.Module, k: int, c_in: int, c_out: int) -> tuple[jax.Array, jax.Array]:
+    """A convolution's float32 ``kernel`` (K, C_in, C_out) and ``bias`` (C_out,), as ``nn.Conv``'s."""
+    return (module.param("kernel", nn.initializers.lecun_normal(), (k, c_in, c_out), jnp.float32),
+            module.param("bias", nn.initializers.zeros, (c_out,), jnp.float32))
+
+
+class _ConvParams(nn.Module):
+    """A ``_Conv1d``'s parameters alone, for a caller that applies them inside another GEMM."""
+
+    features: int
+    kernel_size: int
+
+    @nn.compact
+    def __call__(self, c_in: int) -> tuple[jax.Array, jax.Array]:
+        return _conv_params(self, self.kernel_size, c_in, self.features)
 
 
 def _taps_side_by_side(kernel: jax.Array) -> jax.Array:
@@ -126,8 +150,7 @@ class _Downsample1d(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         c_in = x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (3, c_in, self.features), jnp.float32)
-        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        kernel, bias = _conv_params(self, 3, c_in, self.features)
         x, kernel, bias = x.astype(self.dtype), kernel.astype(self.dtype), bias.astype(self.dtype)
         if self.impl == "reference":
             y = jax.lax.conv_general_dilated(
@@ -200,14 +223,23 @@ class _Conv1dBlock(nn.Module):
     impl: str = "reference"
 
     @nn.compact
-    def __call__(self, x: jax.Array, film=None, residual=None, residual_bias=None) -> jax.Array:
-        """``film``: (B, 2C) ``[scale | shift]`` or (B, C) shift; ``residual (+ residual_bias)``."""
+    def __call__(self, x: jax.Array, film=None, residual=None, residual_bias=None,
+                 residual_tap=None, extra=None):
+        """``film``: (B, 2C) ``[scale | shift]`` or (B, C) shift; ``residual (+ residual_bias)``.
+
+        ``"pallas"`` only: ``residual_tap`` reads the residual as that tap of a ``(B, T, K', C)``
+        GEMM output; ``extra`` (C_in, C) is multiplied in the convolution's GEMM too and the
+        block then returns ``(y, Z)``, ``Z``'s last tap being ``x @ extra``.
+        """
         conv = _Conv1d(self.features, self.kernel_size, self.impl, self.dtype, name="block_0")
         if self.impl == "pallas":
-            z, bias = conv(x, taps=True)
+            z, bias = conv(x, taps=True, extra=extra)
             gamma, beta = _GroupNorm(self.n_groups, 1e-5, self.dtype, name="block_1").affine(self.features)
-            return fused.taps_group_norm_mish(z, bias, gamma, beta, self.n_groups, 1e-5, film,
-                                              residual, residual_bias)
+            y = fused.taps_group_norm_mish(z, bias, gamma, beta, self.n_groups, 1e-5, film, residual,
+                                           residual_bias, taps=self.kernel_size, residual_tap=residual_tap)
+            return y if extra is None else (y, z)
+        if residual_tap is not None or extra is not None:
+            raise ValueError("residual_tap and extra are for impl='pallas'")
         x = conv(x)
         if self.impl == "reference":
             # Torch's GroupNorm default eps is 1e-5 (Flax defaults to 1e-6); the two-pass variance
@@ -249,16 +281,18 @@ class _ConditionalResidualBlock1D(nn.Module):
             film = nn.Dense(cond_channels, dtype=self.dtype, name="cond_encoder_1")(_mish(cond))
         if x is None:
             return film
+        if x.shape[-1] != self.features and self.impl == "pallas":
+            # The 1x1 residual convolution rides in conv1's GEMM as a sixth tap, which conv2's
+            # kernel reads in place (and adds the bias): no separate GEMM, no sliced copies.
+            kernel, bias = _ConvParams(self.features, 1, name="residual_conv")(x.shape[-1])
+            out, z = block(name="conv1")(x, film=film, extra=kernel[0])
+            return block(name="conv2")(out, residual=z, residual_bias=bias.astype(self.dtype),
+                                       residual_tap=self.kernel_size)
         out = block(name="conv1")(x, film=film)
-        residual, residual_bias = x, None
+        residual = x
         if x.shape[-1] != self.features:
-            conv = _Conv1d(self.features, 1, self.impl, self.dtype, name="residual_conv")
-            if self.impl == "pallas":  # the kernel adds the bias: the GEMM's output goes in as is
-                z, residual_bias = conv(x, taps=True)
-                residual = z[:, :, 0]
-            else:
-                residual = conv(x)
-        return block(name="conv2")(out, residual=residual, residual_bias=residual_bias)
+            residual = _Conv1d(self.features, 1, self.impl, self.dtype, name="residual_conv")(x)
+        return block(name="conv2")(out, residual=residual)
 
 
 class _ConvTranspose1d(nn.Module):
