@@ -26,7 +26,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 __all__ = ["taps_group_norm_mish", "taps_group_norm_mish_xla", "check_shapes", "film_and_residual", "mish",
-           "shifted_sum"]
+           "shift_time", "shifted_sum"]
 
 
 def mish(x: jax.Array) -> jax.Array:
@@ -93,12 +93,21 @@ def taps_group_norm_mish_xla(z, bias, gamma, beta, groups: int, eps: float = 1e-
     return film_and_residual(y, film, residual, residual_bias).astype(z.dtype)
 
 
+def shift_time(z: jax.Array, d: int) -> jax.Array:
+    """``out[:, t] = z[:, t - d]``, zero where ``t - d`` falls outside the sequence (B, T, …)."""
+    if d == 0:
+        return z
+    pad = [(0, 0)] * z.ndim
+    pad[1] = (d, 0) if d > 0 else (0, -d)
+    zp = jnp.pad(z, pad)
+    return zp[:, : z.shape[1]] if d > 0 else zp[:, -d:]
+
+
 def shifted_sum(z: jax.Array) -> jax.Array:
     """``y_t = Σ_k z[t + k - K//2, k]`` (zero outside the sequence): per-tap products ``z``
     (B, T, K, C) of a same-padded convolution summed into its output (B, T, C)."""
-    t, k = z.shape[1], z.shape[2]
-    zp = jnp.pad(z, ((0, 0), (k // 2, k // 2), (0, 0), (0, 0)))
-    return sum(zp[:, j : j + t, j] for j in range(k))
+    k = z.shape[2]
+    return sum(shift_time(z[:, :, j], k // 2 - j) for j in range(k))
 
 
 def film_and_residual(y, film=None, residual=None, residual_bias=None):

@@ -127,14 +127,6 @@ def _prepared(module: nn.Module, rearrange) -> jax.Array:
     return rearrange()
 
 
-def _shift_time(z: jax.Array, d: int) -> jax.Array:
-    """``out[:, t] = z[:, t - d]``, zero where ``t - d`` falls outside (B, T, …)."""
-    pad = [(0, 0)] * z.ndim
-    pad[1] = (d, 0) if d > 0 else (0, -d)
-    zp = jnp.pad(z, pad)
-    return zp[:, : z.shape[1]] if d > 0 else zp[:, -d:]
-
-
 class _Downsample1d(nn.Module):
     """``torch.nn.Conv1d(c, c, 3, stride=2, padding=1)``, parameters as ``flax.linen.Conv``'s.
 
@@ -165,7 +157,7 @@ class _Downsample1d(nn.Module):
         b, t = x.shape[:2]
         p = jnp.dot(x.reshape(b * (t // 2), 2 * c_in), _prepared(self, pair_weight))
         p = p.reshape(b, t // 2, 2, self.features)
-        return p[:, :, 0] + _shift_time(p[:, :, 1], 1) + bias
+        return p[:, :, 0] + fused.shift_time(p[:, :, 1], 1) + bias
 
 
 def gemm_weights(module: "ConditionalUnet1D", variables: dict, x, timestep, global_cond) -> dict:
@@ -313,32 +305,27 @@ class _ConvTranspose1d(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         in_features = x.shape[-1]
-        kernel = self.param(
-            "kernel",
-            nn.initializers.lecun_normal(in_axis=-2, out_axis=-1),
-            (self.kernel_size, in_features, self.features),
-            jnp.float32,
-        )
-        bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+        kernel, bias = _conv_params(self, self.kernel_size, in_features, self.features)
+        x, kernel, bias = x.astype(self.dtype), kernel.astype(self.dtype), bias.astype(self.dtype)
         if self.impl != "reference" and (self.kernel_size, self.stride, self.padding) == (4, 2, 1):
             # y_2t = x_t W_1 + x_t-1 W_3 and y_2t+1 = x_t W_2 + x_t+1 W_0: one GEMM for all four
             # taps, then an interleave.
             b, t = x.shape[:2]
-            w = _prepared(self, lambda: _taps_side_by_side(kernel).astype(self.dtype))
-            z = jnp.dot(x.astype(self.dtype).reshape(b * t, in_features), w).reshape(b, t, 4, self.features)
-            even = z[:, :, 1] + _shift_time(z[:, :, 3], 1)
-            odd = z[:, :, 2] + _shift_time(z[:, :, 0], -1)
-            return jnp.stack([even, odd], 2).reshape(b, 2 * t, self.features) + bias.astype(self.dtype)
+            w = _prepared(self, lambda: _taps_side_by_side(kernel))
+            z = jnp.dot(x.reshape(b * t, in_features), w).reshape(b, t, 4, self.features)
+            even = z[:, :, 1] + fused.shift_time(z[:, :, 3], 1)
+            odd = z[:, :, 2] + fused.shift_time(z[:, :, 0], -1)
+            return jnp.stack([even, odd], 2).reshape(b, 2 * t, self.features) + bias
         pad = self.kernel_size - 1 - self.padding
         y = jax.lax.conv_general_dilated(
-            x.astype(self.dtype),
-            jnp.flip(kernel, axis=0).astype(self.dtype),
+            x,
+            jnp.flip(kernel, axis=0),
             window_strides=(1,),
             padding=[(pad, pad)],
             lhs_dilation=(self.stride,),
             dimension_numbers=("NWC", "WIO", "NWC"),
         )
-        return y + bias.astype(self.dtype)
+        return y + bias
 
 
 class ConditionalUnet1D(nn.Module):
