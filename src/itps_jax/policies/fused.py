@@ -230,3 +230,222 @@ def taps_group_norm_mish(z, bias, gamma, beta, groups: int, eps: float = 1e-5,
         has neither ``C`` nor ``2C`` channels, or if ``taps``/``residual`` do not fit ``z``.
     """
     return _fused(z, bias, gamma, beta, film, residual, residual_bias, groups, eps, taps, residual_tap)
+
+
+# --- Whole convolution in one kernel ------------------------------------------------------------
+
+
+def conv_group_norm_mish_xla(x, kernel, bias, gamma, beta, groups: int, eps: float = 1e-5, film=None,
+                             residual=None, residual_kernel=None, residual_bias=None):
+    """Same-padded convolution → bias → GroupNorm → Mish → FiLM → residual, in ``jax.numpy``.
+
+    The specification (and the gradient) of :func:`conv_group_norm_mish`.
+
+    Args:
+      x: ``(B, T, C_in)`` input.
+      kernel: ``(K, C_in, C)`` convolution kernel (odd K), ``bias`` ``(C,)``.
+      gamma, beta: ``(C,)`` GroupNorm scale and offset; ``groups``, ``eps`` its groups and epsilon.
+      film: optional ``(B, 2C)`` ``[scale | shift]`` or ``(B, C)`` shift (see :func:`film_and_residual`).
+      residual: optional ``(B, T, C_r)`` added last; with ``residual_kernel`` ``(C_r, C)`` it is
+        first multiplied by it (a 1×1 residual convolution), and ``residual_bias`` ``(C,)`` added.
+
+    Returns:
+      ``(B, T, C)`` in ``x``'s dtype.
+    """
+    b, t, c_in = x.shape
+    k, _, c = kernel.shape
+    z = jnp.dot(x.reshape(b * t, c_in), jnp.transpose(kernel, (1, 0, 2)).reshape(c_in, k * c))
+    z = z.reshape(b, t, k, c)
+    if residual_kernel is not None:
+        residual = jnp.dot(residual.reshape(b * t, -1), residual_kernel).reshape(b, t, c)
+    return taps_group_norm_mish_xla(z, bias, gamma, beta, groups, eps, film, residual, residual_bias)
+
+
+def conv_tile(batch: int, horizon: int, channels: int, groups: int, rows: int = 64, cols: int = 64):
+    """``(samples, groups)`` per program of :func:`conv_group_norm_mish`: whole GroupNorm groups.
+
+    A program's tile is ``samples × horizon`` rows by ``groups × C/groups`` channels, so it holds
+    every value its groups' statistics need; it aims at ``rows`` × ``cols`` and at least 16 rows
+    (Triton's smallest matrix-multiply tile; the caller pads the batch to a multiple of samples).
+    """
+    width = channels // groups
+    s = 1
+    while s * 2 * horizon <= rows and batch % (s * 2) == 0:
+        s *= 2
+    while s * horizon < 16:
+        s *= 2
+    g = 1
+    while g * 2 * width <= cols and groups % (g * 2) == 0:
+        g *= 2
+    return s, g
+
+
+def _dot_precision(dtype):
+    """Triton's float32 products as XLA's: TF32 unless JAX's default matmul precision says higher."""
+    if (dtype != jnp.float32 or _interpret()
+            or jax.config.jax_default_matmul_precision in ("highest", "float32")):
+        return None  # bf16: tensor cores anyway; float32 at "highest" (or interpreted): exact
+    return jax.lax.DotAlgorithmPreset.TF32_TF32_F32
+
+
+def _conv_kernel(x_ref, w_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, samples, width, gpp,
+                 c_in, block_k, eps, film, residual, c_res, res_block_k):
+    out_ref = refs[-1]
+    refs = list(refs[:-1])
+    i, j = pl.program_id(0), pl.program_id(1)
+    taps = w_ref.shape[0]
+    bm, bn = samples * horizon, gpp * width
+    rows = i * bm + jnp.arange(bm)
+    t = jax.lax.rem(rows, horizon)  # lax, not %: jnp's floor-mod sign fix-up does not lower
+    n_rows = x_ref.shape[0]
+    cols = j * bn + jnp.arange(bn)
+    chunks = -(-c_in // block_k)
+    precision = _dot_precision(x_ref.dtype)
+
+    def step(n, acc):
+        k, c0 = jax.lax.div(n, chunks), jax.lax.rem(n, chunks) * block_k
+        src = t + k - taps // 2
+        ks = c0 + jnp.arange(block_k)
+        ok_k = ks < c_in
+        ok = ((src >= 0) & (src < horizon))[:, None] & ok_k[None, :]
+        r = jnp.clip(rows + k - taps // 2, 0, n_rows - 1)
+        a = plgpu.load(x_ref.at[r[:, None], jnp.minimum(ks, c_in - 1)[None, :]], mask=ok, other=0.0)
+        w = plgpu.load(w_ref.at[k, jnp.minimum(ks, c_in - 1)[:, None], cols[None, :]],
+                       mask=ok_k[:, None], other=0.0)
+        return acc + jnp.dot(a, w, precision=precision, preferred_element_type=jnp.float32)
+
+    acc = jax.lax.fori_loop(0, taps * chunks, step, jnp.zeros((bm, bn), jnp.float32))
+    acc += plgpu.load(bias_ref.at[cols])[None, :].astype(jnp.float32)
+    y = acc.reshape(samples, horizon, gpp, width)
+    n = horizon * width
+    mean = jnp.sum(y, axis=(1, 3), keepdims=True) / n
+    d = y - mean
+    var = jnp.sum(d * d, axis=(1, 3), keepdims=True) / n
+    y = (d * jax.lax.rsqrt(var + eps)).reshape(bm, bn)
+    y = y * plgpu.load(gamma_ref.at[cols])[None, :] + plgpu.load(beta_ref.at[cols])[None, :]
+    y = mish(y)
+    sample = jax.lax.div(rows, horizon)[:, None]
+    if film:
+        film_ref = refs.pop(0)
+        if film == "scale":
+            channels = film_ref.shape[1] // 2
+            y = (plgpu.load(film_ref.at[sample, cols[None, :]]).astype(jnp.float32) * y
+                 + plgpu.load(film_ref.at[sample, channels + cols[None, :]]).astype(jnp.float32))
+        else:
+            y = y + plgpu.load(film_ref.at[sample, cols[None, :]]).astype(jnp.float32)
+    if residual == "add":
+        y = y + plgpu.load(refs.pop(0).at[rows[:, None], cols[None, :]]).astype(jnp.float32)
+    elif residual == "conv":
+        res_ref, rw_ref = refs.pop(0), refs.pop(0)
+
+        def res_step(n, acc):
+            ks = n * res_block_k + jnp.arange(res_block_k)
+            ok_k = ks < c_res
+            kc = jnp.minimum(ks, c_res - 1)
+            a = plgpu.load(res_ref.at[rows[:, None], kc[None, :]], mask=ok_k[None, :], other=0.0)
+            w = plgpu.load(rw_ref.at[kc[:, None], cols[None, :]], mask=ok_k[:, None], other=0.0)
+            return acc + jnp.dot(a, w, precision=precision, preferred_element_type=jnp.float32)
+
+        y = y + jax.lax.fori_loop(0, -(-c_res // res_block_k), res_step, jnp.zeros((bm, bn), jnp.float32))
+    if refs:  # residual bias
+        y = y + plgpu.load(refs.pop(0).at[cols])[None, :].astype(jnp.float32)
+    plgpu.store(out_ref.at[rows[:, None], cols[None, :]], y.astype(out_ref.dtype))
+
+
+def _block_k(c: int, cap: int = 64) -> int:
+    k = 16
+    while k < cap and k < c:
+        k *= 2
+    return k
+
+
+def _conv_pallas(x, kernel, bias, gamma, beta, film, residual, residual_kernel, residual_bias, groups, eps,
+                 tile, block_k, num_warps, num_stages):
+    b, t, c_in = x.shape
+    k, c_in_w, c = kernel.shape
+    check_shapes(t, c, groups)
+    if c_in_w != c_in or k % 2 == 0 or bias.shape != (c,):
+        raise ValueError(f"kernel {kernel.shape} / bias {bias.shape} do not fit an odd-K conv of x {x.shape}")
+    if film is not None and film.shape not in ((b, c), (b, 2 * c)):
+        raise ValueError(f"film must have shape ({b}, {c}) or ({b}, {2 * c}), got {film.shape}")
+    if residual is not None:
+        c_r = residual.shape[-1]
+        ok = residual.shape[:2] == (b, t) and (
+            residual_kernel.shape == (c_r, c) if residual_kernel is not None else c_r == c)
+        if not ok:
+            raise ValueError(f"residual {residual.shape} (kernel "
+                             f"{None if residual_kernel is None else residual_kernel.shape}) does not fit {(b, t, c)}")
+    elif residual_kernel is not None:
+        raise ValueError("residual_kernel needs a residual input")
+    samples, gpp = tile or conv_tile(b, t, c, groups)
+    pad = -b % samples
+    if pad:  # whole programs: zero samples at the end (their statistics are finite and dropped)
+        x = jnp.pad(x, ((0, pad), (0, 0), (0, 0)))
+        film = None if film is None else jnp.pad(film, ((0, pad), (0, 0)))
+        residual = None if residual is None else jnp.pad(residual, ((0, pad), (0, 0), (0, 0)))
+    bp = b + pad
+    extra = [] if film is None else [film]
+    kind = None
+    if residual is not None:
+        extra.append(residual.reshape(bp * t, -1))
+        kind = "add"
+        if residual_kernel is not None:
+            extra.append(residual_kernel.astype(x.dtype))
+            kind = "conv"
+    if residual_bias is not None:
+        extra.append(residual_bias)
+    body = functools.partial(
+        _conv_kernel, horizon=t, samples=samples, width=c // groups, gpp=gpp, c_in=c_in,
+        block_k=block_k or _block_k(c_in), eps=eps,
+        film=None if film is None else "scale" if film.shape[-1] == 2 * c else "shift",
+        residual=kind, c_res=0 if residual is None else residual.shape[-1],
+        res_block_k=_block_k(0 if residual is None else residual.shape[-1]))
+    out = pl.pallas_call(
+        body,
+        out_shape=jax.ShapeDtypeStruct((bp * t, c), x.dtype),
+        grid=(bp // samples, groups // gpp),
+        interpret=_interpret(),
+        compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=num_stages),
+        name="conv_group_norm_mish",
+    )(x.reshape(bp * t, c_in), kernel.astype(x.dtype), bias, gamma, beta, *extra)
+    return out.reshape(bp, t, c)[:b]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(9, 10, 11, 12, 13, 14))
+def _conv_fused(x, kernel, bias, gamma, beta, film, residual, residual_kernel, residual_bias, groups, eps,
+                tile, block_k, num_warps, num_stages):
+    return _conv_pallas(x, kernel, bias, gamma, beta, film, residual, residual_kernel, residual_bias, groups,
+                        eps, tile, block_k, num_warps, num_stages)
+
+
+def _conv_fused_fwd(*args):
+    return _conv_pallas(*args), args[:9]
+
+
+def _conv_fused_bwd(groups, eps, tile, block_k, num_warps, num_stages, saved, ct):
+    def f(*a):
+        return conv_group_norm_mish_xla(*a[:5], groups, eps, *a[5:])
+
+    return jax.vjp(f, *saved)[1](ct)
+
+
+_conv_fused.defvjp(_conv_fused_fwd, _conv_fused_bwd)
+
+
+def conv_group_norm_mish(x, kernel, bias, gamma, beta, groups: int, eps: float = 1e-5,
+                         film: Optional[jax.Array] = None, residual: Optional[jax.Array] = None,
+                         residual_kernel: Optional[jax.Array] = None,
+                         residual_bias: Optional[jax.Array] = None, *, tile=None, block_k=None,
+                         num_warps: int = 4, num_stages: int = 2):
+    """:func:`conv_group_norm_mish_xla` as one Pallas kernel: the convolution too.
+
+    One program per ``samples × groups`` tile (:func:`conv_tile`) multiplies the K time-shifted
+    input rows by the kernel's taps, accumulating in float32, then runs the whole chain on its
+    tile (the 1×1 residual convolution included) and writes the block's output once.
+
+    Raises:
+      ValueError: unless the horizon and the channels per group are powers of two, or if the
+        kernel, ``film`` or ``residual`` do not fit ``x``.
+    """
+    return _conv_fused(x, kernel, bias, gamma, beta, film, residual, residual_kernel, residual_bias, groups,
+                       eps, tile, block_k, num_warps, num_stages)
