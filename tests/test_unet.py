@@ -64,7 +64,7 @@ def test_forward_matches_reference():
     assert err <= 1e-4
 
 
-@pytest.mark.parametrize("impl", ["gemm", "pallas"])
+@pytest.mark.parametrize("impl", ["gemm", "pallas", "fused"])
 def test_fast_impls_match_reference(impl):
     # Same parameters, other arithmetic: convolutions as one GEMM per layer (+ one Pallas kernel
     # per conv block, interpreted on CPU); the output must still match the torch reference.
@@ -77,12 +77,16 @@ def test_fast_impls_match_reference(impl):
 
 
 def _dots(module, variables, v):
-    """(operand dtypes, result dtype) of every matrix product in ``module.apply``'s jaxpr."""
+    """(operand dtypes, result dtype) of every XLA matrix product in ``module.apply``'s jaxpr, and
+    the names of its Pallas kernels."""
     jaxpr = jax.make_jaxpr(module.apply)(variables, v["unet_x"], v["unet_t"], v["unet_global_cond"])
-    out = []
+    out, kernels = [], []
 
     def walk(jp):
         for eqn in jp.eqns:
+            if eqn.primitive.name == "pallas_call":
+                kernels.append(eqn.params["name"])
+                continue
             if eqn.primitive.name == "dot_general":
                 out.append((tuple(str(x.aval.dtype) for x in eqn.invars), str(eqn.outvars[0].aval.dtype)))
             for param in eqn.params.values():
@@ -90,24 +94,35 @@ def _dots(module, variables, v):
                     walk(param.jaxpr)
 
     walk(jaxpr.jaxpr)
-    return out
+    return out, kernels
 
 
 def test_bf16_gemm_impl_multiplies_into_float32():
     # impl="gemm" in bf16: every convolution's GEMM takes bf16 operands and returns float32 (the
     # product XLA:CPU runs on its bf16 matrix units), the Dense layers keep bf16 results; pallas
-    # keeps bf16 results throughout (its kernel accumulates the taps in float32).
+    # keeps bf16 results throughout (its kernel accumulates the taps in float32). fused: every
+    # K=5 convolution (with its GroupNorm, Mish, FiLM, residual and 1x1 residual conv) is one
+    # kernel, and the XLA products left (Dense layers, down/up-sampling, the final 1x1 conv)
+    # keep bf16 results.
     v = _vectors()
-    for impl in ("gemm", "pallas"):
+    for impl in ("gemm", "pallas", "fused"):
         module = _module().clone(impl=impl, dtype=jnp.bfloat16)
         variables = params_from_state_dict(_state_dict(), module)
-        kernels = [leaf.ndim for leaf in jax.tree_util.tree_leaves(variables["params"]) if leaf.ndim >= 2]
-        n_conv, n_dense = kernels.count(3), kernels.count(2)
-        results = [res for ops, res in _dots(module, variables, v) if ops == ("bfloat16", "bfloat16")]
+        kernels = [leaf.shape for leaf in jax.tree_util.tree_leaves(variables["params"]) if leaf.ndim >= 2]
+        n_conv, n_dense = sum(len(s) == 3 for s in kernels), sum(len(s) == 2 for s in kernels)
+        n_k5, n_1x1 = sum(len(s) == 3 and s[0] == 5 for s in kernels), sum(len(s) == 3 and s[0] == 1 for s in kernels)
+        dots, calls = _dots(module, variables, v)
+        results = [res for ops, res in dots if ops == ("bfloat16", "bfloat16")]
         if impl == "gemm":
             assert (results.count("float32"), results.count("bfloat16")) == (n_conv, n_dense)
-        else:
+            assert calls == []
+        elif impl == "pallas":
             assert "float32" not in results and len(results) >= n_dense + n_conv // 2
+            assert calls == ["taps_group_norm_mish"] * n_k5
+        else:
+            assert calls == ["conv_group_norm_mish"] * n_k5
+            # the residual 1x1 convs run inside the kernels; the final one is an XLA product
+            assert results == ["bfloat16"] * (n_dense + n_conv - n_k5 - n_1x1 + 1)
 
 
 def test_gemm_weights_are_the_rearranged_kernels():

@@ -35,8 +35,9 @@ class DiffusionPolicy(NormalizedIO):
         ``"bfloat16"`` for speed on accelerators; parameters stay float32 either way.
       unet_impl: how the U-Net computes (static; same parameters): ``"reference"`` (XLA
         convolutions, two-pass GroupNorm: the published arithmetic), ``"gemm"`` (convolutions
-        as single matrix products, one-pass GroupNorm) or ``"pallas"`` (the GEMMs plus one fused
-        GPU kernel per conv block; inference-fast, interpreted off GPUs). See
+        as single matrix products, one-pass GroupNorm), ``"pallas"`` (the GEMMs plus one fused
+        GPU kernel per conv block; inference-fast, interpreted off GPUs) or ``"fused"`` (each
+        conv block, convolution included, one GPU kernel; not yet timed on a GPU). See
         :class:`~itps_jax.policies.unet.ConditionalUnet1D`.
     """
 

@@ -48,7 +48,7 @@ def _sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
     return jnp.concatenate([jnp.sin(emb), jnp.cos(emb)], axis=-1)
 
 
-IMPLS = ("reference", "gemm", "pallas")
+IMPLS = ("reference", "gemm", "pallas", "fused")
 
 
 class _Conv1d(nn.Module):
@@ -229,13 +229,24 @@ class _Conv1dBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, film=None, residual=None, residual_bias=None,
-                 residual_tap=None, extra=None):
+                 residual_tap=None, extra=None, residual_kernel=None):
         """``film``: (B, 2C) ``[scale | shift]`` or (B, C) shift; ``residual (+ residual_bias)``.
 
         ``"pallas"`` only: ``residual_tap`` reads the residual as that tap of a ``(B, T, K', C)``
         GEMM output; ``extra`` (C_in, C) is multiplied in the convolution's GEMM too and the
-        block then returns ``(y, Z)``, ``Z``'s last tap being ``x @ extra``.
+        block then returns ``(y, Z)``, ``Z``'s last tap being ``x @ extra``. ``"fused"`` only:
+        ``residual_kernel`` (C_r, C) makes the residual ``residual @ residual_kernel`` (a 1×1
+        convolution), applied inside the block's kernel.
         """
+        if self.impl == "fused":
+            kernel, bias = _ConvParams(self.features, self.kernel_size, name="block_0")(x.shape[-1])
+            gamma, beta = _GroupNorm(self.n_groups, 1e-5, self.dtype, name="block_1").affine(self.features)
+            d = self.dtype
+            return fused.conv_group_norm_mish(x.astype(d), kernel.astype(d), bias.astype(d), gamma, beta,
+                                              self.n_groups, 1e-5, film, residual, residual_kernel,
+                                              residual_bias)
+        if residual_kernel is not None:
+            raise ValueError("residual_kernel is for impl='fused'")
         conv = _Conv1d(self.features, self.kernel_size, self.impl, self.dtype, name="block_0")
         if self.impl == "pallas":
             z, bias = conv(x, taps=True, extra=extra)
@@ -293,6 +304,12 @@ class _ConditionalResidualBlock1D(nn.Module):
             out, z = block(name="conv1")(x, film=film, extra=kernel[0])
             return block(name="conv2")(out, residual=z, residual_bias=bias.astype(self.dtype),
                                        residual_tap=self.kernel_size)
+        if x.shape[-1] != self.features and self.impl == "fused":
+            # conv2's kernel applies the 1x1 residual convolution itself (no separate GEMM).
+            kernel, bias = _ConvParams(self.features, 1, name="residual_conv")(x.shape[-1])
+            out = block(name="conv1")(x, film=film)
+            return block(name="conv2")(out, residual=x, residual_kernel=kernel[0],
+                                       residual_bias=bias.astype(self.dtype))
         out = block(name="conv1")(x, film=film)
         residual = x
         if x.shape[-1] != self.features:
@@ -363,7 +380,11 @@ class ConditionalUnet1D(nn.Module):
             float32), the fastest choice on CPUs with bf16 matrix units (see ``_gemm``);
             ``"pallas"`` — the same GEMMs, each followed by one Pallas kernel doing the shifted
             sum, bias, two-pass GroupNorm, Mish and FiLM/residual (:mod:`itps_jax.policies.fused`;
-            needs a power-of-two horizon and channels per group; interpreted, slowly, off GPUs).
+            needs a power-of-two horizon and channels per group; interpreted, slowly, off GPUs);
+            ``"fused"`` — each K=5 convolution block (taps, GroupNorm, Mish, FiLM, residual and
+            1×1 residual convolution) as a single Pallas kernel with no XLA GEMM
+            (:func:`itps_jax.policies.fused.conv_group_norm_mish`; same constraints; new, its
+            GPU speed against ``"pallas"`` is not yet measured).
             All three replay the published sampler traces to ~1e-6 in float32.
     """
 
