@@ -114,6 +114,10 @@ def test_bad_inputs_are_refused():
         fused.conv_group_norm_mish(x, w, bias, gamma, beta, 8, film=res["film"][:, :5])
     with pytest.raises(ValueError, match="does not fit"):
         fused.conv_group_norm_mish(x, w, bias, gamma, beta, 8, residual=res["res_in"])  # 16 != 32, no kernel
+    with pytest.raises(ValueError, match="tile"):
+        fused.conv_group_norm_mish(x, w, bias, gamma, beta, 8, tile=(1, 3))
+    with pytest.raises(ValueError, match="tile"):
+        fused.conv_group_norm_mish(x[:, :8], w, bias, gamma, beta, 8, tile=(1, 1))  # 8 rows < 16
     with pytest.raises(ValueError, match="needs a residual"):
         fused.conv_group_norm_mish(x, w, bias, gamma, beta, 8, residual_kernel=res["res_w"])
 

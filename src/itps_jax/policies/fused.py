@@ -1,4 +1,4 @@
-"""One GPU kernel for the U-Net's "shifted sum → bias → GroupNorm → Mish → FiLM / residual" chain.
+"""GPU kernels for the U-Net's "convolution → bias → GroupNorm → Mish → FiLM / residual" chain.
 
 The ``"pallas"`` U-Net computes each convolution as a single matrix product that leaves the K
 taps unsummed, ``z[b, s, k] = x[b, s] @ W_k`` (``(B, T, K, C)``), and hands ``z`` to
@@ -13,6 +13,11 @@ The forward pass is the Pallas kernel; the gradient is that of :func:`taps_group
 the same function written in ``jax.numpy``. Off a GPU the kernel runs in Pallas' interpreter
 (correct, slow), which is what the CPU tests exercise. :func:`mish` is the U-Net's activation
 for both paths.
+
+:func:`conv_group_norm_mish` (the ``"fused"`` U-Net) goes one step further: the convolution
+runs inside the kernel too, each program multiplying the time-shifted input rows of whole
+samples by the taps for whole GroupNorm groups (:func:`conv_tile`), so a conv block is one
+kernel and no per-tap products are written out.
 """
 
 from __future__ import annotations
@@ -25,8 +30,8 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
-__all__ = ["taps_group_norm_mish", "taps_group_norm_mish_xla", "check_shapes", "film_and_residual", "mish",
-           "shift_time", "shifted_sum"]
+__all__ = ["taps_group_norm_mish", "taps_group_norm_mish_xla", "conv_group_norm_mish", "conv_group_norm_mish_xla",
+           "conv_tile", "check_shapes", "film_and_residual", "mish", "shift_time", "shifted_sum"]
 
 
 def mish(x: jax.Array) -> jax.Array:
@@ -353,6 +358,7 @@ def _conv_kernel(x_ref, w_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, sa
 
 
 def _block_k(c: int, cap: int = 64) -> int:
+    """Input channels per matrix-multiply step: a power of two in [16, cap], no wider than needed."""
     k = 16
     while k < cap and k < c:
         k *= 2
@@ -378,6 +384,9 @@ def _conv_pallas(x, kernel, bias, gamma, beta, film, residual, residual_kernel, 
     elif residual_kernel is not None:
         raise ValueError("residual_kernel needs a residual input")
     samples, gpp = tile or conv_tile(b, t, c, groups)
+    if not (_is_pow2(samples) and _is_pow2(gpp) and groups % gpp == 0 and samples * t >= 16):
+        raise ValueError(f"tile {(samples, gpp)}: powers of two, groups per program dividing {groups}, "
+                         f"and at least 16 rows ({samples} x {t}) needed")
     pad = -b % samples
     if pad:  # whole programs: zero samples at the end (their statistics are finite and dropped)
         x = jnp.pad(x, ((0, pad), (0, 0), (0, 0)))
