@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The commands behind the README's GPU tables (docs/results/*_h100.json), in one run on one GPU:
 # maze sweep and policy report on the shipped weights, steering latency (float32 and bf16, the
-# loop and the unrolled program; the reference vs pallas U-Net), and the kernel profiles.
+# loop and the unrolled program; the reference vs pallas vs fused U-Net), and the kernel profiles.
 # Usage: bash scripts/gpu_results.sh OUT_DIR
 set -uo pipefail
 out=${1:-results/gpu}; mkdir -p "$out"
@@ -28,3 +28,14 @@ for d in float32 bfloat16; do
   run profile_ss_pallas_$d python -m benchmarks.profile_steer --method ss --runs 3 --impl pallas --dtype $d \
     --out "$out/profile_ss_pallas_$d"
 done
+# The "fused" U-Net (one kernel per conv block, convolution inside) against "pallas", interleaved
+# twice on the same machine; its per-layer settings; B=3200; its profile.
+for r in 1 2; do
+  run latency_fused_$r python -m benchmarks.latency --dp none --policies paper_dp --methods pr,gd,ss --batches 1 \
+    --runs 10 --impls pallas,fused --dtypes float32,bfloat16 --out "$out/latency_fused_$r"
+done
+run conv_kernels python -m benchmarks.conv_kernels --out "$out/conv_kernels"
+run latency_fused_3200 python -m benchmarks.latency --dp none --policies paper_dp --methods ss --batches 100 --runs 5 \
+  --impls reference,pallas,fused --dtypes bfloat16 --out "$out/latency_fused_3200"
+run profile_ss_fused_bfloat16 python -m benchmarks.profile_steer --method ss --runs 3 --impl fused --dtype bfloat16 \
+  --out "$out/profile_ss_fused_bfloat16"
