@@ -32,3 +32,20 @@ def test_conv_kernels_benchmark_times_the_unets_own_convolutions():
     # residual 1x1 convs where a block changes width: one per such block
     n_1x1 = sum(leaf.ndim == 3 and leaf.shape[0] == 1 for leaf in jax.tree_util.tree_leaves(shapes)) - 1
     assert sum(1 for *_, r in listed if r) == n_1x1
+
+
+def test_triton_offline_captures_the_kernels_triton_ir():
+    # benchmarks.triton_offline reads the Triton IR that the CUDA lowering of a fused conv block
+    # produces (compiling it needs the optional `triton` package; that part is not run here).
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks.triton_offline import triton_modules
+    from itps_jax.policies import fused
+
+    s = jax.ShapeDtypeStruct
+    args = (s((4, 16, 32), jnp.bfloat16), s((5, 32, 64), jnp.bfloat16), s((64,), jnp.bfloat16),
+            s((64,), jnp.float32), s((64,), jnp.float32))
+    [ttir] = triton_modules(lambda *a: fused.conv_group_norm_mish(*a, 8), *args)
+    assert ttir.startswith("module @conv_group_norm_mish") and "tt.dot" in ttir and "scf.for" in ttir
+    assert fused._interpret() is True  # restored after the capture
