@@ -307,16 +307,25 @@ def _conv_kernel(x_ref, w_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, sa
     chunks = -(-c_in // block_k)
     precision = _dot_precision(x_ref.dtype)
 
+    def k_block(c0, width, total):
+        """Channel indices of a K block and their mask (None when blocks tile the channels
+        exactly: an unclamped ``c0 + arange`` keeps the loads contiguous, so Triton vectorises
+        and pipelines them; a clamped index made them 2-byte loads, ptxas for sm_90a)."""
+        ks = c0 + jnp.arange(width)
+        if total % width == 0:
+            return ks, None
+        return jnp.minimum(ks, total - 1), ks < total
+
     def step(n, acc):
         k, c0 = jax.lax.div(n, chunks), jax.lax.rem(n, chunks) * block_k
         src = t + k - taps // 2
-        ks = c0 + jnp.arange(block_k)
-        ok_k = ks < c_in
-        ok = ((src >= 0) & (src < horizon))[:, None] & ok_k[None, :]
+        ks, ok_k = k_block(c0, block_k, c_in)
+        ok = ((src >= 0) & (src < horizon))[:, None]
         r = jnp.clip(rows + k - taps // 2, 0, n_rows - 1)
-        a = plgpu.load(x_ref.at[r[:, None], jnp.minimum(ks, c_in - 1)[None, :]], mask=ok, other=0.0)
-        w = plgpu.load(w_ref.at[k, jnp.minimum(ks, c_in - 1)[:, None], cols[None, :]],
-                       mask=ok_k[:, None], other=0.0)
+        a = plgpu.load(x_ref.at[r[:, None], ks[None, :]], mask=ok if ok_k is None else ok & ok_k[None, :],
+                       other=0.0)
+        w = plgpu.load(w_ref.at[k, ks[:, None], cols[None, :]],
+                       **({} if ok_k is None else dict(mask=ok_k[:, None], other=0.0)))
         return acc + jnp.dot(a, w, precision=precision, preferred_element_type=jnp.float32)
 
     acc = jax.lax.fori_loop(0, taps * chunks, step, jnp.zeros((bm, bn), jnp.float32))
@@ -344,15 +353,15 @@ def _conv_kernel(x_ref, w_ref, bias_ref, gamma_ref, beta_ref, *refs, horizon, sa
         res_ref, rw_ref = refs.pop(0), refs.pop(0)
 
         def res_step(n, acc):
-            ks = n * res_block_k + jnp.arange(res_block_k)
-            ok_k = ks < c_res
-            kc = jnp.minimum(ks, c_res - 1)
-            a = plgpu.load(res_ref.at[rows[:, None], kc[None, :]], mask=ok_k[None, :], other=0.0)
-            w = plgpu.load(rw_ref.at[kc[:, None], cols[None, :]], mask=ok_k[:, None], other=0.0)
+            ks, ok_k = k_block(n * res_block_k, res_block_k, c_res)
+            masked = {} if ok_k is None else dict(mask=ok_k[None, :], other=0.0)
+            a = plgpu.load(res_ref.at[rows[:, None], ks[None, :]], **masked)
+            masked = {} if ok_k is None else dict(mask=ok_k[:, None], other=0.0)
+            w = plgpu.load(rw_ref.at[ks[:, None], cols[None, :]], **masked)
             return acc + jnp.dot(a, w, precision=precision, preferred_element_type=jnp.float32)
 
         # accumulated onto y itself: one (bm, bn) accumulator live, not two (bf16, 64 x 64 tiles,
-        # sm_90a: 247-255 -> 124-166 registers per thread; benchmarks.triton_offline)
+        # sm_90a: 247-255 -> 112-122 registers per thread; benchmarks.triton_offline)
         y = jax.lax.fori_loop(0, -(-c_res // res_block_k), res_step, y)
     if refs:  # residual bias
         y = y + plgpu.load(refs.pop(0).at[cols])[None, :].astype(jnp.float32)
