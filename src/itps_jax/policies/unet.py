@@ -297,19 +297,17 @@ class _ConditionalResidualBlock1D(nn.Module):
             film = nn.Dense(cond_channels, dtype=self.dtype, name="cond_encoder_1")(_mish(cond))
         if x is None:
             return film
-        if x.shape[-1] != self.features and self.impl == "pallas":
-            # The 1x1 residual convolution rides in conv1's GEMM as a sixth tap, which conv2's
-            # kernel reads in place (and adds the bias): no separate GEMM, no sliced copies.
+        if x.shape[-1] != self.features and self.impl in ("pallas", "fused"):
+            # The 1x1 residual convolution gets no GEMM of its own: "pallas" multiplies it in
+            # conv1's GEMM as a sixth tap, which conv2's kernel reads in place (no sliced
+            # copies); "fused" has conv2's kernel apply it.
             kernel, bias = _ConvParams(self.features, 1, name="residual_conv")(x.shape[-1])
-            out, z = block(name="conv1")(x, film=film, extra=kernel[0])
-            return block(name="conv2")(out, residual=z, residual_bias=bias.astype(self.dtype),
-                                       residual_tap=self.kernel_size)
-        if x.shape[-1] != self.features and self.impl == "fused":
-            # conv2's kernel applies the 1x1 residual convolution itself (no separate GEMM).
-            kernel, bias = _ConvParams(self.features, 1, name="residual_conv")(x.shape[-1])
+            bias = bias.astype(self.dtype)
+            if self.impl == "pallas":
+                out, z = block(name="conv1")(x, film=film, extra=kernel[0])
+                return block(name="conv2")(out, residual=z, residual_bias=bias, residual_tap=self.kernel_size)
             out = block(name="conv1")(x, film=film)
-            return block(name="conv2")(out, residual=x, residual_kernel=kernel[0],
-                                       residual_bias=bias.astype(self.dtype))
+            return block(name="conv2")(out, residual=x, residual_kernel=kernel[0], residual_bias=bias)
         out = block(name="conv1")(x, film=film)
         residual = x
         if x.shape[-1] != self.features:
@@ -385,7 +383,7 @@ class ConditionalUnet1D(nn.Module):
             1×1 residual convolution) as a single Pallas kernel with no XLA GEMM
             (:func:`itps_jax.policies.fused.conv_group_norm_mish`; same constraints; new, its
             GPU speed against ``"pallas"`` is not yet measured).
-            All three replay the published sampler traces to ~1e-6 in float32.
+            All four replay the published sampler traces to ~1e-6 in float32.
     """
 
     action_dim: int
