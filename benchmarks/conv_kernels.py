@@ -117,18 +117,15 @@ def main(argv=None) -> dict:
 
         def run_taps(xs, rs):
             outs = []
+            rk = kw.get("residual_kernel")
             for x, r in zip(xs, rs):
-                wc = jnp.transpose(w, (1, 0, 2)).reshape(c_in, 5 * c)
-                rk = kw.get("residual_kernel")
-                if rk is not None:  # the 1x1 residual conv as a sixth tap, on its own input
-                    z = jnp.concatenate([jnp.dot(x.reshape(b * t, c_in), wc[:, :5 * c]),
-                                         jnp.dot(r.reshape(b * t, -1), rk)], 1).reshape(b, t, -1, c)
-                else:
-                    z = jnp.dot(x.reshape(b * t, c_in), wc).reshape(b, t, -1, c)
-                r = z if rk is not None else r
+                z = jnp.dot(x.reshape(b * t, c_in), fused.taps_side_by_side(w)).reshape(b, t, 5, c)
+                tap = None
+                if rk is not None:  # the 1x1 residual conv's product, read in place as a tap
+                    r, tap = jnp.dot(r.reshape(b * t, -1), rk).reshape(b, t, 1, c), 0
                 outs.append(fused.taps_group_norm_mish(z, bias, gamma, beta, g, 1e-5, residual=r,
-                                                       residual_bias=kw.get("residual_bias"), taps=5,
-                                                       residual_tap=5 if rk is not None else None, **extra))
+                                                       residual_bias=kw.get("residual_bias"),
+                                                       residual_tap=tap, **extra))
             return tuple(outs)
 
         entry = {"T": t, "C_in": c_in, "C": c, "film": film, "residual": res, "count": n}

@@ -122,13 +122,24 @@ def test_extra_tap_and_in_place_residual():
         fused.taps_group_norm_mish(z6, bias, gamma, beta, 4, residual=r6)  # 4-D needs a tap
 
 
-def test_kernel_lowers_to_triton_for_cuda(monkeypatch):
-    # Lowering (Pallas -> Triton IR) runs on this CPU: exporting for CUDA with the interpreter
-    # off checks that every op in the kernel has a Triton lowering and that Triton, not Mosaic
-    # GPU, is the backend, without a GPU. Compiling the IR to PTX is left to a GPU run.
+TRITON = "__gpu$xla.gpu.triton"
+
+
+def _lowered_for_cuda(monkeypatch, f, *args) -> str:
+    """The StableHLO text of ``jit(f)`` exported for CUDA with Pallas' interpreter off."""
     from jax import export
 
     monkeypatch.setattr(fused, "_interpret", lambda: False)
+    exported = export.export(jax.jit(f), platforms=["cuda"],
+                             disabled_checks=[export.DisabledSafetyCheck.custom_call(TRITON)])(*args)
+    return exported.mlir_module()
+
+
+def test_kernel_lowers_to_triton_for_cuda(monkeypatch):
+    # Lowering (Pallas -> Triton IR) runs on this CPU: exporting for CUDA with the interpreter
+    # off checks that every op in the kernel has a Triton lowering and that Triton, not Mosaic
+    # GPU, is the backend, without a GPU. Compiling the IR to PTX is left to a GPU run (or to
+    # benchmarks.triton_offline).
     b, t, c, groups = 4, 16, 64, 8
     z = jax.ShapeDtypeStruct((b, t, 6, c), jnp.bfloat16)
     v = jax.ShapeDtypeStruct((c,), jnp.float32)
@@ -138,11 +149,8 @@ def test_kernel_lowers_to_triton_for_cuda(monkeypatch):
         return fused.taps_group_norm_mish(z, bias, gamma, beta, groups, film=film, residual=z,
                                           residual_bias=res_bias, taps=5, residual_tap=5)
 
-    triton = "__gpu$xla.gpu.triton"
-    exported = export.export(jax.jit(f), platforms=["cuda"],
-                             disabled_checks=[export.DisabledSafetyCheck.custom_call(triton)])(z, v, v, v, film, v)
-    text = exported.mlir_module()
-    assert text.count(triton) == 1 and "taps_group_norm_mish" in text
+    text = _lowered_for_cuda(monkeypatch, f, z, v, v, v, film, v)
+    assert text.count(TRITON) == 1 and "taps_group_norm_mish" in text
 
 
 # --- conv_group_norm_mish: the whole conv block in one kernel -------------------------------------
@@ -262,9 +270,6 @@ def test_conv_bad_inputs_are_refused():
 
 def test_conv_kernel_lowers_to_triton_for_cuda(monkeypatch):
     # As for the taps kernel: Pallas -> Triton IR lowering of the whole-conv kernel, on this CPU.
-    from jax import export
-
-    monkeypatch.setattr(fused, "_interpret", lambda: False)
     s = jax.ShapeDtypeStruct
     b, t, c_in, c, c_res = 32, 16, 256, 512, 128
     bf, f32 = jnp.bfloat16, jnp.float32
@@ -275,8 +280,5 @@ def test_conv_kernel_lowers_to_triton_for_cuda(monkeypatch):
         return fused.conv_group_norm_mish(x, w, bias, gamma, beta, 8, film=film, residual=r,
                                           residual_kernel=rw, residual_bias=rb)
 
-    triton = "__gpu$xla.gpu.triton"
-    exported = export.export(jax.jit(f), platforms=["cuda"],
-                             disabled_checks=[export.DisabledSafetyCheck.custom_call(triton)])(*args)
-    text = exported.mlir_module()
-    assert text.count(triton) == 1 and "conv_group_norm_mish" in text
+    text = _lowered_for_cuda(monkeypatch, f, *args)
+    assert text.count(TRITON) == 1 and "conv_group_norm_mish" in text

@@ -31,7 +31,7 @@ from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plgpu
 
 __all__ = ["taps_group_norm_mish", "taps_group_norm_mish_xla", "conv_group_norm_mish", "conv_group_norm_mish_xla",
-           "conv_tile", "check_shapes", "film_and_residual", "mish", "shift_time", "shifted_sum"]
+           "conv_tile", "check_shapes", "film_and_residual", "mish", "shift_time", "shifted_sum", "taps_side_by_side"]
 
 
 def mish(x: jax.Array) -> jax.Array:
@@ -106,6 +106,12 @@ def shift_time(z: jax.Array, d: int) -> jax.Array:
     pad[1] = (d, 0) if d > 0 else (0, -d)
     zp = jnp.pad(z, pad)
     return zp[:, : z.shape[1]] if d > 0 else zp[:, -d:]
+
+
+def taps_side_by_side(kernel: jax.Array) -> jax.Array:
+    """A (K, C_in, C_out) kernel as the (C_in, K·C_out) matrix ``[W_0 | … | W_{K-1}]``: one GEMM
+    of the input with it gives every tap's product, ``z`` for :func:`shifted_sum`."""
+    return kernel.transpose(1, 0, 2).reshape(kernel.shape[1], -1)
 
 
 def shifted_sum(z: jax.Array) -> jax.Array:
@@ -259,8 +265,7 @@ def conv_group_norm_mish_xla(x, kernel, bias, gamma, beta, groups: int, eps: flo
     """
     b, t, c_in = x.shape
     k, _, c = kernel.shape
-    z = jnp.dot(x.reshape(b * t, c_in), jnp.transpose(kernel, (1, 0, 2)).reshape(c_in, k * c))
-    z = z.reshape(b, t, k, c)
+    z = jnp.dot(x.reshape(b * t, c_in), taps_side_by_side(kernel)).reshape(b, t, k, c)
     if residual_kernel is not None:
         residual = jnp.dot(residual.reshape(b * t, -1), residual_kernel).reshape(b, t, c)
     return taps_group_norm_mish_xla(z, bias, gamma, beta, groups, eps, film, residual, residual_bias)

@@ -88,7 +88,7 @@ class _Conv1d(nn.Module):
             if not taps or extra.shape != (c_in, self.features):
                 raise ValueError(f"extra must be a ({c_in}, {self.features}) matrix, with taps=True")
             kernel = jnp.concatenate([kernel, extra.astype(self.dtype)[None]], 0)
-        w = _prepared(self, lambda: _taps_side_by_side(kernel))
+        w = _prepared(self, lambda: fused.taps_side_by_side(kernel))
         z = _gemm(self, x.reshape(batch * horizon, c_in), w).reshape(batch, horizon, -1, self.features)
         return (z, bias) if taps else fused.shifted_sum(z) + bias
 
@@ -121,11 +121,6 @@ class _ConvParams(nn.Module):
     @nn.compact
     def __call__(self, c_in: int) -> tuple[jax.Array, jax.Array]:
         return _conv_params(self, self.kernel_size, c_in, self.features)
-
-
-def _taps_side_by_side(kernel: jax.Array) -> jax.Array:
-    """A (K, C_in, C_out) kernel as the (C_in, K·C_out) matrix ``[W_0 | … | W_{K-1}]``."""
-    return kernel.transpose(1, 0, 2).reshape(kernel.shape[1], -1)
 
 
 def _prepared(module: nn.Module, rearrange) -> jax.Array:
@@ -339,7 +334,7 @@ class _ConvTranspose1d(nn.Module):
             # y_2t = x_t W_1 + x_t-1 W_3 and y_2t+1 = x_t W_2 + x_t+1 W_0: one GEMM for all four
             # taps, then an interleave.
             b, t = x.shape[:2]
-            w = _prepared(self, lambda: _taps_side_by_side(kernel))
+            w = _prepared(self, lambda: fused.taps_side_by_side(kernel))
             z = _gemm(self, x.reshape(b * t, in_features), w).reshape(b, t, 4, self.features)
             even = z[:, :, 1] + fused.shift_time(z[:, :, 3], 1)
             odd = z[:, :, 2] + fused.shift_time(z[:, :, 0], -1)
