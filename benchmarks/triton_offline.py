@@ -14,7 +14,11 @@ kernel compiles on the GPU.
 
 Usage::
 
-    python -m benchmarks.triton_offline [--batch 32] [--dtypes bfloat16,float32] [--out results/triton_offline]
+    python -m benchmarks.triton_offline [--batch 32] [--dtypes bfloat16,float32] [--configs N] [--out results/triton_offline]
+
+``--configs N`` compiles each kernel under the first N settings that ``benchmarks.conv_kernels``
+times (tile, block K, warps, stages) instead of the defaults, so a GPU run need not find out
+which of them fail to compile or spill.
 """
 
 from __future__ import annotations
@@ -33,8 +37,11 @@ import jax
 import jax.numpy as jnp
 
 from itps_jax.policies import fused
-from benchmarks.conv_kernels import unet_convs
+from benchmarks.conv_kernels import CONFIGS, unet_convs
 from benchmarks.maze_sweep import _write, device_info
+
+
+H100_SHARED_BYTES = 227 * 1024  # the most shared memory one block may opt into on sm_90
 
 
 def triton_modules(fn, *args) -> list[str]:
@@ -77,7 +84,8 @@ def compile_sm90(ttir: str, num_warps: int, num_stages: int) -> dict:
                               os.path.join(d, "k.cubin")], capture_output=True, text=True, check=True).stderr
     regs = re.search(r"Used (\d+) registers", log)
     spill = re.search(r"(\d+) bytes spill stores", log)
-    return {"shared_bytes": k.metadata.shared, "wgmma": ptx.count("wgmma.mma_async"),
+    return {"shared_bytes": k.metadata.shared, "fits_shared": k.metadata.shared <= H100_SHARED_BYTES,
+            "wgmma": ptx.count("wgmma.mma_async"),
             "mma_sync": ptx.count("mma.sync"), "cp_async": ptx.count("cp.async.c"),
             "registers": int(regs.group(1)) if regs else None, "spill_bytes": int(spill.group(1)) if spill else 0}
 
@@ -86,8 +94,12 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--dtypes", default="bfloat16,float32")
+    ap.add_argument("--configs", type=int, default=0,
+                    help="compile under the first N conv_kernels settings (default: the kernel's defaults)")
     ap.add_argument("--out", type=Path, default=Path("results/triton_offline"))
     args = ap.parse_args(argv)
+    # (rows aim, channels aim, block_k, num_warps, num_stages); None: conv_group_norm_mish's defaults
+    settings = CONFIGS[:args.configs] if args.configs else [None]
     import triton
 
     s, b, rows = jax.ShapeDtypeStruct, args.batch, []
@@ -99,31 +111,40 @@ def main(argv=None) -> dict:
             shapes += [] if res is None else [s((b, t, res or c), dt)]
             shapes += [s((res, c), dt), s((c,), dt)] if res else []
 
-            def f(x, w, bias, gamma, beta, *e, film=film, res=res):
-                e, kw = list(e), {}
-                if film:
-                    kw["film"] = e.pop(0)
-                if res is not None:
-                    kw["residual"] = e.pop(0)
-                if res:
-                    kw["residual_kernel"], kw["residual_bias"] = e
-                return fused.conv_group_norm_mish(x, w, bias, gamma, beta, 8, **kw)
+            for setting in settings:
+                rows_aim, cols_aim, bk, nw, ns = setting or (64, 64, None, 4, 2)
+                tile = fused.conv_tile(b, t, c, 8, rows_aim, cols_aim)
 
-            entry = {"dtype": dtype, "T": t, "C_in": c_in, "C": c, "film": film, "residual": res, "count": n,
-                     "tile": fused.conv_tile(b, t, c, 8)}
-            try:
-                [ttir] = triton_modules(f, *shapes)
-                entry.update(compile_sm90(ttir, num_warps=4, num_stages=2))  # conv_group_norm_mish's defaults
-            except Exception as e:  # report and go on: which shapes fail is the point
-                entry["error"] = f"{type(e).__name__}: {str(e)[:300]}"
-            rows.append(entry)
-            print(json.dumps(entry), flush=True)
+                def f(x, w, bias, gamma, beta, *e, film=film, res=res, tile=tile, bk=bk, nw=nw, ns=ns):
+                    e, kw = list(e), {}
+                    if film:
+                        kw["film"] = e.pop(0)
+                    if res is not None:
+                        kw["residual"] = e.pop(0)
+                    if res:
+                        kw["residual_kernel"], kw["residual_bias"] = e
+                    return fused.conv_group_norm_mish(x, w, bias, gamma, beta, 8, tile=tile, block_k=bk,
+                                                      num_warps=nw, num_stages=ns, **kw)
+
+                entry = {"dtype": dtype, "T": t, "C_in": c_in, "C": c, "film": film, "residual": res,
+                         "count": n, "tile": tile}
+                if setting:
+                    entry.update(block_k=bk, num_warps=nw, num_stages=ns)
+                try:
+                    [ttir] = triton_modules(f, *shapes)
+                    entry.update(compile_sm90(ttir, num_warps=nw, num_stages=ns))
+                except Exception as e:  # report and go on: which shapes fail is the point
+                    entry["error"] = f"{type(e).__name__}: {str(e)[:300]}"
+                rows.append(entry)
+                print(json.dumps(entry), flush=True)
     report = {**device_info(), "triton": triton.__version__, "target": "sm_90a", "batch": b, "kernels": rows,
               "all_compiled": all("error" not in r for r in rows),
-              "any_spill": any(r.get("spill_bytes") for r in rows)}
+              "any_spill": any(r.get("spill_bytes") for r in rows),
+              "all_fit_shared": all(r.get("fits_shared", True) for r in rows)}
     args.out.mkdir(parents=True, exist_ok=True)
     _write(args.out / "triton_offline.json", json.dumps(report, indent=2) + "\n")
-    print("all compiled:", report["all_compiled"], "| any spills:", report["any_spill"])
+    print("all compiled:", report["all_compiled"], "| any spills:", report["any_spill"],
+          "| all fit shared memory:", report["all_fit_shared"])
     return report
 
 
