@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import collections
 import glob
+import inspect
 import json
 import os
 import re
@@ -42,6 +43,8 @@ from benchmarks.maze_sweep import _write, device_info
 
 
 H100_SHARED_BYTES = 227 * 1024  # the most shared memory one block may opt into on sm_90
+_DEFAULT_WARPS_STAGES = tuple(inspect.signature(fused.conv_group_norm_mish).parameters[k].default
+                              for k in ("num_warps", "num_stages"))
 
 
 def triton_modules(fn, *args) -> list[str]:
@@ -98,7 +101,7 @@ def main(argv=None) -> dict:
                     help="compile under the first N conv_kernels settings (default: the kernel's defaults)")
     ap.add_argument("--out", type=Path, default=Path("results/triton_offline"))
     args = ap.parse_args(argv)
-    # (rows aim, channels aim, block_k, num_warps, num_stages); None: conv_group_norm_mish's defaults
+    # (rows aim, channels aim, block_k, num_warps, num_stages), or None: the kernel's own choice
     settings = CONFIGS[:args.configs] if args.configs else [None]
     import triton
 
@@ -112,8 +115,11 @@ def main(argv=None) -> dict:
             shapes += [s((res, c), dt), s((c,), dt)] if res else []
 
             for setting in settings:
-                rows_aim, cols_aim, bk, nw, ns = setting or (64, 64, None, 4, 2)
-                tile = fused.conv_tile(b, t, c, 8, rows_aim, cols_aim)
+                if setting:
+                    rows_aim, cols_aim, bk, nw, ns = setting
+                    tile = fused.conv_tile(b, t, c, 8, rows_aim, cols_aim)
+                else:  # what conv_group_norm_mish picks by itself
+                    tile, bk, nw, ns = fused.conv_tile(b, t, c, 8), None, *_DEFAULT_WARPS_STAGES
 
                 def f(x, w, bias, gamma, beta, *e, film=film, res=res, tile=tile, bk=bk, nw=nw, ns=ns):
                     e, kw = list(e), {}
