@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import glob
 import inspect
 import json
@@ -93,6 +94,18 @@ def compile_sm90(ttir: str, num_warps: int, num_stages: int) -> dict:
             "registers": int(regs.group(1)) if regs else None, "spill_bytes": int(spill.group(1)) if spill else 0}
 
 
+def _conv_block(x, w, bias, gamma, beta, *extra, film, res, **setting):
+    """One conv block of the U-Net: ``extra`` is ``[film] [residual] [residual kernel, bias]``."""
+    extra, kw = list(extra), {}
+    if film:
+        kw["film"] = extra.pop(0)
+    if res is not None:
+        kw["residual"] = extra.pop(0)
+    if res:
+        kw["residual_kernel"], kw["residual_bias"] = extra
+    return fused.conv_group_norm_mish(x, w, bias, gamma, beta, 8, **kw, **setting)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=32)
@@ -107,37 +120,26 @@ def main(argv=None) -> dict:
 
     s, b, rows = jax.ShapeDtypeStruct, args.batch, []
     for dtype in args.dtypes.split(","):
+        dt = jnp.dtype(dtype)
         for (t, c_in, c, film, res), n in collections.Counter(unet_convs()).items():
-            dt = jnp.dtype(dtype)
             shapes = [s((b, t, c_in), dt), s((5, c_in, c), dt), s((c,), dt), s((c,), jnp.float32), s((c,), jnp.float32)]
             shapes += [s((b, 2 * c), dt)] if film else []
             shapes += [] if res is None else [s((b, t, res or c), dt)]
             shapes += [s((res, c), dt), s((c,), dt)] if res else []
-
             for setting in settings:
                 if setting:
                     rows_aim, cols_aim, bk, nw, ns = setting
                     tile = fused.conv_tile(b, t, c, 8, rows_aim, cols_aim)
                 else:  # what conv_group_norm_mish picks by itself
                     tile, bk, nw, ns = fused.conv_tile(b, t, c, 8), None, *_DEFAULT_WARPS_STAGES
-
-                def f(x, w, bias, gamma, beta, *e, film=film, res=res, tile=tile, bk=bk, nw=nw, ns=ns):
-                    e, kw = list(e), {}
-                    if film:
-                        kw["film"] = e.pop(0)
-                    if res is not None:
-                        kw["residual"] = e.pop(0)
-                    if res:
-                        kw["residual_kernel"], kw["residual_bias"] = e
-                    return fused.conv_group_norm_mish(x, w, bias, gamma, beta, 8, tile=tile, block_k=bk,
-                                                      num_warps=nw, num_stages=ns, **kw)
-
                 entry = {"dtype": dtype, "T": t, "C_in": c_in, "C": c, "film": film, "residual": res,
                          "count": n, "tile": tile}
                 if setting:
                     entry.update(block_k=bk, num_warps=nw, num_stages=ns)
+                block = functools.partial(_conv_block, film=film, res=res, tile=tile, block_k=bk,
+                                          num_warps=nw, num_stages=ns)
                 try:
-                    [ttir] = triton_modules(f, *shapes)
+                    [ttir] = triton_modules(block, *shapes)
                     entry.update(compile_sm90(ttir, num_warps=nw, num_stages=ns))
                 except Exception as e:  # report and go on: which shapes fail is the point
                     entry["error"] = f"{type(e).__name__}: {str(e)[:300]}"

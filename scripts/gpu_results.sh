@@ -28,14 +28,11 @@ for d in float32 bfloat16; do
   run profile_ss_pallas_$d python -m benchmarks.profile_steer --method ss --runs 3 --impl pallas --dtype $d \
     --out "$out/profile_ss_pallas_$d"
 done
-# The "fused" U-Net (one kernel per conv block, convolution inside) against "pallas", interleaved
-# twice on the same machine; its per-layer settings; B=3200; its profile.
-for r in 1 2; do
-  run latency_fused_$r python -m benchmarks.latency --dp none --policies paper_dp --methods pr,gd,ss --batches 1 \
-    --runs 10 --impls pallas,fused --dtypes float32,bfloat16 --out "$out/latency_fused_$r"
-done
-run conv_kernels python -m benchmarks.conv_kernels --out "$out/conv_kernels"
-run latency_fused_3200 python -m benchmarks.latency --dp none --policies paper_dp --methods ss --batches 100 --runs 5 \
-  --impls reference,pallas,fused --dtypes bfloat16 --out "$out/latency_fused_3200"
+# The "fused" U-Net (one kernel per conv block, convolution inside) against "pallas":
+# scripts/gpu_fused_ab.sh (SS bf16 interleaved twice, GPU kernel tests, per-layer settings,
+# B=3200), then PR/GD/SS in float32 and bf16, and its profile.
+run fused_ab bash scripts/gpu_fused_ab.sh "$out/fused_ab"
+run latency_fused python -m benchmarks.latency --dp none --policies paper_dp --methods pr,gd,ss --batches 1 \
+  --runs 10 --impls pallas,fused --dtypes float32,bfloat16 --out "$out/latency_fused"
 run profile_ss_fused_bfloat16 python -m benchmarks.profile_steer --method ss --runs 3 --impl fused --dtype bfloat16 \
   --out "$out/profile_ss_fused_bfloat16"

@@ -182,11 +182,20 @@ def _interpret() -> bool:
     return jax.default_backend() != "gpu"
 
 
+def _film_kind(film, batch: int, channels: int):
+    """How a kernel applies ``film``: ``"scale"`` ((B, 2C) ``[scale | shift]``), ``"shift"``
+    ((B, C)) or None; any other shape is refused."""
+    if film is None:
+        return None
+    if film.shape not in ((batch, channels), (batch, 2 * channels)):
+        raise ValueError(f"film must have shape ({batch}, {channels}) or ({batch}, {2 * channels}), got {film.shape}")
+    return "scale" if film.shape[-1] == 2 * channels else "shift"
+
+
 def _pallas(z, bias, gamma, beta, film, residual, residual_bias, groups, eps, taps, residual_tap):
     b, t, k, c = z.shape
     check_shapes(t, c, groups)
-    if film is not None and film.shape not in ((b, c), (b, 2 * c)):
-        raise ValueError(f"film must have shape ({b}, {c}) or ({b}, {2 * c}), got {film.shape}")
+    film_kind = _film_kind(film, b, c)
     if taps is not None and not 1 <= taps <= k:
         raise ValueError(f"taps must be in [1, {k}] for z of shape {z.shape}, got {taps}")
     if residual is not None:
@@ -197,8 +206,8 @@ def _pallas(z, bias, gamma, beta, film, residual, residual_bias, groups, eps, ta
     extra = [a for a in (film, residual, residual_bias) if a is not None]
     body = functools.partial(
         _kernel, horizon=t, taps=k if taps is None else taps, width=c // groups, channels=c, eps=eps,
-        film=None if film is None else "scale" if film.shape[-1] == 2 * c else "shift",
-        residual=residual is not None, residual_tap=residual_tap, residual_bias=residual_bias is not None)
+        film=film_kind, residual=residual is not None, residual_tap=residual_tap,
+        residual_bias=residual_bias is not None)
     return pl.pallas_call(
         body,
         out_shape=jax.ShapeDtypeStruct((b, t, c), z.dtype),
@@ -388,8 +397,7 @@ def _conv_pallas(x, kernel, bias, gamma, beta, film, residual, residual_kernel, 
     check_shapes(t, c, groups)
     if c_in_w != c_in or k % 2 == 0 or bias.shape != (c,):
         raise ValueError(f"kernel {kernel.shape} / bias {bias.shape} do not fit an odd-K conv of x {x.shape}")
-    if film is not None and film.shape not in ((b, c), (b, 2 * c)):
-        raise ValueError(f"film must have shape ({b}, {c}) or ({b}, {2 * c}), got {film.shape}")
+    film_kind = _film_kind(film, b, c)
     if residual is not None:
         c_r = residual.shape[-1]
         ok = residual.shape[:2] == (b, t) and (
@@ -409,6 +417,7 @@ def _conv_pallas(x, kernel, bias, gamma, beta, film, residual, residual_kernel, 
         film = None if film is None else jnp.pad(film, ((0, pad), (0, 0)))
         residual = None if residual is None else jnp.pad(residual, ((0, pad), (0, 0), (0, 0)))
     bp = b + pad
+    c_res = 0 if residual is None else residual.shape[-1]
     extra = [] if film is None else [film]
     kind = None
     if residual is not None:
@@ -421,10 +430,8 @@ def _conv_pallas(x, kernel, bias, gamma, beta, film, residual, residual_kernel, 
         extra.append(residual_bias)
     body = functools.partial(
         _conv_kernel, horizon=t, samples=samples, width=c // groups, gpp=gpp, c_in=c_in,
-        block_k=block_k or _block_k(c_in), eps=eps,
-        film=None if film is None else "scale" if film.shape[-1] == 2 * c else "shift",
-        residual=kind, c_res=0 if residual is None else residual.shape[-1],
-        res_block_k=_block_k(0 if residual is None else residual.shape[-1]))
+        block_k=block_k or _block_k(c_in), eps=eps, film=film_kind, residual=kind, c_res=c_res,
+        res_block_k=_block_k(c_res))
     out = pl.pallas_call(
         body,
         out_shape=jax.ShapeDtypeStruct((bp * t, c), x.dtype),
