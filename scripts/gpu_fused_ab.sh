@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The one open GPU question, in the order it matters, sized for one 10-minute command: is the
 # "fused" U-Net (one kernel per conv block) faster than "pallas" (GEMM + taps kernel) for SS at
-# B = 32 in bf16 on this GPU? Interleaved A/B twice on the same machine, then the fused kernel
+# B = 32 in bf16 on this GPU? A/B twice on the same machine, the second run in the reverse order
+# (so a warm-up or clock effect on whichever runs second shows as a swap), then the fused kernel
 # against XLA on the GPU itself (at highest matmul precision), the per-layer settings
 # (benchmarks.conv_kernels) and SS at B = 3200. Whatever finishes before a timeout is kept.
 # Usage: bash scripts/gpu_fused_ab.sh OUT_DIR   (logs and JSON: at most 8 files in OUT_DIR)
@@ -12,8 +13,9 @@ export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name --format=csv,noheader; date -u +%T
 ss="-m benchmarks.latency --dp none --policies paper_dp --methods ss --runs 10 --dtypes bfloat16"
 for r in 1 2; do
-  echo "== SS B=32, pallas then fused ($r) $(date -u +%T)"
-  python3 $ss --batches 1 --impls pallas,fused --out "$tmp/ab$r" > "$tmp/ab$r.log" 2>&1
+  order=$([ $r = 1 ] && echo pallas,fused || echo fused,pallas)
+  echo "== SS B=32, $order ($r) $(date -u +%T)"
+  python3 $ss --batches 1 --impls $order --out "$tmp/ab$r" > "$tmp/ab$r.log" 2>&1
   grep -E "\||rror" "$tmp/ab$r.log" | tail -6; cp "$tmp/ab$r/latency.json" "$out/latency_ab$r.json"
 done
 echo "== fused kernel vs XLA on this GPU $(date -u +%T)"

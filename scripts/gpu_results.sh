@@ -29,7 +29,7 @@ for d in float32 bfloat16; do
     --out "$out/profile_ss_pallas_$d"
 done
 # The "fused" U-Net (one kernel per conv block, convolution inside) against "pallas":
-# scripts/gpu_fused_ab.sh (SS bf16 interleaved twice, GPU kernel tests, per-layer settings,
+# scripts/gpu_fused_ab.sh (SS bf16 A/B twice, in both orders, GPU kernel tests, per-layer settings,
 # B=3200), then PR/GD/SS in float32 and bf16, and its profile.
 run fused_ab bash scripts/gpu_fused_ab.sh "$out/fused_ab"
 run latency_fused python -m benchmarks.latency --dp none --policies paper_dp --methods pr,gd,ss --batches 1 \
