@@ -4,7 +4,8 @@
 # B = 32 in bf16 on this GPU? A/B twice on the same machine, the second run in the reverse order
 # (so a warm-up or clock effect on whichever runs second shows as a swap), then the fused kernel
 # against XLA on the GPU itself (at highest matmul precision), the per-layer settings
-# (benchmarks.conv_kernels) and SS at B = 3200. Whatever finishes before a timeout is kept.
+# (benchmarks.conv_kernels) and SS at B = 3200. Every step has its own timeout, so one that
+# hangs cannot use up the command's 10 minutes, and whatever finishes is kept.
 # Usage: bash scripts/gpu_fused_ab.sh OUT_DIR   (logs and JSON: at most 8 files in OUT_DIR)
 set -uo pipefail
 out=${1:-results/gpu_fused_ab}; mkdir -p "$out"
@@ -15,8 +16,8 @@ ss="-m benchmarks.latency --dp none --policies paper_dp --methods ss --runs 10 -
 for r in 1 2; do
   order=$([ $r = 1 ] && echo pallas,fused || echo fused,pallas)
   echo "== SS B=32, $order ($r) $(date -u +%T)"
-  python3 $ss --batches 1 --impls $order --out "$tmp/ab$r" > "$tmp/ab$r.log" 2>&1
-  grep -E "\||rror" "$tmp/ab$r.log" | tail -6; cp "$tmp/ab$r/latency.json" "$out/latency_ab$r.json"
+  timeout 170 python3 $ss --batches 1 --impls $order --out "$tmp/ab$r" > "$tmp/ab$r.log" 2>&1
+  grep -E "\||rror" "$tmp/ab$r.log" | tail -6; cp "$tmp/ab$r/latency.json" "$out/latency_ab$r.json" 2>/dev/null
 done
 echo "== fused kernel vs XLA on this GPU $(date -u +%T)"
 JAX_DEFAULT_MATMUL_PRECISION=highest timeout 120 python3 -m pytest -q -x -p no:cacheprovider tests/test_fused.py \
