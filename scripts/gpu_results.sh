@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The commands behind the README's GPU tables (docs/results/*_h100.json), in one run on one GPU:
-# maze sweep and policy report on the shipped weights, steering latency (float32 and bf16, the
-# loop and the unrolled program; the reference vs pallas vs fused U-Net), and the kernel profiles.
+# maze sweep and policy report on the shipped weights, steering latency (float32 and bf16; the
+# reference vs pallas U-Net), and the kernel profiles.
 # Usage: bash scripts/gpu_results.sh OUT_DIR
 set -uo pipefail
 out=${1:-results/gpu}; mkdir -p "$out"
@@ -9,10 +9,6 @@ run() { local name=$1; shift; echo "== $name: $*"; "$@" > "$out/$name.log" 2>&1 
 run sweep python -m benchmarks.maze_sweep --out "$out/sweep"
 run policies python -m benchmarks.maze_policies --out "$out/policies"
 run latency python -m benchmarks.latency --dtypes float32,bfloat16 --out "$out/latency"
-run latency_unroll python -m benchmarks.latency --dp none --policies paper_dp --methods ss --batches 1 --unroll --runs 10 --out "$out/latency_unroll"
-XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN --xla_gpu_graph_min_graph_size=1" \
-  run latency_unroll_cmdbuf python -m benchmarks.latency --dp none --policies paper_dp --methods ss --batches 1 \
-  --dtypes float32,bfloat16 --unroll --runs 10 --out "$out/latency_unroll_cmdbuf"
 run profile_ss python -m benchmarks.profile_steer --method ss --runs 3 --out "$out/profile_ss"
 run profile_rs python -m benchmarks.profile_steer --method rs --runs 3 --out "$out/profile_rs"
 run profile_ss3200 python -m benchmarks.profile_steer --method ss --trials 100 --dtype bfloat16 --runs 3 --out "$out/profile_ss3200"
@@ -28,11 +24,3 @@ for d in float32 bfloat16; do
   run profile_ss_pallas_$d python -m benchmarks.profile_steer --method ss --runs 3 --impl pallas --dtype $d \
     --out "$out/profile_ss_pallas_$d"
 done
-# The "fused" U-Net (one kernel per conv block, convolution inside) against "pallas":
-# scripts/gpu_fused_ab.sh (SS bf16 A/B twice, in both orders, GPU kernel tests, per-layer settings,
-# B=3200), then PR/GD/SS in float32 and bf16, and its profile.
-run fused_ab bash scripts/gpu_fused_ab.sh "$out/fused_ab"
-run latency_fused python -m benchmarks.latency --dp none --policies paper_dp --methods pr,gd,ss --batches 1 \
-  --runs 10 --impls pallas,fused --dtypes float32,bfloat16 --out "$out/latency_fused"
-run profile_ss_fused_bfloat16 python -m benchmarks.profile_steer --method ss --runs 3 --impl fused --dtype bfloat16 \
-  --out "$out/profile_ss_fused_bfloat16"

@@ -50,17 +50,6 @@ def test_ss_lands_on_closest_mode_gd_spreads_between():
     assert dist_to_mode(gd).mean() > 3 * dist_to_mode(ss).mean()
 
 
-def test_unrolled_loops_equal_scanned():
-    s = sch.make_schedule(100, clip_sample=False)
-    ts = jnp.asarray(sch.inference_timesteps(100, 10))
-    init = jax.random.normal(jax.random.key(1), (8, 1, 2))
-    mcmc = jax.random.normal(jax.random.key(2), (10, 3, 8, 1, 2))
-    args = (_gmm_denoiser(s), objectives.point(TARGET), s, init, ts, jnp.full(10, 5.0), mcmc, 10)
-    a = jax.jit(lambda: samplers.sample(*args)[0])()
-    b = jax.jit(lambda: samplers.sample(*args, unroll=True)[0])()
-    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-
-
 def test_step_conditioned_denoiser_is_conditioned_once_before_the_loop():
     # Splitting ε at its timestep (here: ᾱ_t) changes nothing in the samples, and the sampler
     # evaluates condition(t) once, vmapped over all visited steps, not per pass.

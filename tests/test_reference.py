@@ -64,7 +64,7 @@ def _replay_noise(v, method):
 
 # The faster U-Nets must replay the traces too (Pallas runs interpreted on CPU: SS only, ~15 s).
 @pytest.mark.parametrize("impl, method", [("reference", m) for m in ("rs", "bi", "gd", "ss")]
-                         + [("gemm", "gd"), ("gemm", "ss"), ("pallas", "ss"), ("fused", "ss")])
+                         + [("gemm", "gd"), ("gemm", "ss"), ("pallas", "ss")])
 def test_sampler_traces_replay(dp_policy, dp_vectors, impl, method):
     v = dp_vectors
     policy = dataclasses.replace(dp_policy, unet_impl=impl)
@@ -82,7 +82,7 @@ def test_act_inference_replay(act_policy, act_vectors):
     assert rel_err(out.actions, v["infer_actions"]) <= 1e-4
 
 
-@pytest.mark.parametrize("impl", ["reference", "gemm", "pallas", "fused"])
+@pytest.mark.parametrize("impl", ["reference", "gemm", "pallas"])
 def test_bfloat16_unet_stays_close(dp_policy, dp_vectors, impl):
     # bf16 arithmetic (weights cast once per call): ~1e-2 of the float32 reference, not 1e-6.
     v = dp_vectors

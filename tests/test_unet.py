@@ -64,7 +64,7 @@ def test_forward_matches_reference():
     assert err <= 1e-4
 
 
-@pytest.mark.parametrize("impl", ["gemm", "pallas", "fused"])
+@pytest.mark.parametrize("impl", ["gemm", "pallas"])
 def test_fast_impls_match_reference(impl):
     # Same parameters, other arithmetic: convolutions as one GEMM per layer (+ one Pallas kernel
     # per conv block, interpreted on CPU); the output must still match the torch reference.
@@ -100,12 +100,9 @@ def _dots(module, variables, v):
 def test_bf16_gemm_impl_multiplies_into_float32():
     # impl="gemm" in bf16: every convolution's GEMM takes bf16 operands and returns float32 (the
     # product XLA:CPU runs on its bf16 matrix units), the Dense layers keep bf16 results; pallas
-    # keeps bf16 results throughout (its kernel accumulates the taps in float32). fused: every
-    # K=5 convolution (with its GroupNorm, Mish, FiLM, residual and 1x1 residual conv) is one
-    # kernel, and the XLA products left (Dense layers, down/up-sampling, the final 1x1 conv)
-    # keep bf16 results.
+    # keeps bf16 results throughout (its kernel accumulates the taps in float32).
     v = _vectors()
-    for impl in ("gemm", "pallas", "fused"):
+    for impl in ("gemm", "pallas"):
         module = _module().clone(impl=impl, dtype=jnp.bfloat16)
         variables = params_from_state_dict(_state_dict(), module)
         kernels = [leaf.shape for leaf in jax.tree_util.tree_leaves(variables["params"]) if leaf.ndim >= 2]
@@ -116,13 +113,9 @@ def test_bf16_gemm_impl_multiplies_into_float32():
         if impl == "gemm":
             assert (results.count("float32"), results.count("bfloat16")) == (n_conv, n_dense)
             assert calls == []
-        elif impl == "pallas":
+        else:
             assert "float32" not in results and len(results) >= n_dense + n_conv // 2
             assert calls == ["taps_group_norm_mish"] * n_k5
-        else:
-            assert calls == ["conv_group_norm_mish"] * n_k5
-            # the residual 1x1 convs run inside the kernels; the final one is an XLA product
-            assert results == ["bfloat16"] * (n_dense + n_conv - n_k5 - n_1x1 + 1)
 
 
 def test_gemm_weights_are_the_rearranged_kernels():
@@ -134,7 +127,7 @@ def test_gemm_weights_are_the_rearranged_kernels():
     variables = params_from_state_dict(_state_dict(), module)
     v = _vectors()
     args = (v["unet_x"], v["unet_t"], v["unet_global_cond"])
-    prepared = gemm_weights(module, variables, *args)
+    prepared = gemm_weights(module, variables)
     flat = jax.tree_util.tree_flatten_with_path(prepared["gemm_weights"])[0]
     # 2 res blocks per down level, 2 mid, 2 per up level (one level fewer): 2 convs each, + final;
     # one down- and one up-sampling conv per level but the last.
@@ -155,7 +148,15 @@ def test_gemm_weights_are_the_rearranged_kernels():
         assert w.shape == (c_in, k * c_out)
     out = jax.jit(module.apply)(prepared, *args)
     np.testing.assert_array_equal(out, jax.jit(module.apply)(variables, *args))
-    assert gemm_weights(_module(), variables, *args) is variables  # reference: nothing to prepare
+    assert gemm_weights(_module(), variables) is variables  # reference: nothing to prepare
+    # pallas: a width-changing block's 1x1 residual kernel rides along as a sixth tap of conv1
+    pallas = gemm_weights(module.clone(impl="pallas"), variables)["gemm_weights"]
+    for name, sub in variables["params"].items():
+        if "residual_conv" in sub:
+            k, c_in, c_out = sub["conv1"]["block_0"]["kernel"].shape
+            w = pallas[name]["conv1"]["block_0"]["w"]
+            assert w.shape == (c_in, (k + 1) * c_out)
+            np.testing.assert_array_equal(w[:, k * c_out:], sub["residual_conv"]["kernel"][0])
 
 
 def test_precomputed_films_give_the_same_eps():

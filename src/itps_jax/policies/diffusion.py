@@ -35,9 +35,9 @@ class DiffusionPolicy(NormalizedIO):
         ``"bfloat16"`` for speed on accelerators; parameters stay float32 either way.
       unet_impl: how the U-Net computes (static; same parameters): ``"reference"`` (XLA
         convolutions, two-pass GroupNorm: the published arithmetic), ``"gemm"`` (convolutions
-        as single matrix products, one-pass GroupNorm), ``"pallas"`` (the GEMMs plus one fused
-        GPU kernel per conv block; inference-fast, interpreted off GPUs) or ``"fused"`` (each
-        conv block, convolution included, one GPU kernel; not yet timed on a GPU). See
+        as single matrix products, one-pass GroupNorm), or ``"pallas"`` (the GEMMs plus
+        one Pallas GPU kernel per conv block's GroupNorm chain; fastest at small batch on a GPU,
+        interpreted off GPUs). See
         :class:`~itps_jax.policies.unet.ConditionalUnet1D`.
     """
 
@@ -89,10 +89,7 @@ class DiffusionPolicy(NormalizedIO):
         unet, params = self.unet, self.params
         if unet.dtype != jnp.float32:  # cast once here, not once per layer per evaluation
             params = jax.tree.map(lambda p: p.astype(unet.dtype), params)
-        if unet.impl != "reference":  # GEMM-layout weights once, not per evaluation
-            b = global_cond.shape[0]
-            x0 = jnp.zeros((b, self.horizon, self.config.action_dim), global_cond.dtype)
-            params = gemm_weights(unet, params, x0, jnp.zeros((b,), jnp.int32), global_cond)
+        params = gemm_weights(unet, params)  # GEMM-layout weights once, not per evaluation
 
         def condition(t):  # every residual block's FiLM vector: depends on t and obs only
             tt = jnp.broadcast_to(jnp.asarray(t), global_cond.shape[:1])

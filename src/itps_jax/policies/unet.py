@@ -24,8 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from itps_jax.policies import fused
-from itps_jax.policies.fused import mish as _mish
+from itps_jax.policies import conv_ops
+from itps_jax.policies.conv_ops import mish as _mish
+from itps_jax.policies.pallas_group_norm import taps_group_norm_mish
 
 __all__ = ["IMPLS", "ConditionalUnet1D", "gemm_weights", "params_from_state_dict", "params_to_state_dict"]
 
@@ -48,7 +49,7 @@ def _sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
     return jnp.concatenate([jnp.sin(emb), jnp.cos(emb)], axis=-1)
 
 
-IMPLS = ("reference", "gemm", "pallas", "fused")
+IMPLS = ("reference", "gemm", "pallas")
 
 
 class _Conv1d(nn.Module):
@@ -88,9 +89,9 @@ class _Conv1d(nn.Module):
             if not taps or extra.shape != (c_in, self.features):
                 raise ValueError(f"extra must be a ({c_in}, {self.features}) matrix, with taps=True")
             kernel = jnp.concatenate([kernel, extra.astype(self.dtype)[None]], 0)
-        w = _prepared(self, lambda: fused.taps_side_by_side(kernel))
+        w = _prepared(self, lambda: conv_ops.taps_side_by_side(kernel))
         z = _gemm(self, x.reshape(batch * horizon, c_in), w).reshape(batch, horizon, -1, self.features)
-        return (z, bias) if taps else fused.shifted_sum(z) + bias
+        return (z, bias) if taps else conv_ops.shifted_sum(z) + bias
 
 
 def _gemm(module: nn.Module, x: jax.Array, w: jax.Array) -> jax.Array:
@@ -128,11 +129,18 @@ def _prepared(module: nn.Module, rearrange) -> jax.Array:
 
     The rearrangement is a transpose, i.e. a kernel launch per layer per evaluation if left
     inside a sampler's loop (XLA does not hoist it); :func:`gemm_weights` computes the whole
-    collection once, outside.
+    collection once, outside, and without it the layer rearranges its own kernel.
     """
-    if module.is_mutable_collection("gemm_weights") or module.has_variable("gemm_weights", "w"):
-        return module.variable("gemm_weights", "w", rearrange).value
+    if module.has_variable("gemm_weights", "w"):
+        return module.get_variable("gemm_weights", "w")
     return rearrange()
+
+
+def _pair_weight(kernel: jax.Array) -> jax.Array:
+    """A (3, C_in, C) strided kernel as ``[[W_1, 0], [W_2, W_0]]`` for input pairs ``[x_2t | x_2t+1]``."""
+    zero = jnp.zeros_like(kernel[0])
+    return jnp.concatenate([jnp.concatenate([kernel[1], zero], 1),
+                            jnp.concatenate([kernel[2], kernel[0]], 1)], 0)
 
 
 class _Downsample1d(nn.Module):
@@ -157,28 +165,50 @@ class _Downsample1d(nn.Module):
                 x, kernel, (2,), [(1, 1)], dimension_numbers=("NWC", "WIO", "NWC"))
             return y + bias
 
-        def pair_weight():
-            zero = jnp.zeros_like(kernel[0])
-            return jnp.concatenate([jnp.concatenate([kernel[1], zero], 1),
-                                    jnp.concatenate([kernel[2], kernel[0]], 1)], 0)
-
         b, t = x.shape[:2]
-        p = _gemm(self, x.reshape(b * (t // 2), 2 * c_in), _prepared(self, pair_weight))
+        p = _gemm(self, x.reshape(b * (t // 2), 2 * c_in), _prepared(self, lambda: _pair_weight(kernel)))
         p = p.reshape(b, t // 2, 2, self.features)
-        return p[:, :, 0] + fused.shift_time(p[:, :, 1], 1) + bias
+        return p[:, :, 0] + conv_ops.shift_time(p[:, :, 1], 1) + bias
 
 
-def gemm_weights(module: "ConditionalUnet1D", variables: dict, x, timestep, global_cond) -> dict:
+_RESIDUAL_BLOCK_RE = re.compile(r"^(down_modules_\d+_[01]|mid_modules_\d+|up_modules_\d+_[01])$")
+
+
+def gemm_weights(module: "ConditionalUnet1D", variables: dict) -> dict:
     """``variables`` plus the ``"gemm_weights"`` collection for a ``"gemm"``/``"pallas"`` module.
 
-    Pass the result to ``module.apply`` in place of ``variables`` to read the GEMM-layout weights
-    instead of rearranging them on every call. Only the shapes of the inputs matter; the forward
-    pass this traces is dead code and compiles away.
+    The one-time weight preparation, as an explicit pure function of the parameters: every K-tap
+    convolution's kernel side by side (``[W_0 | … | W_{K-1}]``; for ``"pallas"`` a width-changing
+    residual block's 1×1 residual kernel rides along as one more tap of its first convolution),
+    the strided down-sampling kernels as pair weights and the transposed up-sampling kernels side
+    by side, in the module's compute dtype. Pass the result to ``module.apply`` in place of
+    ``variables``; a ``"reference"`` module needs nothing and gets ``variables`` back.
+
+    Example:
+      >>> prepared = gemm_weights(unet.clone(impl="gemm"), variables)  # doctest: +SKIP
     """
     if module.impl == "reference":
         return variables
-    _, extra = module.apply(variables, x, timestep, global_cond, mutable=["gemm_weights"])
-    return {**variables, **extra}
+    dt = module.dtype
+    params = variables["params"]
+    out: dict = {}
+    for name, sub in params.items():
+        if _RESIDUAL_BLOCK_RE.match(name):
+            entry = {}
+            for conv in ("conv1", "conv2"):
+                kernel = jnp.asarray(sub[conv]["block_0"]["kernel"]).astype(dt)
+                if conv == "conv1" and module.impl == "pallas" and "residual_conv" in sub:
+                    extra = jnp.asarray(sub["residual_conv"]["kernel"][0]).astype(dt)
+                    kernel = jnp.concatenate([kernel, extra[None]], 0)
+                entry[conv] = {"block_0": {"w": conv_ops.taps_side_by_side(kernel)}}
+            out[name] = entry
+        elif re.match(r"^down_modules_\d+_2$", name):
+            out[name] = {"w": _pair_weight(jnp.asarray(sub["kernel"]).astype(dt))}
+        elif _UPSAMPLE_RE.match(name):
+            out[name] = {"w": conv_ops.taps_side_by_side(jnp.asarray(sub["kernel"]).astype(dt))}
+        elif name == "final_conv_0":
+            out[name] = {"block_0": {"w": conv_ops.taps_side_by_side(jnp.asarray(sub["block_0"]["kernel"]).astype(dt))}}
+    return {**variables, "gemm_weights": out}
 
 
 def _group_norm_one_pass(x: jax.Array, scale: jax.Array, bias: jax.Array, groups: int, eps: float):
@@ -224,29 +254,18 @@ class _Conv1dBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, film=None, residual=None, residual_bias=None,
-                 residual_tap=None, extra=None, residual_kernel=None):
+                 residual_tap=None, extra=None):
         """``film``: (B, 2C) ``[scale | shift]`` or (B, C) shift; ``residual (+ residual_bias)``.
 
         ``"pallas"`` only: ``residual_tap`` reads the residual as that tap of a ``(B, T, K', C)``
         GEMM output; ``extra`` (C_in, C) is multiplied in the convolution's GEMM too and the
-        block then returns ``(y, Z)``, ``Z``'s last tap being ``x @ extra``. ``"fused"`` only:
-        ``residual_kernel`` (C_r, C) makes the residual ``residual @ residual_kernel`` (a 1×1
-        convolution), applied inside the block's kernel.
+        block then returns ``(y, Z)``, ``Z``'s last tap being ``x @ extra``.
         """
-        if self.impl == "fused":
-            kernel, bias = _ConvParams(self.features, self.kernel_size, name="block_0")(x.shape[-1])
-            gamma, beta = _GroupNorm(self.n_groups, 1e-5, self.dtype, name="block_1").affine(self.features)
-            d = self.dtype
-            return fused.conv_group_norm_mish(x.astype(d), kernel.astype(d), bias.astype(d), gamma, beta,
-                                              self.n_groups, 1e-5, film, residual, residual_kernel,
-                                              residual_bias)
-        if residual_kernel is not None:
-            raise ValueError("residual_kernel is for impl='fused'")
         conv = _Conv1d(self.features, self.kernel_size, self.impl, self.dtype, name="block_0")
         if self.impl == "pallas":
             z, bias = conv(x, taps=True, extra=extra)
             gamma, beta = _GroupNorm(self.n_groups, 1e-5, self.dtype, name="block_1").affine(self.features)
-            y = fused.taps_group_norm_mish(z, bias, gamma, beta, self.n_groups, 1e-5, film, residual,
+            y = taps_group_norm_mish(z, bias, gamma, beta, self.n_groups, 1e-5, film, residual,
                                            residual_bias, taps=self.kernel_size, residual_tap=residual_tap)
             return y if extra is None else (y, z)
         if residual_tap is not None or extra is not None:
@@ -264,7 +283,7 @@ class _Conv1dBlock(nn.Module):
             )(x)
         else:
             x = _GroupNorm(self.n_groups, 1e-5, self.dtype, name="block_1")(x)
-        return fused.film_and_residual(_mish(x), film, residual, residual_bias)
+        return conv_ops.film_and_residual(_mish(x), film, residual, residual_bias)
 
 
 class _ConditionalResidualBlock1D(nn.Module):
@@ -292,17 +311,13 @@ class _ConditionalResidualBlock1D(nn.Module):
             film = nn.Dense(cond_channels, dtype=self.dtype, name="cond_encoder_1")(_mish(cond))
         if x is None:
             return film
-        if x.shape[-1] != self.features and self.impl in ("pallas", "fused"):
-            # The 1x1 residual convolution gets no GEMM of its own: "pallas" multiplies it in
-            # conv1's GEMM as a sixth tap, which conv2's kernel reads in place (no sliced
-            # copies); "fused" has conv2's kernel apply it.
+        if x.shape[-1] != self.features and self.impl == "pallas":
+            # The 1x1 residual convolution gets no GEMM of its own: it is multiplied in conv1's
+            # GEMM as a sixth tap, which conv2's kernel reads in place (no sliced copies).
             kernel, bias = _ConvParams(self.features, 1, name="residual_conv")(x.shape[-1])
-            bias = bias.astype(self.dtype)
-            if self.impl == "pallas":
-                out, z = block(name="conv1")(x, film=film, extra=kernel[0])
-                return block(name="conv2")(out, residual=z, residual_bias=bias, residual_tap=self.kernel_size)
-            out = block(name="conv1")(x, film=film)
-            return block(name="conv2")(out, residual=x, residual_kernel=kernel[0], residual_bias=bias)
+            out, z = block(name="conv1")(x, film=film, extra=kernel[0])
+            return block(name="conv2")(out, residual=z, residual_bias=bias.astype(self.dtype),
+                                       residual_tap=self.kernel_size)
         out = block(name="conv1")(x, film=film)
         residual = x
         if x.shape[-1] != self.features:
@@ -334,10 +349,10 @@ class _ConvTranspose1d(nn.Module):
             # y_2t = x_t W_1 + x_t-1 W_3 and y_2t+1 = x_t W_2 + x_t+1 W_0: one GEMM for all four
             # taps, then an interleave.
             b, t = x.shape[:2]
-            w = _prepared(self, lambda: fused.taps_side_by_side(kernel))
+            w = _prepared(self, lambda: conv_ops.taps_side_by_side(kernel))
             z = _gemm(self, x.reshape(b * t, in_features), w).reshape(b, t, 4, self.features)
-            even = z[:, :, 1] + fused.shift_time(z[:, :, 3], 1)
-            odd = z[:, :, 2] + fused.shift_time(z[:, :, 0], -1)
+            even = z[:, :, 1] + conv_ops.shift_time(z[:, :, 3], 1)
+            odd = z[:, :, 2] + conv_ops.shift_time(z[:, :, 0], -1)
             return jnp.stack([even, odd], 2).reshape(b, 2 * t, self.features) + bias
         pad = self.kernel_size - 1 - self.padding
         y = jax.lax.conv_general_dilated(
@@ -372,13 +387,10 @@ class ConditionalUnet1D(nn.Module):
             with bfloat16 only the GEMM operands are rounded (products and elementwise math in
             float32), the fastest choice on CPUs with bf16 matrix units (see ``_gemm``);
             ``"pallas"`` — the same GEMMs, each followed by one Pallas kernel doing the shifted
-            sum, bias, two-pass GroupNorm, Mish and FiLM/residual (:mod:`itps_jax.policies.fused`;
-            needs a power-of-two horizon and channels per group; interpreted, slowly, off GPUs);
-            ``"fused"`` — each K=5 convolution block (taps, GroupNorm, Mish, FiLM, residual and
-            1×1 residual convolution) as a single Pallas kernel with no XLA GEMM
-            (:func:`itps_jax.policies.fused.conv_group_norm_mish`; same constraints; new, its
-            GPU speed against ``"pallas"`` is not yet measured).
-            All four replay the published sampler traces to ~1e-6 in float32.
+            sum, bias, two-pass GroupNorm, Mish and FiLM/residual
+            (:mod:`itps_jax.policies.pallas_group_norm`; needs a power-of-two horizon and channels
+            per group; interpreted, slowly, off GPUs).
+            All three replay the published sampler traces to ~1e-6 in float32.
     """
 
     action_dim: int

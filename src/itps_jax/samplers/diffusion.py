@@ -83,7 +83,6 @@ def build_kernel(
     objective: Optional[Objective],
     schedule: sch.Schedule,
     scheduler: str = "ddim",
-    unroll: bool = False,
 ):
     """Returns ``step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise, cond) -> (x, StepInfo)``.
 
@@ -105,7 +104,7 @@ def build_kernel(
         if cond is None:
             cond = split.condition(t)
         x, _ = jax.lax.scan(lambda y, n: (mcmc_pass(y, n, t, cond, guide_ratio), None), x,
-                            mcmc_noise, unroll=bool(unroll))
+                            mcmc_noise)
         eps, cost = guided_eps(split.eps, objective, x, cond, guide_ratio)
         if scheduler == "ddim":
             out = sch.ddim_step(schedule, eps, x, t, prev_t)
@@ -130,7 +129,6 @@ def sample(
     scheduler: str = "ddim",
     step_noise: Optional[jax.Array] = None,
     guide_final_step: bool = False,
-    unroll: bool = False,
 ):
     """Runs the reverse loop from ``init`` over ``timesteps`` in one ``lax.scan``.
 
@@ -148,8 +146,6 @@ def sample(
       step_noise: ``(S, B, H, D)`` draws for the DDPM steps (unused by DDIM).
       guide_final_step: whether β applies at t = 0. The published code guides only while
         t > 0 (its GD and SS traces replay only so); SS's inner passes still run at t = 0.
-      unroll: unroll the step and MCMC loops into straight-line code (longer compile; lets
-        XLA schedule across steps, which matters at small batch on a GPU).
 
     Returns:
       ``(final sample, StepInfo stacked over steps)``.
@@ -162,7 +158,7 @@ def sample(
       >>> x.shape, info.cost.shape
       ((2, 8, 2), (10, 2))
     """
-    step = build_kernel(denoiser, objective, schedule, scheduler, unroll)
+    step = build_kernel(denoiser, objective, schedule, scheduler)
     timesteps = jnp.asarray(timesteps, jnp.int32)
     if step_noise is None:
         step_noise = jnp.zeros(timesteps.shape[0], init.dtype)  # a placeholder the DDIM step ignores
@@ -177,7 +173,7 @@ def sample(
         t, prev_t, beta, mn, sn, cond = inp
         return step(x, t, prev_t, beta, mn, sn, cond)
 
-    return jax.lax.scan(body, init, xs, unroll=bool(unroll))
+    return jax.lax.scan(body, init, xs)
 
 
 def biased_init(target: jax.Array, noise: jax.Array, noise_std: float = 0.5) -> jax.Array:
