@@ -1,6 +1,6 @@
 """Steering latency per method: one trial (B = 32) and 100 trials x 32 (B = 3200) in one call.
 
-Times the same compiled programs the sweep runs (:class:`benchmarks.maze_sweep.Program`,
+Times the same compiled programs the sweep runs (:class:`benchmarks.runner.Program`,
 ``jit(vmap(build_steer(...)))`` over trials) on whatever device JAX sees, for
 
 * ``paper_dp``: the paper's DP size (U-Net down_dims 128/256/512, horizon 64, step embedding 128)
@@ -31,9 +31,9 @@ from tqdm import tqdm
 
 import itps_jax
 from itps_jax.policies.unet import IMPLS
-from benchmarks.maze_sweep import (_MAZE_MIN_MAX, DEFAULT_BETA, Program, _random_variables, _write,
-                                   device_info)
-from envs.maze2d.trials import DEFAULT_PATH, load_trials
+from benchmarks.runner import Program, device_info, random_variables, write_text
+from benchmarks.sweep import DEFAULT_BETA
+from envs.maze2d import SCENE as MAZE
 
 __all__ = ["PUBLISHED", "paper_dp", "time_program", "markdown", "main"]
 
@@ -53,9 +53,10 @@ def paper_dp(seed: int = 0):
     cfg = DiffusionConfig(horizon=64, n_action_steps=63, down_dims=(128, 256, 512), diffusion_step_embed_dim=128,
                           noise_scheduler_type="DDIM", num_inference_steps=10)
     shell = DiffusionPolicy(params=None, stats=None, config=cfg)
-    params = _random_variables(shell.unet.init, jax.random.key(seed), jnp.zeros((1, 64, 2)),
+    params = random_variables(shell.unet.init, jax.random.key(seed), jnp.zeros((1, 64, 2)),
                                jnp.zeros((1,), jnp.int32), jnp.zeros((1, cfg.global_cond_dim)))
-    stats = {k: {n: jnp.asarray(v) for n, v in _MAZE_MIN_MAX.items()}
+    lo, hi = MAZE.bounds
+    stats = {k: {"min": jnp.asarray(lo), "max": jnp.asarray(hi)}
              for k in ("observation.state", "observation.environment_state", "action")}
     return DiffusionPolicy(params=params, stats=stats, config=cfg)
 
@@ -111,12 +112,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--methods", default=None, help="comma list (default: all six; --quick: pr,gd,ss)")
     ap.add_argument("--batches", default=None, help="trials per call x 32, e.g. '1,100' (default 1,100; --quick 1)")
     ap.add_argument("--runs", type=int, default=None, help="timed calls (default 5; --quick 3)")
-    ap.add_argument("--trials", type=Path, default=DEFAULT_PATH)
+    ap.add_argument("--trials", type=Path, default=MAZE.default_trials)
     ap.add_argument("--dtypes", default="float32",
                     help="U-Net compute dtypes to time, e.g. 'float32,bfloat16' (params stay float32)")
     ap.add_argument("--impls", default="reference",
                     help="U-Net implementations to time, e.g. 'reference,gemm' (see ConditionalUnet1D.impl)")
-    ap.add_argument("--unroll", action="store_true", help="unroll the denoising and MCMC loops")
     args = ap.parse_args(argv)
     bad = [i for i in args.impls.split(",") if i not in IMPLS]
     if bad:
@@ -127,7 +127,7 @@ def main(argv=None) -> dict:
     methods = args.methods.split(",") if args.methods else list(QUICK_METHODS if args.quick else METHODS)
     n_list = [int(x) for x in (args.batches or ("1" if args.quick else "1,100")).split(",")]
     runs = args.runs or (3 if args.quick else 5)
-    trials = load_trials(args.trials)
+    trials = MAZE.load_trials(args.trials)
     policies = {}
     for name in args.policies.split(","):
         if name == "paper_dp":
@@ -152,7 +152,7 @@ def main(argv=None) -> dict:
         for m in tqdm(methods, desc=pol_name, unit="method"):
             results[pol_name][m] = {}
             for n in n_list:
-                prog = Program(policy, m, trials[:n], batch_size=32, unroll=args.unroll)
+                prog = Program(MAZE, policy, m, trials[:n], batch_size=32)
                 results[pol_name][m][32 * n] = time_program(prog, n, runs)
                 del prog  # frees the compiled executable before the next shape
 
@@ -161,8 +161,8 @@ def main(argv=None) -> dict:
               "ss_mcmc_steps": 4, "beta": DEFAULT_BETA, "results": results,
               "published_ms": {d: {str(b): v for b, v in x.items()} for d, x in PUBLISHED.items()}}
     args.out.mkdir(parents=True, exist_ok=True)
-    _write(args.out / "latency.md", table + "\n")
-    _write(args.out / "latency.json", json.dumps(report, indent=2) + "\n")
+    write_text(args.out / "latency.md", table + "\n")
+    write_text(args.out / "latency.json", json.dumps(report, indent=2) + "\n")
     print(table)
     return report
 

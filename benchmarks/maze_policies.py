@@ -26,8 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.maze_sweep import (Program, _draw_maze, _draw_samples, _plt, _write, device_info,
-                                   load_policies, tiny_policies, _CI_COMPILER_OPTIONS)
+from benchmarks.plots import pyplot
+from benchmarks.runner import CI_COMPILER_OPTIONS, Program, device_info, load_policies, tiny_policies, write_text
+from envs.maze2d import SCENE as MAZE
 from envs.maze2d import metrics
 from envs.maze2d.scene import MAZE2D_LARGE, free_cells
 from envs.maze2d.trials import Trial
@@ -65,18 +66,17 @@ def end_cells(actions: np.ndarray, grid: np.ndarray = MAZE2D_LARGE) -> np.ndarra
 def _rs(policy, starts: np.ndarray, batch: int, seed: int, compiler_options=None) -> np.ndarray:
     # RS ignores the interaction; a one-point sketch at the start fills the fixed-shape slot.
     trials = [Trial(start=s, sketch=s[None]) for s in starts]
-    return Program(policy, "rs", trials, batch, seed=seed, compiler_options=compiler_options)()["actions"]
+    return Program(MAZE, policy, "rs", trials, batch, seed=seed, compiler_options=compiler_options)()["actions"]
 
 
 def plot_samples(samples: dict, starts: np.ndarray, path: Path, n_show: int = 6) -> None:
     """Policies (rows) x starts (columns) of unconditional samples."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(len(samples), n_show, figsize=(2.3 * n_show, 1.9 * len(samples) + 0.3), squeeze=False)
     for r, (name, acts) in enumerate(samples.items()):
         for c in range(n_show):
             ax = axes[r, c]
-            _draw_maze(ax)
-            _draw_samples(ax, acts[c], metrics.collides(acts[c]), np.ones(acts.shape[1]))
+            MAZE.draw(ax, None, acts[c], metrics.collides(acts[c]), np.ones(acts.shape[1]))
             ax.plot(starts[c, 1], starts[c, 0], "o", color="red", ms=5)
             if c == 0:
                 ax.set_ylabel(name.upper())
@@ -100,8 +100,9 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
 
     t_start = time.perf_counter()
-    policies = tiny_policies(args.seed) if args.tiny else load_policies(args.act, args.dp)
-    opts = _CI_COMPILER_OPTIONS if args.tiny else None
+    policies = (tiny_policies(MAZE, args.seed) if args.tiny
+                else load_policies({"act": args.act, "dp": args.dp}))
+    opts = CI_COMPILER_OPTIONS if args.tiny else None
     rng = np.random.default_rng(args.seed)
     starts, jstarts = random_starts(args.n_starts, rng), junction_starts(args.per_junction, rng)
     results, samples = {}, {}
@@ -129,8 +130,8 @@ def main(argv=None) -> dict:
     report = {**device_info(), "results": results, "n_starts": args.n_starts, "junction_starts": len(jstarts),
               "batch": args.batch, "seed": args.seed, "wall_s": round(time.perf_counter() - t_start, 3)}
     args.out.mkdir(parents=True, exist_ok=True)
-    _write(args.out / "policies.md", table)
-    _write(args.out / "policies.json", json.dumps(report, indent=2) + "\n")
+    write_text(args.out / "policies.md", table)
+    write_text(args.out / "policies.json", json.dumps(report, indent=2) + "\n")
     if samples:
         plot_samples(samples, starts, args.out / "samples.png", n_show=min(6, len(starts)))
     print(table)

@@ -1,7 +1,7 @@
 """Where a steering call's time goes: device kernels per call, their busy time, and the top kernels.
 
 Captures a ``jax.profiler`` trace of ``--runs`` calls of one compiled steering program (the same
-:class:`benchmarks.maze_sweep.Program` the sweep and ``benchmarks.latency`` run), reads the
+:class:`benchmarks.runner.Program` the sweep and ``benchmarks.latency`` run), reads the
 Perfetto JSON the profiler writes, and reports per call: wall time, the number of device kernel
 events, their summed duration ("busy"), the idle share (wall − busy: launch gaps, host syncs),
 and the kernels that take the most time, grouped by name. It also counts the kernels XLA
@@ -16,7 +16,7 @@ wall time.
 Usage::
 
     python -m benchmarks.profile_steer [--policy paper_dp|maze2d_dp|FOLDER] [--method ss] [--trials 1]
-                                       [--dtype float32] [--impl reference] [--unroll] [--out results/profile]
+                                       [--dtype float32] [--impl reference] [--out results/profile]
 """
 
 from __future__ import annotations
@@ -37,8 +37,9 @@ import numpy as np
 import itps_jax
 from itps_jax.policies.unet import IMPLS
 from benchmarks.latency import paper_dp
-from benchmarks.maze_sweep import DEFAULT_BETA, Program, _write, device_info
-from envs.maze2d.trials import DEFAULT_PATH, load_trials
+from benchmarks.runner import Program, device_info, write_text
+from benchmarks.sweep import DEFAULT_BETA
+from envs.maze2d import SCENE as MAZE
 
 __all__ = ["hlo_op_counts", "kernel_events", "summarize", "main"]
 
@@ -104,20 +105,18 @@ def main(argv=None) -> dict:
     ap.add_argument("--trials", type=int, default=1, help="trials per call (x 32 samples)")
     ap.add_argument("--dtype", default="float32")
     ap.add_argument("--impl", default="reference", choices=IMPLS, help="U-Net implementation (ConditionalUnet1D.impl)")
-    ap.add_argument("--unroll", action="store_true")
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--out", type=Path, default=Path("results/profile"))
     args = ap.parse_args(argv)
 
-    trials = load_trials(DEFAULT_PATH)
+    trials = MAZE.load_trials()
     if not 1 <= args.trials <= len(trials):
         ap.error(f"--trials must be in 1..{len(trials)} (the shipped trials), got {args.trials}")
     policy = paper_dp() if args.policy == "paper_dp" else itps_jax.load_pretrained(args.policy)
     policy = dataclasses.replace(policy, compute_dtype=args.dtype, unet_impl=args.impl)
-    prog = Program(policy, args.method, trials[:args.trials], batch_size=32,
-                   unroll=args.unroll)
+    prog = Program(MAZE, policy, args.method, trials[:args.trials], batch_size=32)
     fn = prog.compiled(args.trials)
-    fn_args = prog._args(np.arange(args.trials), DEFAULT_BETA.get(args.method, 0.0))
+    fn_args = prog.args(np.arange(args.trials), DEFAULT_BETA.get(args.method, 0.0))
     hlo = hlo_op_counts(fn.as_text())
     for _ in range(3):
         jax.block_until_ready(fn(*fn_args))
@@ -138,11 +137,11 @@ def main(argv=None) -> dict:
         summary = summarize(kernel_events(trace), args.runs)
     wall_ms = 1e3 * float(np.median(walls))
     report = {**device_info(), "policy": args.policy, "method": args.method, "batch": 32 * args.trials,
-              "dtype": args.dtype, "impl": args.impl, "unroll": args.unroll, "wall_ms_median": round(wall_ms, 3),
+              "dtype": args.dtype, "impl": args.impl, "wall_ms_median": round(wall_ms, 3),
               "hlo_op_counts": hlo, "trace_file": files[-1] if files else None, **summary}
     if summary.get("kernels_per_call"):
         report["idle_share"] = round(1 - summary["busy_ms_per_call"] / wall_ms, 3)
-    _write(args.out / "profile.json", json.dumps(report, indent=2) + "\n")
+    write_text(args.out / "profile.json", json.dumps(report, indent=2) + "\n")
     print(json.dumps({k: v for k, v in report.items() if k != "top"}, indent=2))
     for r in summary.get("top", []):
         print(f"{r['ms_per_call']:8.3f} ms  {r['count_per_call']:7.1f}x  {r['name']}")

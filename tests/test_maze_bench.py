@@ -3,6 +3,8 @@
 import json
 
 import numpy as np
+
+import itps_jax
 import pytest
 
 from envs.maze2d import metrics
@@ -27,8 +29,8 @@ def _sketch(n, wall_at=()):
 def test_resample_integer_indices():
     s = np.arange(3.0)[:, None] * [1, 1]
     # floor(linspace(0, 2, 5)) = 0 0 1 1 2: repeats points, never interpolates.
-    assert metrics.resample_sketch(s, 5)[:, 0].tolist() == [0, 0, 1, 1, 2]
-    assert metrics.resample_sketch(np.arange(5.0)[:, None], 3)[:, 0].tolist() == [0, 2, 4]
+    assert itps_jax.objectives.resample_sketch(s, 5)[:, 0].tolist() == [0, 0, 1, 1, 2]
+    assert itps_jax.objectives.resample_sketch(np.arange(5.0)[:, None], 3)[:, 0].tolist() == [0, 2, 4]
 
 
 def test_trial_metrics_hand_computed():
@@ -165,6 +167,21 @@ def test_quick_sweep_end_to_end_tiny(tmp_path):
     assert "| DP | Min L2" in table and "(0.10)" in table and "| ACT | Collision" in table
     assert [r["beta"] for r in report["beta_sweep"]["ss"]] == [0.0, 60.0, 150.0]
     assert json.loads((out / "results.json").read_text())["device"]
+    assert report["settings"]["quick"] is True
+
+
+def test_main_job_is_quick_on_a_cpu_and_full_elsewhere():
+    from argparse import Namespace
+
+    from benchmarks.sweep import run_mode
+
+    default = Namespace(quick=False, full=False)
+    assert run_mode(default, "cpu")[0] is True and "--full" in run_mode(default, "cpu")[1]
+    assert run_mode(default, "gpu")[0] is False and "--quick" in run_mode(default, "gpu")[1]
+    assert run_mode(Namespace(quick=False, full=True), "cpu")[0] is False
+    assert run_mode(Namespace(quick=True, full=False), "gpu")[0] is True
+    with pytest.raises(SystemExit):
+        run_mode(Namespace(quick=True, full=True), "cpu")
 
 
 def test_sweep_runs_the_dp_in_the_asked_arithmetic(tmp_path):
@@ -181,26 +198,29 @@ def test_sweep_runs_the_dp_in_the_asked_arithmetic(tmp_path):
 
 
 def test_default_chunk_splits_trials_on_cpus_only():
-    from benchmarks.maze_sweep import CPU_CHUNK, default_chunk
+    from benchmarks.runner import CPU_CHUNK, default_chunk
 
     assert default_chunk(None, "cpu") == CPU_CHUNK == 10
     assert default_chunk(None, "gpu") == 0  # all trials in one call
     assert default_chunk(0, "cpu") == 0 and default_chunk(5, "gpu") == 5
 
 
-def test_collision_by_sketch_splits_trials():
-    from benchmarks.maze_sweep import by_sketch_table, collision_by_sketch
+def test_collision_by_group_splits_trials():
+    from benchmarks.sweep import collision_by_group, group_table
 
     per = {"dp": {"ss": {"collision": np.array([0.5, 0.0, 0.25, 1.0])}}}
-    split = collision_by_sketch(per, np.array([True, False, True, False]))
+    crossing = np.array([True, False, True, False])
+    split = collision_by_group(per, {"crossing": crossing, "free": ~crossing})
     assert split == {"dp": {"ss": {"crossing": 0.375, "free": 0.5}}}
-    none = collision_by_sketch(per, np.zeros(4, bool))["dp"]["ss"]
+    empty = {"crossing": np.zeros(4, bool), "free": np.ones(4, bool)}
+    none = collision_by_group(per, empty)["dp"]["ss"]
     assert none["crossing"] is None and none["free"] == pytest.approx(0.4375)
-    assert "| DP | SS | - | 0.438 |" in by_sketch_table({"dp": {"ss": none}}, np.zeros(4, bool))
+    assert "| DP | SS | - | 0.438 |" in group_table({"dp": {"ss": none}}, empty)
 
 
 def test_paired_difference():
-    from benchmarks.maze_sweep import paired_difference, paired_findings, paired_table
+    from benchmarks.stats import paired_difference
+    from benchmarks.sweep import paired_findings, paired_table
 
     a, b = np.array([0.1, 0.0, 0.3, 0.2]), np.array([0.0, 0.0, 0.1, 0.2])
     r = paired_difference(a, b)

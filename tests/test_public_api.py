@@ -11,7 +11,8 @@ def test_all_names_exist_and_are_documented():
 
 def test_surface_is_small():
     assert set(itps_jax.__all__) == {
-        "ACTConfig", "ACTPolicy", "DiffusionConfig", "DiffusionPolicy", "METHODS", "Nudge", "Point",
-        "Sketch", "SteerOutput", "build_steer", "load_pretrained", "objectives", "prepare_interaction",
+        "ACTConfig", "ACTPolicy", "DEFAULTS", "DiffusionConfig", "DiffusionPolicy", "METHODS", "Nudge", "Point",
+        "Sketch", "SteerInfo", "SteerOutput", "build_steer", "held_obs_fn", "load_pretrained", "objectives",
+        "prepare_interaction",
         "samplers", "save_pretrained", "schedules", "shipped_policies", "steer",
     }

@@ -24,7 +24,9 @@ import jax
 import numpy as np
 
 import itps_jax
-from benchmarks import maze_sweep
+from benchmarks import runner
+from benchmarks.sweep import DEFAULT_BETA
+from envs.maze2d import SCENE
 from envs.maze2d.trials import load_trials
 from itps_jax.train import TrainConfig, checkpoint_template, dp_config, load_checkpoint, train
 
@@ -50,11 +52,11 @@ policy = itps_jax.load_pretrained(Path("tests/data/reference/dp_small"))
 trials = load_trials()[:5]
 outs = {}
 for name, d, chunk in (("multi", devs, 0), ("single", devs[:1], 0), ("single_chunk2", devs[:1], 2)):
-    prog = maze_sweep.Program(policy, "gd", trials, batch_size=2, num_inference_steps=4, seed=0, chunk=chunk,
-                              compiler_options=maze_sweep._CI_COMPILER_OPTIONS, devices=d)
-    outs[name] = prog(maze_sweep.DEFAULT_BETA["gd"])
-    report[f"sweep_{name}_call_sizes"] = sorted(prog._compiled)
-    args = prog._args(np.minimum(np.arange(prog.padded(5)), 4), 0.0)
+    prog = runner.Program(SCENE, policy, "gd", trials, batch_size=2, num_inference_steps=4, seed=0, chunk=chunk,
+                          compiler_options=runner.CI_COMPILER_OPTIONS, devices=d)
+    outs[name] = prog(DEFAULT_BETA["gd"])
+    report[f"sweep_{name}_call_sizes"] = sorted(prog.executables)
+    args = prog.args(np.minimum(np.arange(prog.padded(5)), 4), 0.0)
     report[f"sweep_{name}_input_devices"] = len(args[1].plan_target.sharding.device_set)
 assert outs["multi"]["actions"].shape == outs["single"]["actions"].shape == (5, 2, 63, 2)
 assert all(np.isfinite(v).all() for v in outs["multi"].values())

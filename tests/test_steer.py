@@ -67,7 +67,7 @@ def test_zero_guide_ratio_schedule_equals_rs(dp_policy):
 def test_no_recompile_for_new_sketch_obs_beta(dp_policy):
     kw = dict(key=jax.random.key(0), batch_size=2)
     it.steer(dp_policy, it.Sketch(SKETCH), "gd", obs=OBS, **kw)
-    fn = steer_mod._compiled("gd", 2, 1, 10, 50, 0.5, None)
+    fn = steer_mod._compiled("gd", 2, 1, 10, 50, 0.5, None, None)
     before = fn._cache_size()
     it.steer(dp_policy, it.Sketch(SKETCH[:7] + 0.5), "gd", obs={k: START + 1 for k in KEYS}, guide_ratio=3.0, **kw)
     it.steer(dp_policy, it.Point(np.array([2.0, 3.0])), "gd", obs=OBS, guide_ratio=np.linspace(0, 9, 10), **kw)
@@ -125,3 +125,111 @@ def test_bad_input_raises_clear_error(dp_policy, kwargs, exc, msg):
 def test_act_rejects_diffusion_methods(act_policy):
     with pytest.raises(ValueError, match="diffusion policy"):
         it.steer(act_policy, it.Sketch(SKETCH), "ss", obs={k: START[:1] for k in KEYS}, key=jax.random.key(0))
+
+
+# ------------------------------------------------------------------ no silent wrong results
+
+
+def test_a_diverged_sample_is_ranked_last_never_first(act_policy):
+    # One batch row's observation at 1e30 drives that sample to NaN: PR must not rank it first
+    # (its cost used to be 0), and the call says so.
+    obs = {k: np.broadcast_to(START[:1], (4, 1, 2)).copy() for k in KEYS}
+    obs[KEYS[0]][0] = 1e30
+    with pytest.warns(RuntimeWarning, match="1 of 4"):
+        out = it.steer(act_policy, it.Point(np.array([2.0, 3.0])), "pr", obs=obs, key=jax.random.key(0),
+                       batch_size=4)
+    finite = np.asarray(out.info.finite)
+    assert finite.tolist() == [True, True, True, False]
+    assert np.isinf(out.cost[-1]) and np.all(np.isfinite(out.cost[:-1]))
+    assert np.all(np.isfinite(out.actions[0])) and not np.all(np.isfinite(out.actions[-1]))
+
+
+@pytest.mark.parametrize("case", ["guide_ratio", "weights", "observation"])
+def test_an_all_diverged_batch_is_an_error(dp_policy, case):
+    import dataclasses
+
+    policy, kw = dp_policy, dict(obs=OBS)
+    if case == "guide_ratio":
+        kw["guide_ratio"] = 3e38  # finite in float32; the guided step overflows
+    elif case == "weights":
+        policy = dataclasses.replace(dp_policy, params=jax.tree.map(lambda p: p * np.nan, dp_policy.params))
+    else:
+        kw["obs"] = {k: np.full((2, 2), 1e38, np.float32) for k in KEYS}
+    with pytest.raises(FloatingPointError, match="all 2 steered trajectories"):
+        it.steer(policy, it.Sketch(SKETCH), "gd", key=jax.random.key(0), batch_size=2, **kw)
+
+
+def test_inputs_are_checked_in_the_dtype_the_program_computes_in(dp_policy):
+    kw = dict(obs=OBS, key=jax.random.key(0), batch_size=2)
+    with pytest.raises(ValueError, match="float32"):  # 1e39 is finite in float64, inf in float32
+        it.steer(dp_policy, it.Sketch(np.full((5, 2), 1e39)), "gd", **kw)
+    with pytest.raises(TypeError, match="complex"):
+        it.steer(dp_policy, it.Sketch(SKETCH + 0j), "gd", **kw)
+    with pytest.raises(TypeError, match="observation.state"):
+        it.steer(dp_policy, it.Sketch(SKETCH), "gd", key=jax.random.key(0), batch_size=2,
+                 obs={KEYS[0]: np.array([["a", "b"], ["c", "d"]]), KEYS[1]: START})
+    with pytest.raises(ValueError, match="does not take"):
+        it.steer(dp_policy, it.Sketch(SKETCH), "gd", key=jax.random.key(0), batch_size=2,
+                 obs={**OBS, "observation.image": START})
+    with pytest.raises(ValueError, match="does not draw"):
+        it.steer(dp_policy, it.Sketch(SKETCH), "rs", noise={"init": np.zeros((2, 64, 2)), "extra": 1}, **kw)
+
+
+def test_act_refuses_num_inference_steps(act_policy):
+    with pytest.raises(ValueError, match="ACT predicts its chunk in one pass"):
+        it.steer(act_policy, it.Sketch(SKETCH), "pr", obs={k: START[:1] for k in KEYS}, key=jax.random.key(0),
+                 num_inference_steps=5)
+
+
+@pytest.mark.parametrize("fixture", ["dp_policy", "act_policy"])
+def test_op_with_a_point_replans_from_the_point_not_from_zero(request, fixture):
+    # A Point as OP's correction moves the robot there: the plan is the policy's from the point
+    # (the same draws as RS observing the point), with the point spliced in front; it used to
+    # restart from the zero padding at (0, 0) whatever the observation.
+    policy = request.getfixturevalue(fixture)
+    n_obs = policy.config.n_obs_steps
+    p = np.array([2.0, 3.0], np.float32)
+    kw = dict(key=jax.random.key(3), batch_size=2)
+    op = it.steer(policy, it.Point(p), "op", obs={k: START[:n_obs] for k in KEYS}, **kw)
+    at_p = it.steer(policy, it.Point(p), "rs", obs={k: np.tile(p, (n_obs, 1)) for k in KEYS}, **kw)
+    at_0 = it.steer(policy, it.Point(p), "rs", obs={k: np.zeros((n_obs, 2)) for k in KEYS}, **kw)
+    np.testing.assert_allclose(op.actions[:, 0], np.tile(p, (2, 1)))
+    for row in np.asarray(op.plan):
+        assert min(np.abs(row - r).max() for r in np.asarray(at_p.plan)) < 1e-5
+        assert min(np.abs(row - r).max() for r in np.asarray(at_0.plan)) > 1e-3
+
+
+def test_an_interaction_can_constrain_the_first_action_dimensions(dp_policy):
+    # A 1-D point constrains x only: the cost is the mean |x_t - p| and y is free.
+    out = it.steer(dp_policy, it.Point(np.array([3.0])), "rs", obs=OBS, key=jax.random.key(2), batch_size=2)
+    want = np.abs(np.asarray(out.actions)[..., 0] - 3.0).mean(-1)
+    np.testing.assert_allclose(out.cost, want, rtol=1e-5)
+    gd = it.steer(dp_policy, it.Point(np.array([3.0])), "gd", obs=OBS, key=jax.random.key(2), batch_size=2)
+    assert float(gd.cost.mean()) < float(out.cost.mean())
+
+
+def test_a_user_objective_steers_ranks_and_is_reported(dp_policy):
+    # objective= replaces the interaction's L2: here "stay near y = 1" on the normalised plan.
+    target = dp_policy.normalize_action(np.array([0.0, 1.0], np.float32))[1]
+
+    def near_y(plan):
+        return jnp.mean(jnp.abs(plan[..., 1] - target), axis=-1)
+
+    kw = dict(obs=OBS, key=jax.random.key(4), batch_size=2)
+    rs = it.steer(dp_policy, None, "rs", objective=near_y, **kw)
+    gd = it.steer(dp_policy, None, "gd", objective=near_y, guide_ratio=20.0, **kw)
+    pr = it.steer(dp_policy, None, "pr", objective=near_y, **kw)
+    np.testing.assert_allclose(rs.cost, near_y(rs.plan), rtol=1e-6)
+    assert float(gd.cost.mean()) < float(rs.cost.mean())
+    assert np.all(np.diff(np.asarray(pr.cost)) >= 0)
+    assert gd.info.step_cost.shape == (10, 2) and float(jnp.abs(gd.info.step_cost).sum()) > 0
+    with pytest.raises(TypeError, match="objective"):
+        it.steer(dp_policy, it.Sketch(SKETCH), "gd", objective="smooth", **kw)
+
+
+def test_the_sampler_diagnostics_are_returned(dp_policy):
+    out = it.steer(dp_policy, it.Sketch(SKETCH), "ss", obs=OBS, key=jax.random.key(5), batch_size=2)
+    assert out.info.step_cost.shape == (10, 2) and out.info.clip_fraction.shape == (10,)
+    assert np.all(np.asarray(out.info.finite))
+    # the alignment cost of the entering sample falls as SS denoises toward the sketch
+    assert float(out.info.step_cost[-1].mean()) < float(out.info.step_cost[0].mean())

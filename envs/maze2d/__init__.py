@@ -16,7 +16,7 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 del mjx
 
-from envs.maze2d.collision import grid_collision, mjx_collision
+from envs.maze2d.collision import grid_collision, grid_rule, mjx_collision
 from envs.maze2d.scene import (AGENT_RADIUS, MAX_SPEED, MAZE2D_LARGE,
                                agent_geom_id, free_cells, is_wall_cell,
                                make_model, maze2d_mjcf, put_model, reset_data,
@@ -24,12 +24,14 @@ from envs.maze2d.scene import (AGENT_RADIUS, MAX_SPEED, MAZE2D_LARGE,
 
 __all__ = [
     "AGENT_RADIUS",
+    "SCENE",
     "MAX_SPEED",
     "MAZE2D_LARGE",
     "agent_geom_id",
     "free_cells",
     "generate_demos",
     "grid_collision",
+    "grid_rule",
     "is_wall_cell",
     "load_demos",
     "make_model",
@@ -43,6 +45,7 @@ __all__ = [
 ]
 
 _DEMOS = ("generate_demos", "load_demos", "save_demos")
+_LAZY = {"SCENE": "maze"}
 
 
 def __getattr__(name):
@@ -51,4 +54,7 @@ def __getattr__(name):
     if name in _DEMOS:
         from envs.maze2d import demos
         return getattr(demos, name)
+    if name in _LAZY:  # the scene imports itps_jax; plain physics users need not
+        from envs.maze2d import maze
+        return getattr(maze, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

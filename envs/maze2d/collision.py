@@ -28,16 +28,26 @@ from envs.maze2d.scene import (AGENT_RADIUS, MAZE2D_LARGE, _CULL_RADIUS_LIMIT,
                                agent_geom_id)
 
 
+def grid_rule(traj, grid=MAZE2D_LARGE, xp=np):
+    """The ITPS grid rule, per state: ``(..., T, 2)`` -> ``(..., T)`` bool.
+
+    A state collides when its rounded cell (half to even) is a wall, lies outside the grid, or
+    is not finite (a diverged sample is not a valid one). The one definition of the rule, for
+    host numpy (``xp=numpy``, the metrics) and traced JAX (``xp=jax.numpy``).
+    """
+    grid = xp.asarray(grid)
+    t = xp.asarray(traj)
+    finite = xp.isfinite(t).all(-1)
+    cell = xp.round(xp.where(xp.isfinite(t), t, 0.0))
+    hi = xp.asarray(grid.shape, cell.dtype) - 1
+    inside = ((cell >= 0) & (cell <= hi)).all(-1)
+    idx = xp.clip(cell, 0, hi).astype(xp.int32)
+    return (grid[idx[..., 0], idx[..., 1]] != 0) | ~inside | ~finite
+
+
 @jax.jit
 def _grid_collision(traj: jax.Array, grid: jax.Array) -> jax.Array:
-    rows, cols = grid.shape
-    cell = jnp.round(traj).astype(jnp.int32)
-    i, j = cell[..., 0], cell[..., 1]
-    inside = (i >= 0) & (i < rows) & (j >= 0) & (j < cols)
-    wall = grid[jnp.clip(i, 0, rows - 1), jnp.clip(j, 0, cols - 1)] != 0
-    # NaN/inf would round to an arbitrary index; treat them as collisions.
-    finite = jnp.isfinite(traj).all(-1)
-    return wall | ~inside | ~finite
+    return grid_rule(traj, grid, jnp)
 
 
 def grid_collision(

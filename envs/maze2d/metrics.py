@@ -22,54 +22,41 @@ from typing import Sequence
 
 import numpy as np
 
+from itps_jax.objectives import mean_l2, resample_sketch
+from itps_jax.steering import DEFAULTS
+from envs.maze2d.collision import grid_rule
 from envs.maze2d.scene import MAZE2D_LARGE
 
 __all__ = [
-    "PAPER_SCALE", "OP_CAP", "resample_sketch", "per_sample_l2", "collision_steps", "collides",
+    "PAPER_SCALE", "OP_CAP", "per_sample_l2", "collision_steps", "collides",
     "min_l2", "trial_metrics", "summarize", "first_collision", "op_start_index", "op_nudge",
 ]
 
 #: L2 in the paper's table is in maze units divided by this (the maze is 9 cells tall).
 PAPER_SCALE = 9.0
-#: OP looks at most this many sketch points ahead for its restart state.
-OP_CAP = 20
-
-
-def resample_sketch(sketch, length: int) -> np.ndarray:
-    """``(L, 2)`` -> ``(length, 2)`` by indices ``floor(linspace(0, L - 1, length))``.
-
-    Example:
-      >>> resample_sketch(np.arange(5.0)[:, None], 3)[:, 0].tolist()
-      [0.0, 2.0, 4.0]
-    """
-    s = np.asarray(sketch)
-    return s[np.linspace(0, s.shape[0] - 1, length).astype(np.int64)]
+#: OP looks at most this many sketch points ahead for its restart state (steer's ``op_steps``).
+OP_CAP = DEFAULTS["op_steps"]
 
 
 def per_sample_l2(actions, target) -> np.ndarray:
     """Mean over steps of the Euclidean distance, ``(..., B, T, D)`` vs ``(..., T, D)`` -> ``(..., B)``.
+
+    :func:`itps_jax.objectives.mean_l2` on host float64 arrays.
 
     Example:
       >>> per_sample_l2(np.ones((1, 2, 2)), np.zeros((2, 2))).round(4).tolist()
       [1.4142]
     """
     a, z = np.asarray(actions, np.float64), np.asarray(target, np.float64)
-    return np.linalg.norm(a - z[..., None, :, :], axis=-1).mean(-1)
+    return mean_l2(a, z[..., None, :, :], xp=np)
 
 
 def collision_steps(traj, grid: np.ndarray = MAZE2D_LARGE) -> np.ndarray:
-    """Per-state grid rule ``(..., T, 2)`` -> ``(..., T)`` bool: the rounded cell is a wall.
+    """Per-state grid rule ``(..., T, 2)`` -> ``(..., T)`` bool (:func:`envs.maze2d.collision.grid_rule`).
 
-    The reference rule in numpy: positions clipped into the grid (the border is all wall, so an
-    escaped state still collides), rounded half to even (``np.round``), looked up. It agrees
-    with :func:`envs.maze2d.collision.grid_collision`, which is jitted and so recompiles for
-    every sketch length; host numpy suits per-trial sketches of varying length.
+    Host numpy: per-trial sketches of varying length would recompile a jitted rule each time.
     """
-    grid = np.asarray(grid)
-    t = np.asarray(traj, np.float64)
-    cell = np.round(np.clip(np.nan_to_num(t, nan=0.0), 0, np.array(grid.shape) - 1)).astype(np.int64)
-    # NaN counts as a collision (a diverged sample is not a valid one).
-    return (grid[cell[..., 0], cell[..., 1]] != 0) | ~np.isfinite(t).all(-1)
+    return grid_rule(np.asarray(traj, np.float64), grid, np)
 
 
 def collides(traj, grid: np.ndarray = MAZE2D_LARGE) -> np.ndarray:

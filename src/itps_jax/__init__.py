@@ -10,7 +10,8 @@ Load a frozen policy, then steer its sampling toward an interaction::
 from itps_jax import objectives, samplers, schedules
 from itps_jax.checkpoints import load_pretrained, save_pretrained, shipped_policies
 from itps_jax.policies import ACTConfig, ACTPolicy, DiffusionConfig, DiffusionPolicy
-from itps_jax.steering import METHODS, Nudge, Point, Sketch, SteerOutput, build_steer, prepare_interaction, steer
+from itps_jax.steering import (DEFAULTS, METHODS, Nudge, Point, Sketch, SteerInfo, SteerOutput, build_steer,
+                               held_obs_fn, prepare_interaction, steer)
 
 __version__ = "0.1.0"
 
@@ -18,13 +19,16 @@ __all__ = [
     "ACTConfig",
     "ACTPolicy",
     "DiffusionConfig",
+    "DEFAULTS",
     "DiffusionPolicy",
     "METHODS",
     "Nudge",
     "Point",
     "Sketch",
+    "SteerInfo",
     "SteerOutput",
     "build_steer",
+    "held_obs_fn",
     "load_pretrained",
     "objectives",
     "prepare_interaction",

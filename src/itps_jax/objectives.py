@@ -20,6 +20,7 @@ import numpy as np
 
 __all__ = [
     "Objective",
+    "mean_l2",
     "point",
     "sketch",
     "correction",
@@ -39,6 +40,38 @@ def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
+def mean_l2(traj, target, mask=None, dims=None, xp=jnp):
+    """The alignment distance: mean over the masked steps of ‖traj_t − target_t‖₂.
+
+    This is the one definition of the distance every objective, the returned ``cost`` of
+    :func:`itps_jax.steer` and the benchmarks' L2 metrics use.
+
+    Args:
+      traj: ``(..., T, D)`` trajectories.
+      target: ``(T, D)`` (or broadcastable) targets.
+      mask: ``(T,)`` booleans, the steps that count (default: all).
+      dims: ``(D,)`` booleans, the action dimensions the distance sees (default: all), e.g. the
+        xyz of an xyz + grip action.
+      xp: the array namespace: ``jax.numpy`` (default, differentiable; the gradient at 0 is 0)
+        or ``numpy`` (host metrics, in the input's dtype).
+
+    Returns:
+      ``(...,)`` distances.
+
+    Example:
+      >>> float(mean_l2(jnp.ones((4, 2)), jnp.zeros((4, 2))))  # doctest: +ELLIPSIS
+      1.414...
+    """
+    diff = traj - target
+    if dims is not None:
+        diff = diff * xp.asarray(dims).astype(diff.dtype)
+    norm = safe_norm(diff) if xp is jnp else xp.sqrt(xp.sum(diff * diff, axis=-1))
+    if mask is None:
+        return xp.mean(norm, axis=-1)
+    w = xp.asarray(mask).astype(norm.dtype)
+    return xp.sum(norm * w, axis=-1) / xp.maximum(xp.sum(w), 1.0)
+
+
 def point(target: jax.Array) -> Objective:
     """ξ_point: mean over the horizon of ‖s_t − z‖₂ (paper Eq. 1).
 
@@ -51,11 +84,7 @@ def point(target: jax.Array) -> Objective:
       1.414...
     """
     target = jnp.asarray(target)
-
-    def cost(tau):
-        return jnp.mean(safe_norm(tau - target), axis=-1)
-
-    return cost
+    return lambda tau: mean_l2(tau, target)
 
 
 def sketch(path: jax.Array) -> Objective:
@@ -68,32 +97,25 @@ def sketch(path: jax.Array) -> Objective:
         :func:`resample_sketch`).
     """
     path = jnp.asarray(path)
-
-    def cost(tau):
-        return jnp.mean(safe_norm(tau - path), axis=-1)
-
-    return cost
+    return lambda tau: mean_l2(tau, path)
 
 
-def correction(states: jax.Array, mask: jax.Array | None = None) -> Objective:
+def correction(states: jax.Array, mask: jax.Array | None = None, dims: jax.Array | None = None) -> Objective:
     """A smooth surrogate of ξ_nudge (paper Eq. 3): mean ‖s_t − z_t‖₂ over the corrected steps.
 
     Eq. 3 is 0 on trajectories whose first k states equal the correction and ∞ elsewhere; its
     exact minimiser is :func:`apply_correction`. This surrogate has the same zero set and a
-    usable gradient, so a correction can also guide GD or SS.
+    usable gradient, so a correction can also guide GD or SS. With a mask it is also the
+    masked form of :func:`point` and :func:`sketch` (``steer`` builds all three this way).
 
     Args:
       states: the correction padded to the horizon, ``(T, D)``.
       mask: ``(T,)`` booleans, True on the k corrected steps (default: all).
+      dims: ``(D,)`` booleans, the dimensions it constrains (default: all).
     """
     states = jnp.asarray(states)
     mask = jnp.ones(states.shape[:-1], bool) if mask is None else jnp.asarray(mask, bool)
-    w = mask.astype(states.dtype)
-
-    def cost(tau):
-        return jnp.sum(safe_norm(tau - states) * w, axis=-1) / jnp.maximum(jnp.sum(w), 1.0)
-
-    return cost
+    return lambda tau: mean_l2(tau, states, mask, dims)
 
 
 def combine(*objectives: Objective, weights=None) -> Objective:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import math
+import warnings
 from typing import Callable, Mapping, NamedTuple, Optional, Sequence, Union
 
 import jax
@@ -27,20 +28,24 @@ from itps_jax.policies.diffusion import DiffusionPolicy
 from itps_jax.samplers import diffusion as dsamp
 
 __all__ = [
-    "Point", "Sketch", "Nudge", "SteerOutput", "METHODS", "DEFAULTS", "steer", "build_steer",
-    "prepare_interaction", "Interaction",
+    "Point", "Sketch", "Nudge", "SteerOutput", "SteerInfo", "METHODS", "DEFAULTS", "steer", "build_steer",
+    "prepare_interaction", "Interaction", "held_obs_fn",
 ]
 
 METHODS = ("rs", "pr", "op", "bi", "gd", "ss")
 DIFFUSION_ONLY = ("bi", "gd", "ss")
 # The paper's Maze2D settings (§III-A): GD β = 20, SS β = 60 with M = 4, BI from t = 50 with
-# noise std 0.5, 10 DDIM steps; OP takes the first 20 sketch points as the correction.
+# noise std 0.5, 10 DDIM steps; OP takes (at most) the first 20 sketch points as the correction.
 DEFAULTS = dict(gd_guide_ratio=20.0, ss_guide_ratio=60.0, ss_mcmc_steps=4, bi_start=50,
                 bi_noise_std=0.5, num_inference_steps=10, op_steps=20)
 
 
 class Point(NamedTuple):
-    """A point to reach, ``(D,)`` in env units (ξ_point, Eq. 1)."""
+    """A point to reach, ``(D,)`` in env units (ξ_point, Eq. 1).
+
+    D may be smaller than the action's: the point then constrains the first D action dimensions
+    (e.g. the xyz of an xyz + grip action). The same holds for :class:`Sketch` and :class:`Nudge`.
+    """
 
     point: np.ndarray
 
@@ -57,19 +62,38 @@ class Nudge(NamedTuple):
     points: np.ndarray
 
 
+class SteerInfo(NamedTuple):
+    """Diagnostics of one steering call (returned, never carried; BlackJAX's state/info split).
+
+    Attributes:
+      step_cost: ``(S, B)`` the alignment cost ξ of each sample entering each visited denoising
+        step's last pass (normalised space; 0 without guidance; ACT: one row of zeros).
+      clip_fraction: ``(S,)`` share of x̂₀ entries the schedule's clip bound touched per step.
+      finite: ``(B,)`` whether each returned trajectory is finite. A non-finite one has cost
+        ``inf`` and is ranked last by PR and OP, never first.
+    """
+
+    step_cost: jax.Array
+    clip_fraction: jax.Array
+    finite: jax.Array
+
+
 class SteerOutput(NamedTuple):
     """What :func:`steer` returns.
 
     Attributes:
       actions: ``(B, T, D)`` executed actions in env units (PR and OP sorted best first).
       cost: ``(B,)`` mean L2 (env units) of each returned trajectory to the interaction
-        resampled to T (0 where no interaction was given).
+        resampled to T (0 where no interaction was given), or the user's ``objective`` of the
+        plan when one was given; ``inf`` for a non-finite trajectory.
       plan: ``(B, H, D)`` the full normalised sample (the diffusion horizon or ACT chunk).
+      info: per-step diagnostics, :class:`SteerInfo`.
     """
 
     actions: jax.Array
     cost: jax.Array
     plan: jax.Array
+    info: SteerInfo
 
 
 class Interaction(NamedTuple):
@@ -81,46 +105,78 @@ class Interaction(NamedTuple):
     action_mask: jax.Array  # (T,)
     correction: jax.Array  # (T, D) the correction OP applies (padded)
     correction_len: jax.Array  # () int, k
+    dims: jax.Array  # (D,) bool, the action dimensions the interaction constrains
+
+
+def _float32(x, what: str) -> np.ndarray:
+    """``x`` as the float32 array the program computes with; refuses what is not real numbers.
+
+    Checked after the cast, in the dtype the program sees: 1e39 is finite in float64 but inf
+    in float32.
+    """
+    try:
+        a = np.asarray(x)
+    except (TypeError, ValueError):
+        raise TypeError(f"{what} must be numeric, got {type(x).__name__}.") from None
+    if a.dtype.kind == "c":
+        raise TypeError(f"{what} is complex; pass real coordinates.")
+    if a.dtype.kind not in "biuf":
+        raise TypeError(f"{what} must hold real numbers, got dtype {a.dtype} ({type(x).__name__}).")
+    with np.errstate(over="ignore"):
+        a = a.astype(np.float32)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} contains NaN or inf (in float32, whose largest value is 3.4e38); "
+                         "remove or fix those values.")
+    return a
 
 
 def _finite_array(x, what: str, ndim: int, dim: int) -> np.ndarray:
-    try:
-        a = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise TypeError(f"{what} must be numeric, got {type(x).__name__}.") from None
+    a = _float32(x, what)
     if a.ndim != ndim:
         shape = "(D,)" if ndim == 1 else "(L, D)"
-        raise ValueError(f"{what} must have shape {shape} with D = {dim}, got shape {a.shape}.")
+        raise ValueError(f"{what} must have shape {shape} with D <= {dim}, got shape {a.shape}.")
     if a.size == 0:
         raise ValueError(f"{what} is empty; give at least one point.")
-    if a.shape[-1] != dim:
-        raise ValueError(f"{what} has {a.shape[-1]}-D points but the policy acts in {dim}-D.")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{what} contains NaN or inf; remove or fix those points.")
-    return a.astype(np.float32)
+    if not 1 <= a.shape[-1] <= dim:
+        raise ValueError(f"{what} has {a.shape[-1]}-D points but the policy acts in {dim}-D "
+                         f"(an interaction constrains the first D <= {dim} action dimensions).")
+    return a
 
 
 def prepare_interaction(policy, z, op_steps: int = DEFAULTS["op_steps"]) -> Interaction:
-    """Turns ``Point``/``Sketch``/``Nudge``/None into the fixed-shape :class:`Interaction`."""
+    """Turns ``Point``/``Sketch``/``Nudge``/None into the fixed-shape :class:`Interaction`.
+
+    An interaction of D' < D dimensions covers the first D' action dimensions (padded with
+    zeros, masked out of every cost). The correction OP applies: a Nudge's states, a Sketch's
+    first ``op_steps`` points, a Point as one state (the robot moved there); None gives none.
+    """
     c = policy.config
     dim, horizon, t_len = c.action_dim, policy.horizon, c.n_action_steps
     offset = c.n_obs_steps - 1 if isinstance(policy, DiffusionPolicy) else 0
     zeros = lambda n: np.zeros((n, dim), np.float32)
     plan_t, plan_m, act_t, act_m = zeros(horizon), np.zeros(horizon, bool), zeros(t_len), np.zeros(t_len, bool)
-    corr, k = zeros(t_len), 0
+    corr, k, dims = zeros(t_len), 0, np.ones(dim, bool)
+
+    def padded(a):  # (..., D') -> (..., D)
+        out = np.zeros(a.shape[:-1] + (dim,), np.float32)
+        out[..., :a.shape[-1]] = a
+        dims[a.shape[-1]:] = False
+        return out
+
     if z is None:
         pass
     elif isinstance(z, Point):
-        p = _finite_array(z.point, "Point", 1, dim)
+        p = padded(_finite_array(z.point, "Point", 1, dim))
         plan_t[:], act_t[:], plan_m[:], act_m[:] = p, p, True, True
+        corr[0], k = p, 1
     elif isinstance(z, Sketch):
-        s = _finite_array(z.points, "Sketch", 2, dim)
+        s = padded(_finite_array(z.points, "Sketch", 2, dim))
         plan_t, act_t = obj.resample_sketch(s, horizon), obj.resample_sketch(s, t_len)
         plan_m[:], act_m[:] = True, True
         k = min(op_steps, s.shape[0], t_len)
         corr[:k] = s[:k]
     elif isinstance(z, Nudge):
-        n = _finite_array(z.points, "Nudge", 2, dim)
+        n = padded(_finite_array(z.points, "Nudge", 2, dim))
         if n.shape[0] > t_len:
             raise ValueError(
                 f"Nudge has {n.shape[0]} states but the policy executes {t_len} steps; "
@@ -136,20 +192,31 @@ def prepare_interaction(policy, z, op_steps: int = DEFAULTS["op_steps"]) -> Inte
             f"z must be itps_jax.Point, Sketch, Nudge or None, got {type(z).__name__}; "
             "wrap raw arrays, e.g. Sketch(np.asarray(points))."
         )
-    return Interaction(*(jnp.asarray(a) for a in (plan_t, plan_m, act_t, act_m, corr)), jnp.asarray(k, jnp.int32))
+    arrays = (plan_t, plan_m, act_t, act_m, corr)
+    return Interaction(*(jnp.asarray(a) for a in arrays), jnp.asarray(k, jnp.int32), jnp.asarray(dims))
 
 
-def _default_obs_fn(policy, states):
-    """In the maze the state is the observation; as the published OP, the robot is reset to the
-    correction's last state and held there, so every observation step sees that state."""
-    held = jnp.broadcast_to(states[-1], states.shape)
-    return {k: held for k in policy.config.input_keys}
+def held_obs_fn(policy) -> Callable:
+    """OP's default observation: the robot reset to the correction's last state and held there.
 
+    Returns ``obs_fn(states (n_obs_steps, D)) -> {key: (n_obs_steps, D)}`` giving every input
+    key the last state, repeated (the published OP; right where the state is the observation, as
+    in the maze). A policy whose inputs are not action-shaped needs its scene's ``obs_fn``.
 
-def _masked_cost(traj, target, mask):
-    """Mean over masked steps of ‖traj_t − target_t‖₂, ``(B,)``."""
-    w = mask.astype(traj.dtype)
-    return jnp.sum(obj.safe_norm(traj - target) * w, -1) / jnp.maximum(jnp.sum(w), 1.0)
+    Raises:
+      ValueError: if an input key's dimension differs from the action's.
+    """
+    c = policy.config
+    wrong = {k: int(c.input_shapes[k][0]) for k in c.input_keys if int(c.input_shapes[k][0]) != c.action_dim}
+    if wrong:
+        raise ValueError(f"OP's default observation repeats the corrected action state, but inputs {wrong} "
+                         f"are not {c.action_dim}-D like the action; pass obs_fn= (a scene's op_obs_fn).")
+
+    def obs_fn(states):
+        held = jnp.broadcast_to(states[-1], states.shape)
+        return {k: held for k in c.input_keys}
+
+    return obs_fn
 
 
 def build_steer(
@@ -162,7 +229,7 @@ def build_steer(
     bi_start: int = DEFAULTS["bi_start"],
     bi_noise_std: float = DEFAULTS["bi_noise_std"],
     obs_fn: Optional[Callable] = None,
-    unroll: bool = False,
+    objective: Optional[Callable] = None,
 ) -> Callable:
     """The pure, un-jitted steering program for fixed static settings.
 
@@ -170,7 +237,8 @@ def build_steer(
     ``obs`` holds ``(B, n_obs_steps, dim)`` arrays in env units, ``guide_ratio`` is ``(S,)``
     (one β per visited denoising step) and ``noise`` is None or the replay dict of
     :func:`steer`. Every argument is traced, so it can be ``jax.jit``-ed once and ``jax.vmap``-ed
-    over trials (interactions, observations, keys).
+    over trials (interactions, observations, keys). ``obs_fn`` and ``objective`` are as in
+    :func:`steer`.
 
     Example:
       >>> run = build_steer(policy, "ss")  # doctest: +SKIP
@@ -180,10 +248,20 @@ def build_steer(
     m, n_steps, timesteps = _static_steps(policy, method, mcmc_steps, num_inference_steps, bi_start)
     c = policy.config
     b = _check_batch(batch_size)
-    obs_fn = obs_fn or functools.partial(_default_obs_fn, policy)
+    if objective is not None and not callable(objective):
+        raise TypeError(f"objective must be a function cost(plan (B, H, D)) -> (B,), got {type(objective).__name__}.")
+    if method == "op" and obs_fn is None:
+        obs_fn = held_obs_fn(policy)
+    s_len = len(timesteps)
+
+    def alignment(pol, inter):
+        """ξ(plan) on the normalised plan: the user's objective, else the interaction's L2."""
+        if objective is not None:
+            return objective
+        return obj.correction(pol.normalize_action(inter.plan_target), inter.plan_mask, inter.dims)
 
     def sample_plans(pol, inter, obs_norm, key, guide_ratio, noise):
-        """(B, H, D) normalised plans for the given observations."""
+        """(B, H, D) normalised plans for the given observations, and their StepInfo."""
         h, d = pol.horizon, c.action_dim
         if isinstance(pol, ACTPolicy):
             if noise is not None:
@@ -192,51 +270,60 @@ def build_steer(
                 latent = jnp.zeros((b, c.latent_dim))
             else:
                 latent = jax.random.normal(key, (b, c.latent_dim))
-            return pol.predict(obs_norm, latent)
+            return pol.predict(obs_norm, latent), dsamp.StepInfo(jnp.zeros((1, b)), jnp.zeros(1))
         k_init, k_mcmc, k_step = jax.random.split(key, 3)
-        s = len(timesteps)
         init = noise["init"] if noise is not None else jax.random.normal(k_init, (b, h, d))
         if noise is not None and m > 1:
             mcmc = noise["mcmc"]
         else:
-            mcmc = jax.random.normal(k_mcmc, (s, m - 1, b, h, d))
-        step_noise = jax.random.normal(k_step, (s, b, h, d)) if c.noise_scheduler_type == "DDPM" else None
-        use_grad = method in ("gd", "ss")
-        target = pol.normalize_action(inter.plan_target)
-        objective = (lambda x: _masked_cost(x, target, inter.plan_mask)) if use_grad else None
+            mcmc = jax.random.normal(k_mcmc, (s_len, m - 1, b, h, d))
+        step_noise = jax.random.normal(k_step, (s_len, b, h, d)) if c.noise_scheduler_type == "DDPM" else None
+        guided = alignment(pol, inter) if method in ("gd", "ss") else None
         if method == "bi":
-            init = dsamp.biased_init(target, init, bi_noise_std)
-        plan, _ = dsamp.sample(
-            pol.denoiser(pol.global_cond(obs_norm)), objective, pol.schedule, init,
+            # Dimensions the interaction leaves free (a grip) start from plain noise.
+            biased = dsamp.biased_init(pol.normalize_action(inter.plan_target), init, bi_noise_std)
+            init = jnp.where(inter.dims, biased, init)
+        return dsamp.sample(
+            pol.denoiser(pol.global_cond(obs_norm)), guided, pol.schedule, init,
             jnp.asarray(timesteps), guide_ratio, mcmc, c.num_train_timesteps // n_steps,
             scheduler="ddpm" if c.noise_scheduler_type == "DDPM" else "ddim", step_noise=step_noise,
-            unroll=unroll,
         )
-        return plan
 
     def run(pol, inter: Interaction, obs, key, guide_ratio, noise=None):
         obs = {k: jnp.broadcast_to(jnp.asarray(obs[k], jnp.float32), (b,) + jnp.shape(obs[k])[-2:])
                for k in c.input_keys}
-        guide_ratio = jnp.broadcast_to(jnp.asarray(guide_ratio, jnp.float32), (len(timesteps),))
+        guide_ratio = jnp.broadcast_to(jnp.asarray(guide_ratio, jnp.float32), (s_len,))
         if method == "op":
             # The correction's last n_obs_steps states are the new observation (Eq. 4): the
-            # policy is sampled again from where the user left the robot.
+            # policy is sampled again from where the user left the robot. Without a correction
+            # (k = 0) the robot stays where the observation has it.
             k = jnp.maximum(inter.correction_len, 1)
             idx = jnp.clip(k - c.n_obs_steps + jnp.arange(c.n_obs_steps), 0, None)
             new_obs = obs_fn(inter.correction[idx])
-            obs = {kk: jnp.broadcast_to(jnp.asarray(new_obs[kk], jnp.float32), obs[kk].shape) for kk in c.input_keys}
-        plan = sample_plans(pol, inter, pol.normalize_obs(obs), key, guide_ratio, noise)
+            moved = inter.correction_len > 0
+            obs = {kk: jnp.where(moved, jnp.broadcast_to(jnp.asarray(new_obs[kk], jnp.float32), obs[kk].shape),
+                                 obs[kk]) for kk in c.input_keys}
+        plan, steps = sample_plans(pol, inter, pol.normalize_obs(obs), key, guide_ratio, noise)
         actions = pol.unnormalize_action(pol.action_slice(plan))
         if method == "op":
             t = jnp.arange(actions.shape[1])
             src = jnp.clip(t - inter.correction_len, 0, actions.shape[1] - 1)
             spliced = actions[:, src]
             actions = jnp.where((t < inter.correction_len)[None, :, None], inter.correction[None], spliced)
-        cost = _masked_cost(actions, inter.action_target, inter.action_mask)
+        if objective is not None:
+            cost = objective(plan)
+        else:
+            cost = obj.mean_l2(actions, inter.action_target, inter.action_mask, inter.dims)
+        # A NaN/inf action makes its cost NaN/inf, so the plan and the cost tell it (no extra pass
+        # over the actions, which would change how XLA fuses their unnormalisation).
+        finite = jnp.all(jnp.isfinite(plan), axis=(1, 2)) & jnp.isfinite(cost)
+        cost = jnp.where(finite, cost, jnp.inf)  # a diverged plan is never ranked first
         if method in ("pr", "op"):
             order = jnp.argsort(cost)
-            actions, cost, plan = actions[order], cost[order], plan[order]
-        return SteerOutput(actions=actions, cost=cost, plan=plan)
+            actions, cost, plan, finite = actions[order], cost[order], plan[order], finite[order]
+            steps = steps._replace(cost=steps.cost[:, order])
+        info = SteerInfo(step_cost=steps.cost, clip_fraction=steps.clip_fraction, finite=finite)
+        return SteerOutput(actions=actions, cost=cost, plan=plan, info=info)
 
     run.timesteps = timesteps
     run.method = method
@@ -270,7 +357,9 @@ def _static_steps(policy, method, mcmc_steps, num_inference_steps, bi_start):
     if mcmc_steps > 1 and method != "ss":
         raise ValueError(f"mcmc_steps={mcmc_steps} applies to method 'ss' only (got method {method!r}).")
     if isinstance(policy, ACTPolicy):
-        return 1, 1, np.zeros(1, np.int32)
+        if num_inference_steps is not None:
+            raise ValueError("num_inference_steps applies to diffusion policies; ACT predicts its chunk in one pass.")
+        return 1, None, np.zeros(1, np.int32)
     c = policy.config
     n = num_inference_steps
     if n is None:
@@ -294,16 +383,17 @@ def _check_obs(policy, obs, batch_size) -> dict:
     if missing:
         raise ValueError(f"obs lacks {missing}; the policy takes {list(c.input_keys)}.")
     out = {}
+    extra = [k for k in obs if k not in c.input_keys]
+    if extra:
+        raise ValueError(f"obs has keys {extra} the policy does not take; it takes {list(c.input_keys)}.")
     for k in c.input_keys:
-        a = np.asarray(obs[k], np.float32)
+        a = _float32(obs[k], f"obs[{k!r}]")
         dim = int(c.input_shapes[k][0])
         want = f"({c.n_obs_steps}, {dim}) or (B, {c.n_obs_steps}, {dim})"
         if a.ndim not in (2, 3) or a.shape[-2:] != (c.n_obs_steps, dim):
             raise ValueError(f"obs[{k!r}] has shape {a.shape}; expected {want}.")
         if a.ndim == 3 and a.shape[0] != batch_size:
             raise ValueError(f"obs[{k!r}] has batch {a.shape[0]} but batch_size is {batch_size}.")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"obs[{k!r}] contains NaN or inf.")
         out[k] = a
     return out
 
@@ -311,13 +401,11 @@ def _check_obs(policy, obs, batch_size) -> dict:
 def _guide_schedule(method, guide_ratio, n_visit) -> np.ndarray:
     if guide_ratio is None:
         guide_ratio = {"gd": DEFAULTS["gd_guide_ratio"], "ss": DEFAULTS["ss_guide_ratio"]}.get(method, 0.0)
-    g = np.asarray(guide_ratio, np.float32)
+    g = _float32(guide_ratio, "guide_ratio")
     if g.ndim == 0:
         g = np.full(n_visit, g, np.float32)
     if g.shape != (n_visit,):
         raise ValueError(f"guide_ratio must be a scalar or one value per visited denoising step ({n_visit}), got shape {g.shape}.")
-    if not np.all(np.isfinite(g)):
-        raise ValueError("guide_ratio contains NaN or inf.")
     return g
 
 
@@ -333,26 +421,28 @@ def _check_noise(policy, noise, b, m, n_visit):
         shapes = {"init": (b, policy.horizon, c.action_dim)}
         if m > 1:
             shapes["mcmc"] = (n_visit, m - 1, b, policy.horizon, c.action_dim)
+    extra = [k for k in noise if k not in shapes]
+    if extra:
+        raise ValueError(f"noise has keys {extra} this call does not draw; it takes {sorted(shapes)} "
+                         f"with shapes {shapes}.")
     out = {}
     for k, shape in shapes.items():
         if k not in noise:
             raise ValueError(f"noise lacks {k!r} of shape {shape}.")
-        a = np.asarray(noise[k], np.float32)
+        a = _float32(noise[k], f"noise[{k!r}]")
         if a.shape != shape:
             raise ValueError(f"noise[{k!r}] has shape {a.shape}, expected {shape}.")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"noise[{k!r}] contains NaN or inf.")
         out[k] = jnp.asarray(a)
     return out
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(method, b, m, n, bi_start, bi_noise_std, obs_fn):
+def _compiled(method, b, m, n, bi_start, bi_noise_std, obs_fn, objective):
     """One jitted program per static setting; jit itself retraces per policy structure."""
 
     def call(policy, inter, obs, key, guide_ratio, noise):
         run = build_steer(policy, method, batch_size=b, mcmc_steps=m, num_inference_steps=n,
-                          bi_start=bi_start, bi_noise_std=bi_noise_std, obs_fn=obs_fn)
+                          bi_start=bi_start, bi_noise_std=bi_noise_std, obs_fn=obs_fn, objective=objective)
         return run(policy, inter, obs, key, guide_ratio, noise)
 
     return jax.jit(call)
@@ -374,6 +464,7 @@ def steer(
     bi_noise_std: float = DEFAULTS["bi_noise_std"],
     op_steps: int = DEFAULTS["op_steps"],
     obs_fn: Optional[Callable] = None,
+    objective: Optional[Callable] = None,
 ) -> SteerOutput:
     """Samples a batch of trajectories from a frozen policy, steered toward the interaction z.
 
@@ -395,11 +486,21 @@ def steer(
       op_steps: for OP with a Sketch, how many leading sketch points form the correction.
       obs_fn: OP only, maps the correction's last ``(n_obs_steps, D)`` states to an obs dict;
         by default every input key sees the last state, held (the maze's state is its
-        observation). It is part of the compile cache key: pass the same function object
-        each call, not a fresh lambda, or every call recompiles.
+        observation; :func:`held_obs_fn`). It is part of the compile cache key: pass the same
+        function object each call, not a fresh lambda, or every call recompiles.
+      objective: any cost ``ξ(plan (B, H, D)) -> (B,)`` of the normalised plan (e.g. built
+        from :mod:`itps_jax.objectives` and added up with ``objectives.combine``). It replaces
+        the interaction's L2 for GD/SS guidance, PR/OP ranking and the returned ``cost``
+        (BI still starts from z; OP still applies z's correction). Part of the compile cache
+        key, like ``obs_fn``.
 
     Returns:
-      :class:`SteerOutput` with ``actions (B, T, D)``, ``cost (B,)`` and ``plan``.
+      :class:`SteerOutput` with ``actions (B, T, D)``, ``cost (B,)``, ``plan`` and ``info``.
+
+    Raises:
+      FloatingPointError: if every returned trajectory is non-finite (NaN or inf; e.g. an
+        enormous β or observation). When only some are, they get cost ``inf``, are ranked last,
+        are marked in ``info.finite``, and a ``RuntimeWarning`` says how many.
 
     Example:
       >>> policy = load_pretrained("maze2d_dp")  # doctest: +SKIP
@@ -409,8 +510,9 @@ def steer(
     method = _check_method(policy, method)
     b = _check_batch(batch_size)
     m, n, timesteps = _static_steps(policy, method, mcmc_steps, num_inference_steps, bi_start)
-    if z is None and method != "rs":
-        raise ValueError(f"Method {method!r} steers toward an interaction; pass z=Point(...), Sketch(...) or Nudge(...).")
+    if z is None and method != "rs" and not (objective is not None and method in ("pr", "gd", "ss")):
+        raise ValueError(f"Method {method!r} steers toward an interaction; pass z=Point(...), Sketch(...) or Nudge(...)"
+                         + (" (or objective=, for PR, GD and SS)." if method != "op" else "."))
     if method == "bi" and isinstance(z, Nudge):
         raise ValueError("BI starts from a noised Point or Sketch; a Nudge is applied with method 'op'.")
     if isinstance(op_steps, bool) or not isinstance(op_steps, (int, np.integer)) or op_steps < 1:
@@ -425,5 +527,14 @@ def steer(
         if noise_arr is None:
             raise ValueError("Pass key=jax.random.key(seed) (or replay every draw with noise=...).")
         key = jax.random.key(0)
-    fn = _compiled(method, b, m, n, int(bi_start), float(bi_noise_std), obs_fn)
-    return fn(policy, inter, obs_arr, key, g, noise_arr)
+    fn = _compiled(method, b, m, n, int(bi_start), float(bi_noise_std), obs_fn, objective)
+    out = fn(policy, inter, obs_arr, key, g, noise_arr)
+    n_bad = int(b - np.count_nonzero(np.asarray(out.info.finite)))
+    if n_bad == b:
+        raise FloatingPointError(
+            f"all {b} steered trajectories are NaN or inf: the policy's weights, the observation or "
+            f"guide_ratio (β) drove the sampler out of range; nothing can be ranked.")
+    if n_bad:
+        warnings.warn(f"{n_bad} of {b} steered trajectories are NaN or inf; they have cost inf, are ranked "
+                      "last and are marked in info.finite.", RuntimeWarning, stacklevel=2)
+    return out

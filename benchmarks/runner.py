@@ -1,0 +1,222 @@
+"""What every benchmark shares: compiled steering programs over a scene's trials, policies,
+the device record and atomic result files.
+
+:class:`Program` is one policy x method compiled once, ``jit(vmap(build_steer(...)))`` over a
+fixed trial set, with the trial axis sharded over the visible devices. Its inputs come from the
+scene (:class:`envs.scene.Scene`): each trial's interaction, observation and OP's observation
+function.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+from tqdm import tqdm
+
+import itps_jax
+from itps_jax.checkpoints import atomic_write_bytes
+
+__all__ = [
+    "CPU_CHUNK", "CI_COMPILER_OPTIONS", "Program", "default_chunk", "device_info", "load_policies",
+    "random_variables", "tiny_policies", "trial_inputs", "write_text",
+]
+
+#: Trials per compiled call on a CPU (``--chunk`` default there; other devices take all at once):
+#: B = 320 stays in cache -- SS 1.9x faster than B = 3200 for the bf16 gemm U-Net; float32 is
+#: indifferent.
+CPU_CHUNK = 10
+#: ``--tiny`` (CI) only: the run checks the pipeline, not speed, and -O0 halves XLA's CPU compile time.
+CI_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
+
+
+def write_text(path: Path, text: str) -> None:
+    """Writes a result file atomically (a killed run never leaves half a table)."""
+    atomic_write_bytes(Path(path), text.encode())
+
+
+def device_info() -> dict:
+    """What ran the benchmark: JAX device, host, versions, date."""
+    d = jax.devices()[0]
+    return {"device": d.device_kind, "platform": d.platform, "n_devices": jax.device_count(),
+            "host_cpus": os.cpu_count(), "machine": platform.machine(), "jax": jax.__version__,
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
+def default_chunk(chunk: Optional[int], platform: str) -> int:
+    """``--chunk`` as given, else :data:`CPU_CHUNK` on a CPU and 0 (all trials at once) elsewhere."""
+    if chunk is not None:
+        return chunk
+    return CPU_CHUNK if platform == "cpu" else 0
+
+
+def random_variables(init_fn, key, *args):
+    """Random Flax variables of init_fn's structure, without running (compiling) the initialisers.
+
+    Shapes come from ``jax.eval_shape``; weights are N(0, 1/fan_in), norm scales 1, biases 0. A
+    test policy only needs finite, input-dependent outputs, and this takes milliseconds where
+    running the initialisers costs tens of seconds of per-op compiles on a small CPU.
+    """
+    shapes = jax.eval_shape(init_fn, key, *args)
+    leaves, tree = jax.tree_util.tree_flatten_with_path(shapes)
+    rng = np.random.default_rng(int(jax.random.randint(key, (), 0, 2**31 - 1)))
+    out = []
+    for path, leaf in leaves:
+        name = str(path[-1])
+        if "scale" in name:
+            v = np.ones(leaf.shape)
+        elif "bias" in name:
+            v = np.zeros(leaf.shape)
+        else:
+            v = rng.normal(0.0, 1.0 / np.sqrt(max(1, int(np.prod(leaf.shape[:-1])))), leaf.shape)
+        out.append(jnp.asarray(v, leaf.dtype))
+    return jax.tree_util.tree_unflatten(tree, out)
+
+
+def tiny_policies(scene, seed: int = 0) -> dict:
+    """Tiny random DP (horizon 16) and ACT (chunk 8) in the scene's action space, for CI only.
+
+    Both observe ``observation.state`` and ``observation.environment_state`` of the action's
+    size and are normalised to the scene's ``bounds`` (min-max for the DP, mean-std for ACT);
+    their samples are noise, they exercise the pipeline in seconds.
+    """
+    from itps_jax import ACTConfig, ACTPolicy, DiffusionConfig, DiffusionPolicy
+
+    d = scene.action_dim
+    lo, hi = (np.asarray(b, np.float32) for b in scene.bounds)
+    keys = ("observation.state", "observation.environment_state", "action")
+    shapes = dict(input_shapes={k: (d,) for k in keys[:2]}, output_shapes={"action": (d,)})
+    k_dp, k_act = jax.random.split(jax.random.key(seed))
+    dcfg = DiffusionConfig(horizon=16, n_action_steps=15, down_dims=(8, 16), kernel_size=3, n_groups=4,
+                           diffusion_step_embed_dim=8, noise_scheduler_type="DDIM", num_inference_steps=10,
+                           **shapes)
+    dp = DiffusionPolicy(params=None, stats=None, config=dcfg)
+    dp_params = random_variables(dp.unet.init, k_dp, jnp.zeros((1, 16, d)), jnp.zeros((1,), jnp.int32),
+                                 jnp.zeros((1, dcfg.global_cond_dim)))
+    acfg = ACTConfig(chunk_size=8, n_action_steps=8, dim_model=16, n_heads=2, dim_feedforward=32,
+                     n_encoder_layers=1, n_decoder_layers=1, n_vae_encoder_layers=1, latent_dim=4, dropout=0.0,
+                     **shapes)
+    act = ACTPolicy(params=None, stats=None, config=acfg)
+    act_params = random_variables(act.model.init, k_act, jnp.zeros((1, d)), jnp.zeros((1, d)), jnp.zeros((1, 4)))
+    min_max = {k: {"min": jnp.asarray(lo), "max": jnp.asarray(hi)} for k in keys}
+    mean_std = {k: {"mean": jnp.asarray((lo + hi) / 2), "std": jnp.asarray((hi - lo) / 4)} for k in keys}
+    return {"act": ACTPolicy(params=act_params, stats=mean_std, config=acfg),
+            "dp": DiffusionPolicy(params=dp_params, stats=min_max, config=dcfg)}
+
+
+def load_policies(sources: dict) -> dict:
+    """``{role: policy}`` from ``{role: shipped name or folder}``; ``None``/"none" skips a role."""
+    return {role: itps_jax.load_pretrained(src) for role, src in sources.items()
+            if src and str(src).lower() != "none"}
+
+
+def trial_inputs(scene, policy, trials: Sequence, method: str):
+    """Stacked fixed-shape inputs for N trials: ``(Interaction with leading N, obs {key: (N, n_obs, dim)})``.
+
+    Every method gets the scene's interaction for the trial (RS ignores it but reports its cost;
+    OP gets the scene's correction) and the scene's observation at the trial's start.
+    """
+    inters = [itps_jax.prepare_interaction(policy, scene.interaction(t, method, policy)) for t in trials]
+    inter = jax.tree.map(lambda *xs: jnp.stack(xs), *inters)
+    obs = [scene.observation(t, policy) for t in trials]
+    return inter, {k: jnp.asarray(np.stack([o[k] for o in obs])) for k in policy.config.input_keys}
+
+
+class Program:
+    """One policy x method: a compiled steering program vmapped over a fixed trial set.
+
+    β is a traced argument, so every β (and a re-run) reuses the compiled program. Per-trial keys
+    are ``split(key(seed), N)`` whatever the method, so RS and PR see the same draws (as the
+    reference, which seeds every inference alike) and a β sweep changes only β.
+
+    Sharding: the trial axis of every call is split over ``devices`` (default all of
+    ``jax.devices()``) along a 1-D ``"trials"`` mesh; the per-trial inputs (interactions,
+    observations, keys) are placed with ``NamedSharding(mesh, P("trials"))`` and the policy and β
+    are replicated. A call's trial count is rounded up to a multiple of the device count, the
+    extra slots holding copies of the last trial, and their results are dropped. Trials are
+    independent under ``vmap``, so the results are those of one device (to float rounding); with
+    one device the program is the unsharded one.
+
+    Attributes:
+      compile_s: compile seconds per (padded) chunk size.
+      compiler_options: XLA options for ``Lowered.compile`` (``--tiny`` lowers the backend
+        optimisation level to save CI time; benchmarks use the defaults).
+      mesh, n_devices: the ``"trials"`` mesh and its size.
+    """
+
+    def __init__(self, scene, policy, method: str, trials: Sequence, batch_size: int = 32,
+                 num_inference_steps: int = 10, seed: int = 0, chunk: int = 0,
+                 compiler_options: Optional[dict] = None, devices: Optional[Sequence] = None):
+        self.method, self.n = method, len(trials)
+        self.compiler_options = compiler_options
+        self.batch_size, self.chunk = batch_size, (chunk or self.n)
+        self.mesh = Mesh(np.asarray(jax.devices() if devices is None else devices), ("trials",))
+        self.n_devices = self.mesh.size
+        self._by_trial, self._repl = NamedSharding(self.mesh, P("trials")), NamedSharding(self.mesh, P())
+        self.policy = jax.device_put(policy, self._repl)
+        steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None  # ACT: one pass
+        run = itps_jax.build_steer(policy, method, batch_size=batch_size, num_inference_steps=steps,
+                                   obs_fn=scene.op_obs_fn(policy) if method == "op" else None)
+
+        def one(pol, inter, obs, key, beta):
+            out = run(pol, inter, obs, key, beta)
+            # OP's output splices the correction in front; the reference scores the policy's own
+            # samples from the restart state, which are the plan's action steps. (out.info stays
+            # inside: returning it changes how XLA fuses, and so rounds, the policy's forward pass.)
+            return {"actions": out.actions,
+                    "policy_actions": pol.unnormalize_action(pol.action_slice(out.plan))}
+
+        t, r = self._by_trial, self._repl
+        self._fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None)),
+                           in_shardings=(r, t, t, t, r), out_shardings=t)
+        self.inter, self.obs = trial_inputs(scene, policy, trials, method)
+        self.keys = jax.random.split(jax.random.key(seed), self.n)
+        self.executables, self.compile_s = {}, {}
+
+    def args(self, idx, beta):
+        """The compiled call's arguments for trials ``idx`` at guide ratio ``beta``, placed."""
+        put = lambda t: jax.device_put(jax.tree.map(lambda a: a[idx], t), self._by_trial)  # noqa: E731
+        return (self.policy, put(self.inter), put(self.obs), put(self.keys),
+                jax.device_put(jnp.float32(beta), self._repl))
+
+    def padded(self, size: int) -> int:
+        """``size`` rounded up to a multiple of the device count (the trials per call)."""
+        return -(-size // self.n_devices) * self.n_devices
+
+    def compiled(self, size: int):
+        """The program compiled for ``size`` trials per call, padded to :meth:`padded` (timed once)."""
+        size = self.padded(size)
+        if size not in self.executables:
+            t0 = time.perf_counter()
+            lowered = self._fn.lower(*self.args(np.minimum(np.arange(size), self.n - 1), 0.0))
+            self.executables[size] = lowered.compile(compiler_options=self.compiler_options)
+            self.compile_s[size] = time.perf_counter() - t0
+        return self.executables[size]
+
+    def __call__(self, beta: float = 0.0, n: Optional[int] = None, chunk: Optional[int] = None,
+                 desc: Optional[str] = None, leave: bool = True) -> dict:
+        """Runs the first ``n`` trials (default all); returns numpy ``(n, B, T, D)`` arrays.
+
+        The chunk size is rounded up to a multiple of the device count, and a last partial chunk
+        is padded by repeating its final trial, so one compiled shape serves every call; the
+        padding is dropped from the result.
+        """
+        n = self.n if n is None else n
+        size = self.padded(min(chunk or self.chunk, n))
+        fn = self.compiled(size)
+        outs = []
+        with tqdm(total=n, desc=desc, unit="trial", leave=leave, disable=desc is None) as bar:
+            for s in range(0, n, size):
+                idx = np.minimum(np.arange(s, s + size), n - 1)
+                outs.append(jax.device_get(fn(*self.args(idx, beta))))
+                bar.update(min(size, n - s))
+        return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *outs)
