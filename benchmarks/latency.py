@@ -66,7 +66,7 @@ def time_program(prog: Program, n_trials: int, runs: int) -> dict:
     t0 = time.perf_counter()
     fn = prog.compiled(n_trials)
     compile_s = time.perf_counter() - t0
-    args = prog._args(np.arange(n_trials), DEFAULT_BETA.get(prog.method, 0.0))
+    args = prog.args(np.arange(n_trials), DEFAULT_BETA.get(prog.method, 0.0))
     jax.block_until_ready(fn(*args))  # warm-up: first-call allocations, host-to-device copies
     times = []
     for _ in range(runs):
