@@ -1,0 +1,63 @@
+"""``python -m itps_jax.app --scene maze2d [--port N] [--host H] [--trials-dir DIR]``."""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+from pathlib import Path
+
+from itps_jax.app.scenes import SCENES
+
+#: Where trials are saved when no ``--trials-dir`` is given.
+DEFAULT_TRIALS_DIR = Path.home() / ".itps_jax" / "trials"
+
+
+def main(argv=None) -> int:
+    """Starts the app and serves until interrupted."""
+    ap = argparse.ArgumentParser(prog="python -m itps_jax.app",
+                                 description="Steer a policy by hand in the browser.")
+    ap.add_argument("--scene", choices=sorted(SCENES), default="maze2d")
+    ap.add_argument("--policy", default=None,
+                    help="a shipped policy name or pretrained_model folder (default: the scene's DP)")
+    ap.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: localhost only)")
+    ap.add_argument("--port", type=int, default=8000, help="0 picks a free port")
+    ap.add_argument("--trials-dir", type=Path, action="append", default=None,
+                    help=f"folder trial files are read from and saved to; repeatable (default {DEFAULT_TRIALS_DIR})")
+    ap.add_argument("--precompile", default="rs,ss",
+                    help="methods compiled at startup, comma-separated, 'all' or 'none' (the rest compile on first use)")
+    ap.add_argument("--batch-size", type=int, default=32, help="B of the precompiled programs and the page's default")
+    args = ap.parse_args(argv)
+
+    try:
+        import uvicorn
+    except ImportError:
+        print("The app needs FastAPI and uvicorn: pip install 'itps_jax[app]'", file=sys.stderr)
+        return 2
+    import itps_jax
+    from itps_jax.app.scenes import load_scene
+    from itps_jax.app.server import create_app
+
+    print(f"loading the {args.scene} scene and its policy ...", flush=True)
+    policy = itps_jax.load_pretrained(args.policy) if args.policy else None
+    scene = load_scene(args.scene, policy=policy)
+    precompile = [] if args.precompile == "none" else [m.strip() for m in args.precompile.split(",") if m.strip()]
+    app = create_app(scene, args.trials_dir or [DEFAULT_TRIALS_DIR], precompile=precompile,
+                     batch_size=args.batch_size)
+    # Bind before printing the URL, so a client that reads it can connect at once (the
+    # backlog holds it until uvicorn accepts).
+    family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.bind((args.host, args.port))
+    sock.listen(128)
+    host, port = sock.getsockname()[:2]
+    shown = f"[{host}]" if family == socket.AF_INET6 else host
+    print(f"trial folders: {', '.join(str(d) for d in app.state.trials_dirs)}", flush=True)
+    print(f"itps_jax app ({args.scene}) at http://{shown}:{port}/", flush=True)
+    uvicorn.Server(uvicorn.Config(app, log_level="warning")).run(sockets=[sock])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

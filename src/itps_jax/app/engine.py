@@ -1,0 +1,163 @@
+"""Steering for the app: one compiled program per (method, batch, M), reused by every interaction.
+
+Programs are compiled lazily, the first time a setting is asked for, or ahead of time with
+:meth:`Steerer.warm` (the CLI's ``--precompile``); each compile is printed with its duration.
+Everything here runs on the worker thread (:mod:`itps_jax.app.worker`), never on the server's
+event loop.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import numpy as np
+
+import itps_jax
+from itps_jax.app.scenes import InputError, SceneAdapter
+
+__all__ = ["SteerRequest", "Steerer", "PAPER_BETA", "MAX_PROGRAMS"]
+
+#: The paper's guide ratios (§III-A), used when the request leaves β empty.
+PAPER_BETA = {"gd": 20.0, "ss": 60.0}
+#: Compiled programs kept (each B or M is a new shape, so a new program).
+MAX_PROGRAMS = 24
+_MAX_UNCONDITIONAL = 16
+
+
+class SteerRequest(NamedTuple):
+    """A validated interaction, in scene units.
+
+    Attributes:
+      start: ``(D,)`` the agent's state.
+      kind: ``"none"``, ``"sketch"``, ``"point"`` or ``"correction"``.
+      points: ``(L, D)`` what was drawn (``(0, D)`` for none).
+      methods: the methods to run, in display order.
+      guide_ratio: β for GD and SS, or None for the paper's.
+      mcmc_steps: M for SS.
+      batch_size: B.
+      seed: the sampling key's seed (every method sees the same key).
+    """
+
+    start: np.ndarray
+    kind: str
+    points: np.ndarray
+    methods: tuple
+    guide_ratio: Optional[float]
+    mcmc_steps: int
+    batch_size: int
+    seed: int
+
+
+def _lists(a, decimals: int = 4):
+    return np.round(np.asarray(a, np.float64), decimals).tolist()
+
+
+class Steerer:
+    """Runs steering requests for one scene's policy.
+
+    Args:
+      scene: the scene adapter (its ``policy`` is steered).
+      log: where compile progress goes (default ``print``, flushed).
+    """
+
+    def __init__(self, scene: SceneAdapter, log: Optional[Callable[[str], None]] = None):
+        self.scene, self.policy = scene, scene.policy
+        self.log = log or (lambda msg: print(msg, flush=True))
+        diffusion = isinstance(self.policy, itps_jax.DiffusionPolicy)
+        self.methods = tuple(itps_jax.METHODS) if diffusion else ("rs", "pr", "op")
+        self._programs: "collections.OrderedDict[tuple, Callable]" = collections.OrderedDict()
+        self._unconditional: "collections.OrderedDict[tuple, np.ndarray]" = collections.OrderedDict()
+
+    def compiled(self) -> list[dict]:
+        """The settings compiled so far."""
+        return [{"method": m, "batch_size": b, "mcmc_steps": k} for m, b, k in self._programs]
+
+    def _program(self, method: str, b: int, m: int):
+        key = (method, b, m if method == "ss" else 1)
+        if key in self._programs:
+            self._programs.move_to_end(key)
+            return self._programs[key], None
+        run = itps_jax.build_steer(self.policy, method, batch_size=b, mcmc_steps=key[2])
+        start = np.asarray(self.scene.describe()["default_start"], np.float32)
+        args = (self.policy, itps_jax.prepare_interaction(self.policy, None), self.scene.observation(start),
+                jax.random.key(0), np.zeros(len(run.timesteps), np.float32), None)
+        t0 = time.perf_counter()
+        self.log(f"compiling {method} (B={b}{', M=' + str(key[2]) if method == 'ss' else ''}) ...")
+        fn = jax.jit(run).lower(*args).compile()
+        seconds = time.perf_counter() - t0
+        self.log(f"compiled {method} in {seconds:.1f} s")
+        fn.n_visit = len(run.timesteps)
+        self._programs[key] = fn
+        while len(self._programs) > MAX_PROGRAMS:
+            self._programs.popitem(last=False)
+        return fn, seconds
+
+    def warm(self, method: str, batch_size: int = 32, mcmc_steps: int = 4) -> float:
+        """Compiles a setting ahead of its first use; returns the compile seconds (0 if cached)."""
+        return self._program(method, batch_size, mcmc_steps)[1] or 0.0
+
+    def _run(self, method: str, req: SteerRequest, z):
+        fn, compile_s = self._program(method, req.batch_size, req.mcmc_steps)
+        inter = itps_jax.prepare_interaction(self.policy, z)
+        beta = PAPER_BETA.get(method, 0.0) if req.guide_ratio is None else req.guide_ratio
+        g = np.full(fn.n_visit, beta if method in PAPER_BETA else 0.0, np.float32)
+        t0 = time.perf_counter()
+        out = fn(self.policy, inter, self.scene.observation(req.start), jax.random.key(req.seed), g, None)
+        actions = np.asarray(out.actions, np.float64)
+        return actions, (time.perf_counter() - t0) * 1e3, compile_s, beta
+
+    def _unconditional_actions(self, req: SteerRequest) -> np.ndarray:
+        key = (tuple(np.round(req.start, 6)), req.batch_size, req.seed)
+        if key not in self._unconditional:
+            self._unconditional[key] = self._run("rs", req, None)[0]
+            while len(self._unconditional) > _MAX_UNCONDITIONAL:
+                self._unconditional.popitem(last=False)
+        return self._unconditional[key]
+
+    def _summary(self, actions, kind, points) -> dict:
+        s = self.scene.score(actions, kind, points)
+        hit = s.collision_steps.any(-1)
+        # Best-ranked plan: collision-free first, then the lowest cost.
+        best = int(np.lexsort((s.cost, hit))[0])
+        return {"cost": _lists(s.cost), "mean_cost": float(s.cost.mean()), "min_cost": float(s.cost.min()),
+                "collided": hit.tolist(), "collision_rate": float(hit.mean()),
+                "collision_steps": [np.flatnonzero(r).tolist() for r in s.collision_steps], "best": best}
+
+    def steer(self, req: SteerRequest) -> dict:
+        """Runs every requested method on the request; the JSON the page draws."""
+        for m in req.methods:
+            if m not in self.methods:
+                raise InputError("method", f"method {m!r} is not available for this policy; choose one of {list(self.methods)}.")
+        if req.kind == "none" and any(m != "rs" for m in req.methods):
+            raise InputError("kind", "only 'rs' samples without an interaction; draw a sketch, click a point "
+                             "or drag a correction to steer.")
+        zs = {m: self.scene.interaction(req.kind, req.points, m) for m in req.methods}
+        results = {}
+        for m in req.methods:
+            actions, latency_ms, compile_s, beta = self._run(m, req, zs[m])
+            if m == "rs" and req.kind == "none":
+                key = (tuple(np.round(req.start, 6)), req.batch_size, req.seed)
+                self._unconditional[key] = actions
+            results[m] = {"actions": _lists(actions), "latency_ms": latency_ms, "compile_s": compile_s,
+                          "guide_ratio": beta if m in PAPER_BETA else None,
+                          "mcmc_steps": req.mcmc_steps if m == "ss" else None,
+                          **self._summary(actions, req.kind, req.points)}
+            z = zs[m]
+            if isinstance(z, itps_jax.Nudge):
+                results[m]["correction"] = _lists(z.points)
+        out = {"kind": req.kind, "start": _lists(req.start), "methods": results}
+        if req.kind != "none":
+            u = self._summary(self._unconditional_actions(req), req.kind, req.points)
+            out["unconditional"] = {"mean_cost": u["mean_cost"], "min_cost": u["min_cost"],
+                                    "collision_rate": u["collision_rate"]}
+        return out
+
+    def play(self, start: np.ndarray, plan: np.ndarray) -> dict:
+        """Rolls ``plan`` out from ``start`` in the scene's physics."""
+        t0 = time.perf_counter()
+        r = self.scene.rollout(start, plan)
+        return {"path": _lists(r.path), "collision_steps": np.flatnonzero(r.collision_steps).tolist(),
+                "collided": bool(r.collision_steps.any()), "latency_ms": (time.perf_counter() - t0) * 1e3}

@@ -1,0 +1,149 @@
+"""The maze2d scene for the app: every call into ``envs.maze2d`` lives here.
+
+Scene units are the maze's (``x`` = grid row, ``y`` = grid column, cell centres at integers);
+the page draws cells as unit squares with ``y`` to the right and ``x`` down, as the published
+GUI does. Sketches and corrections are turned into interactions as the benchmark does
+(:mod:`envs.maze2d.metrics`): OP re-plans from the state before the drawing's first collision.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import itps_jax
+from envs.maze2d import MAZE2D_LARGE, is_wall_cell, put_model, reset_data, step
+from envs.maze2d import metrics
+from envs.maze2d import trials as maze_trials
+from itps_jax.app.scenes import InputError, Rollout, SceneAdapter, Scored
+
+__all__ = ["Maze2DAdapter"]
+
+# Waypoint tracking: a PD force on D4RL's point mass (gear 100, ~4.2 kg). kp = 2 gives a
+# stiffness of 200 N per maze unit and kd = 0.57 critical damping with the joint damping of 1;
+# 10 physics steps of 0.01 s per waypoint let the agent settle on each one.
+_KP, _KD, _SUBSTEPS = 2.0, 0.57, 10
+
+
+class Maze2DAdapter(SceneAdapter):
+    """Maze2D-large and a policy over it.
+
+    Args:
+      policy: the policy to steer (default: the shipped ``maze2d_dp``).
+      grid: the maze, 1 = wall.
+    """
+
+    name = "maze2d"
+
+    def __init__(self, policy=None, grid: np.ndarray = MAZE2D_LARGE):
+        self.policy = itps_jax.load_pretrained("maze2d_dp") if policy is None else policy
+        self.grid = np.asarray(grid)
+        self.horizon = int(self.policy.config.n_action_steps)
+        self._mx = None
+        self._roll = None
+
+    def describe(self) -> dict:
+        rows, cols = self.grid.shape
+        walls = [[int(j), int(i), 1, 1] for i, j in np.argwhere(self.grid != 0)]
+        return {
+            "name": self.name,
+            "title": "Maze2D-large",
+            "size": [cols, rows],
+            # view (u, v) = (y + 0.5, x + 0.5): columns run right, rows run down.
+            "world_to_view": [[0.0, 1.0, 0.5], [1.0, 0.0, 0.5]],
+            "rects": walls,
+            "bounds": [[-0.5, rows - 0.5], [-0.5, cols - 0.5]],
+            "default_start": [1.0, 1.0],
+            "horizon": self.horizon,
+            "agent_radius": 0.1,
+        }
+
+    def _cell(self, p) -> tuple[int, int]:
+        return int(np.round(p[0])), int(np.round(p[1]))
+
+    def _inside(self, p) -> bool:
+        (x0, x1), (y0, y1) = self.describe()["bounds"]
+        return x0 <= p[0] <= x1 and y0 <= p[1] <= y1
+
+    def check_start(self, start: np.ndarray) -> None:
+        if not self._inside(start):
+            raise InputError("start", f"start ({start[0]:.2f}, {start[1]:.2f}) lies outside the maze.")
+        i, j = self._cell(start)
+        if is_wall_cell(i, j, self.grid):
+            raise InputError("start", f"start ({start[0]:.2f}, {start[1]:.2f}) is inside a wall (cell {i}, {j}); "
+                             "click a free cell.")
+
+    def check_points(self, points: np.ndarray, field: str) -> None:
+        for n, p in enumerate(points):
+            if not self._inside(p):
+                rows, cols = self.grid.shape
+                raise InputError(f"{field}[{n}]", f"{field} point {n} ({p[0]:.2f}, {p[1]:.2f}) lies outside the maze "
+                                 f"(x in [-0.5, {rows - 0.5}], y in [-0.5, {cols - 0.5}]).")
+
+    def observation(self, start: np.ndarray) -> dict:
+        # The agent is at rest, so every observed step sees the start (as the benchmark).
+        s = np.repeat(np.asarray(start, np.float32)[None], self.policy.config.n_obs_steps, 0)
+        return {k: s for k in self.policy.config.input_keys}
+
+    def _nudge(self, points: np.ndarray):
+        return metrics.op_nudge(points, grid=self.grid, max_len=self.horizon)
+
+    def interaction(self, kind: str, points: np.ndarray, method: str):
+        if kind == "none":
+            return None
+        if kind == "sketch":
+            return self._nudge(points) if method == "op" else itps_jax.Sketch(points.astype(np.float32))
+        if kind == "point":
+            # OP with a point: the person moves the agent there and the policy re-plans.
+            return itps_jax.Nudge(points[:1].astype(np.float32)) if method == "op" else itps_jax.Point(points[0].astype(np.float32))
+        if method == "bi":
+            raise InputError("method", "BI starts from a noised point or sketch; steer a correction with OP, GD or SS.")
+        return self._nudge(points)
+
+    def score(self, actions: np.ndarray, kind: str, points: np.ndarray) -> Scored:
+        a = np.asarray(actions, np.float64)
+        hits = metrics.collision_steps(a, self.grid)
+        if kind == "none":
+            cost = np.zeros(a.shape[0])
+        elif kind == "sketch":
+            cost = metrics.per_sample_l2(a, metrics.resample_sketch(points, a.shape[1]))
+        elif kind == "point":
+            cost = np.linalg.norm(a - points[0], axis=-1).mean(-1)
+        else:
+            corr = np.asarray(self._nudge(points).points, np.float64)
+            cost = np.linalg.norm(a[:, :len(corr)] - corr, axis=-1).mean(-1)
+        return Scored(cost=cost, collision_steps=hits)
+
+    def _rollout_fn(self):
+        if self._roll is None:
+            self._mx = put_model()
+
+            def roll(mx, start, plan):
+                def substep(d, target):
+                    u = jnp.clip(_KP * (target - d.qpos) - _KD * d.qvel, -1.0, 1.0)
+                    return step(mx, d, u), None
+
+                def waypoint(d, target):
+                    d, _ = jax.lax.scan(lambda dd, _: substep(dd, target), d, None, length=_SUBSTEPS)
+                    return d, d.qpos
+
+                _, path = jax.lax.scan(waypoint, reset_data(mx, start), plan)
+                return path
+
+            self._roll = jax.jit(roll)
+        return self._roll
+
+    def rollout(self, start: np.ndarray, plan: np.ndarray) -> Rollout:
+        path = np.asarray(self._rollout_fn()(self._mx, jnp.asarray(start, jnp.float32),
+                                             jnp.asarray(plan, jnp.float32)), np.float64)
+        return Rollout(path=path, collision_steps=metrics.collision_steps(path, self.grid))
+
+    def load_trials(self, path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+        return [(t.start, t.sketch) for t in maze_trials.load_trials(path, skip_empty=False)]
+
+    def save_trials(self, path: Path, trials: Sequence[tuple[np.ndarray, np.ndarray]]) -> Path:
+        return maze_trials.save_trials(path, [maze_trials.Trial(start=s, sketch=k) for s, k in trials])

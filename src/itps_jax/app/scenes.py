@@ -1,0 +1,126 @@
+"""What the app needs from a scene, and the scenes it can serve.
+
+The server and the page are written once over :class:`SceneAdapter`; each scene is one module
+that implements it (``maze2d`` today). A scene describes itself to the page in view units
+(``describe``), validates what a person drew, turns it into a steering interaction, scores a
+batch of trajectories, rolls a plan out in its physics and reads and writes its trial files.
+"""
+
+from __future__ import annotations
+
+import abc
+import importlib
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+__all__ = ["InputError", "SceneAdapter", "Scored", "Rollout", "SCENES", "load_scene"]
+
+#: Interaction kinds a person can draw.
+KINDS = ("none", "sketch", "point", "correction")
+
+#: ``--scene`` name -> ``module:class`` of its adapter (imported only when chosen).
+SCENES = {"maze2d": "itps_jax.app.maze2d:Maze2DAdapter"}
+
+
+class InputError(ValueError):
+    """A request the app refuses, with the message the page shows.
+
+    Attributes:
+      field: the request field at fault (``"start"``, ``"points[3]"`` …).
+      status: the HTTP status to answer with.
+    """
+
+    def __init__(self, field: str, message: str, status: int = 400):
+        super().__init__(message)
+        self.field, self.status = field, status
+
+
+class Scored(NamedTuple):
+    """A batch scored against an interaction, in scene units.
+
+    Attributes:
+      cost: ``(B,)`` mean distance of each trajectory to the interaction (0 without one).
+      collision_steps: ``(B, T)`` bool, which states collide.
+    """
+
+    cost: np.ndarray
+    collision_steps: np.ndarray
+
+
+class Rollout(NamedTuple):
+    """A plan executed in the scene's physics.
+
+    Attributes:
+      path: ``(K, D)`` the agent's states, one per plan waypoint.
+      collision_steps: ``(K,)`` bool.
+    """
+
+    path: np.ndarray
+    collision_steps: np.ndarray
+
+
+class SceneAdapter(abc.ABC):
+    """One scene as the app sees it. All arrays are host numpy in scene units.
+
+    Attributes:
+      name: the ``--scene`` name.
+      policy: the policy the app steers.
+    """
+
+    name: str
+    policy: object
+
+    @abc.abstractmethod
+    def describe(self) -> dict:
+        """JSON for the page: ``size`` (view width, height), ``world_to_view`` (2 x 3 affine from
+        scene to view units), ``rects`` (obstacles ``[u, v, w, h]`` in view units), ``bounds``
+        (per scene axis ``[lo, hi]``), ``default_start`` and ``horizon`` (executed steps)."""
+
+    @abc.abstractmethod
+    def check_start(self, start: np.ndarray) -> None:
+        """Raises :class:`InputError` unless ``start`` (D,) is a valid agent state."""
+
+    @abc.abstractmethod
+    def check_points(self, points: np.ndarray, field: str) -> None:
+        """Raises :class:`InputError` unless every point of ``(L, D)`` lies in the scene."""
+
+    @abc.abstractmethod
+    def observation(self, start: np.ndarray) -> dict:
+        """The policy's observation dict for an agent at rest at ``start``."""
+
+    @abc.abstractmethod
+    def interaction(self, kind: str, points: np.ndarray, method: str):
+        """The ``itps_jax`` interaction (``Sketch``/``Point``/``Nudge``/None) for a drawing."""
+
+    @abc.abstractmethod
+    def score(self, actions: np.ndarray, kind: str, points: np.ndarray) -> Scored:
+        """Cost and collisions of ``(B, T, D)`` actions against the drawing."""
+
+    @abc.abstractmethod
+    def rollout(self, start: np.ndarray, plan: np.ndarray) -> Rollout:
+        """Executes ``plan`` ``(T, D)`` from ``start`` in the scene's physics."""
+
+    @abc.abstractmethod
+    def load_trials(self, path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Reads a trial file of the scene's published format as ``[(start, sketch)]``."""
+
+    @abc.abstractmethod
+    def save_trials(self, path: Path, trials: Sequence[tuple[np.ndarray, np.ndarray]]) -> Path:
+        """Writes ``[(start, sketch)]`` atomically in the scene's published trial format."""
+
+    #: File name pattern of the scene's trial files.
+    trial_suffix = ".jsonl"
+
+
+def load_scene(name: str, **kwargs) -> SceneAdapter:
+    """Builds the adapter registered as ``name`` in :data:`SCENES`.
+
+    Example:
+      >>> scene = load_scene("maze2d")  # doctest: +SKIP
+    """
+    if name not in SCENES:
+        raise ValueError(f"Unknown scene {name!r}; available: {sorted(SCENES)}.")
+    module, cls = SCENES[name].split(":")
+    return getattr(importlib.import_module(module), cls)(**kwargs)

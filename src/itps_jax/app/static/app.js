@@ -1,0 +1,401 @@
+// The steering page: draws the scene from /api/scene, turns pointer gestures into interactions,
+// posts them to /api/steer and draws the returned batch. Everything is in scene units except
+// drawing, which maps scene -> view (the scene's affine) -> canvas pixels.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const METHOD_NAMES = { rs: "RS", pr: "PR", op: "OP", bi: "BI", gd: "GD", ss: "SS" };
+const CLICK_PX = 4;      // a gesture that moves less than this is a click
+const SAMPLE_PX = 2;     // drag points closer than this to the last one are skipped
+
+// Everything the page knows; a test reads window.itps.
+const itps = {
+  scene: null, start: null, drawing: null, unconditional: null, last: null,
+  seq: 0, shownSeq: 0, rtts: [], drawn: 0, recorded: [], trials: [], replaying: false,
+};
+window.itps = itps;
+
+function setStatus(text, cls) {
+  const s = $("status");
+  s.textContent = text;
+  s.className = "status" + (cls ? " " + cls : "");
+}
+
+// ------------------------------------------------------------------------------- coordinates
+
+function toView(p) {
+  const m = itps.scene.world_to_view;
+  return [m[0][0] * p[0] + m[0][1] * p[1] + m[0][2], m[1][0] * p[0] + m[1][1] * p[1] + m[1][2]];
+}
+
+function fromView(u, v) {
+  const m = itps.scene.world_to_view;
+  const a = m[0][0], b = m[0][1], c = m[1][0], d = m[1][1];
+  const du = u - m[0][2], dv = v - m[1][2], det = a * d - b * c;
+  return [(d * du - b * dv) / det, (-c * du + a * dv) / det];
+}
+
+function scaleOf(canvas) { return canvas.width / itps.scene.size[0]; }
+
+function toCanvas(canvas, p) {
+  const [u, v] = toView(p), s = scaleOf(canvas);
+  return [u * s, v * s];
+}
+
+function eventPoint(canvas, e) {
+  const r = canvas.getBoundingClientRect();
+  const s = scaleOf(canvas);
+  const px = (e.clientX - r.left) * canvas.width / r.width, py = (e.clientY - r.top) * canvas.height / r.height;
+  return { px, py, p: fromView(px / s, py / s) };
+}
+
+// ---------------------------------------------------------------------------------- drawing
+
+function drawScene(canvas) {
+  const g = canvas.getContext("2d"), s = scaleOf(canvas);
+  g.fillStyle = "#f4f1ea";
+  g.fillRect(0, 0, canvas.width, canvas.height);
+  g.fillStyle = "#3d3d52";
+  for (const [u, v, w, h] of itps.scene.rects) g.fillRect(u * s, v * s, w * s, h * s);
+}
+
+function timeColor(t) {
+  const r = Math.round(255 * t), b = Math.round(255 * (1 - t));
+  return `rgb(${r},0,${b})`;
+}
+
+function drawBatch(canvas, result, alpha) {
+  const g = canvas.getContext("2d"), s = scaleOf(canvas);
+  const actions = result.actions;
+  let drawn = 0;
+  actions.forEach((traj, i) => {
+    const best = i === result.best;
+    g.globalAlpha = best ? 1.0 : alpha;
+    g.lineWidth = Math.max(1, s / (best ? 18 : 40));
+    for (let t = 1; t < traj.length; t++) {
+      const [x0, y0] = toCanvas(canvas, traj[t - 1]), [x1, y1] = toCanvas(canvas, traj[t]);
+      g.strokeStyle = timeColor(t / (traj.length - 1));
+      g.beginPath(); g.moveTo(x0, y0); g.lineTo(x1, y1); g.stroke();
+    }
+    drawn++;
+  });
+  g.globalAlpha = 1.0;
+  g.strokeStyle = "#000";
+  g.lineWidth = Math.max(1, s / 40);
+  const k = Math.max(2, s / 14);
+  result.collision_steps.forEach((steps, i) => {
+    for (const t of steps) {
+      const [x, y] = toCanvas(canvas, actions[i][t]);
+      g.beginPath(); g.moveTo(x - k, y - k); g.lineTo(x + k, y + k);
+      g.moveTo(x - k, y + k); g.lineTo(x + k, y - k); g.stroke();
+    }
+  });
+  return drawn;
+}
+
+function drawDrawing(canvas, drawing) {
+  if (!drawing || !drawing.points.length) return;
+  const g = canvas.getContext("2d"), s = scaleOf(canvas);
+  const color = drawing.kind === "correction" ? "#e07b00" : "#0a8f3c";
+  g.strokeStyle = color; g.fillStyle = color;
+  g.lineWidth = Math.max(2, s / 12);
+  g.globalAlpha = 0.75;
+  if (drawing.kind === "point") {
+    const [x, y] = toCanvas(canvas, drawing.points[0]);
+    g.beginPath(); g.arc(x, y, Math.max(4, s / 6), 0, 2 * Math.PI); g.fill();
+  } else {
+    g.beginPath();
+    drawing.points.forEach((p, i) => { const [x, y] = toCanvas(canvas, p); i ? g.lineTo(x, y) : g.moveTo(x, y); });
+    g.stroke();
+  }
+  g.globalAlpha = 1.0;
+}
+
+function drawAgent(canvas, p, color) {
+  if (!p) return;
+  const g = canvas.getContext("2d"), s = scaleOf(canvas);
+  const [x, y] = toCanvas(canvas, p);
+  g.fillStyle = color || "#e00000";
+  g.beginPath(); g.arc(x, y, Math.max(3, s * 0.15), 0, 2 * Math.PI); g.fill();
+}
+
+function pickMain(resp) {
+  // The method drawn on the main canvas: the one asked for, or (all side by side) the lowest mean cost.
+  const names = Object.keys(resp.methods);
+  if (names.length === 1) return names[0];
+  return names.reduce((a, b) => (resp.methods[b].mean_cost < resp.methods[a].mean_cost ? b : a));
+}
+
+function redraw() {
+  const canvas = $("scene");
+  drawScene(canvas);
+  let drawn = 0;
+  const resp = itps.last || itps.unconditional;
+  if (resp) drawn = drawBatch(canvas, resp.methods[pickMain(resp)], 0.45);
+  drawDrawing(canvas, itps.drawing);
+  drawAgent(canvas, itps.start);
+  drawMultiples();
+  itps.drawn = drawn;
+  document.body.dataset.drawn = String(drawn);
+  return drawn;
+}
+
+function drawMultiples() {
+  const box = $("multiples");
+  const resp = itps.last;
+  const many = resp && Object.keys(resp.methods).length > 1;
+  box.hidden = !many;
+  if (!many) { box.replaceChildren(); return; }
+  const figs = Object.entries(resp.methods).map(([m, r]) => {
+    const fig = document.createElement("figure");
+    const c = document.createElement("canvas");
+    c.width = 240; c.height = Math.round(240 * itps.scene.size[1] / itps.scene.size[0]);
+    c.dataset.method = m;
+    drawScene(c); drawBatch(c, r, 0.45); drawDrawing(c, itps.drawing); drawAgent(c, itps.start);
+    const cap = document.createElement("figcaption");
+    cap.textContent = `${METHOD_NAMES[m]}: cost ${r.mean_cost.toFixed(3)}, collisions ${(100 * r.collision_rate).toFixed(0)}%, ${r.latency_ms.toFixed(0)} ms`;
+    fig.append(c, cap);
+    return fig;
+  });
+  box.replaceChildren(...figs);
+}
+
+// ----------------------------------------------------------------------------------- server
+
+async function api(path, body) {
+  const opts = body === undefined ? {} : { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) };
+  let r;
+  try {
+    r = await fetch(path, opts);
+  } catch (e) {
+    throw { error: `the server did not answer (${e.message}).`, status: 0 };
+  }
+  let data;
+  try { data = await r.json(); } catch (e) { data = { error: `HTTP ${r.status}: the answer is not JSON.` }; }
+  if (!r.ok) throw { ...data, status: r.status };
+  return data;
+}
+
+function numberOr(id, fallback) {
+  const v = $(id).value.trim();
+  return v === "" ? fallback : Number(v);
+}
+
+function settings() {
+  return {
+    guide_ratio: numberOr("beta", null),
+    mcmc_steps: numberOr("mcmc", 4),
+    batch_size: numberOr("batch", 32),
+    seed: numberOr("seed", 0),
+  };
+}
+
+function showStats(resp, rtt) {
+  const m = pickMain(resp), r = resp.methods[m];
+  $("shown-method").textContent = Object.keys(resp.methods).length > 1 ? `${METHOD_NAMES[m]} (best of all)` : METHOD_NAMES[m];
+  $("rtt").textContent = `${rtt.toFixed(0)} ms`;
+  const compile = Object.values(resp.methods).some((x) => x.compile_s);
+  $("server-ms").textContent = Object.values(resp.methods).map((x) => x.latency_ms).reduce((a, b) => a + b, 0).toFixed(0)
+    + " ms" + (compile ? " (+ compile)" : "");
+  $("cost").textContent = resp.kind === "none" ? "–" : r.mean_cost.toFixed(4);
+  $("uncond-cost").textContent = resp.unconditional ? resp.unconditional.mean_cost.toFixed(4) : "–";
+  $("collision").textContent = `${(100 * r.collision_rate).toFixed(1)}%`;
+}
+
+// Sends one interaction; the newest one wins (older answers are dropped here, and the server
+// answers 409 "superseded" for those it never ran).
+async function steer(kind, points, t0) {
+  if (!itps.start) { setStatus("Set the start first: click a free cell.", "error"); return null; }
+  const method = kind === "none" ? "rs" : $("method").value;
+  const body = { start: itps.start, kind, points, method, ...settings() };
+  const seq = ++itps.seq;
+  setStatus(`steering with ${method.toUpperCase()} ...`, "busy");
+  let resp;
+  try {
+    resp = await api("/api/steer", body);
+  } catch (e) {
+    if (seq !== itps.seq) return null;
+    if (e.superseded) setStatus(`superseded: ${e.error}`);
+    else setStatus(`Error: ${e.error}`, "error");
+    return null;
+  }
+  if (seq !== itps.seq) return null;
+  if (kind === "none") { itps.unconditional = resp; itps.last = null; } else itps.last = resp;
+  const drawn = redraw();
+  const rtt = performance.now() - t0;
+  itps.rtts.push(rtt);
+  showStats(resp, rtt);
+  const m = pickMain(resp);
+  itps.lastInfo = {
+    kind, method: m, methods: Object.keys(resp.methods), drawn, rtt,
+    mean_cost: resp.methods[m].mean_cost, collision_rate: resp.methods[m].collision_rate,
+    unconditional_cost: resp.unconditional ? resp.unconditional.mean_cost : null,
+  };
+  if (kind === "sketch" && $("record").checked) {
+    itps.recorded.push({ start: itps.start.slice(), sketch: points });
+    $("recorded").textContent = String(itps.recorded.length);
+  }
+  setStatus(kind === "none" ? `${drawn} unconditional samples; now draw an interaction.`
+    : `${drawn} steered samples (${Object.keys(resp.methods).map((x) => METHOD_NAMES[x]).join(", ")}).`);
+  return resp;
+}
+
+function setStart(p, t0) {
+  itps.start = p; itps.drawing = null; itps.last = null; itps.unconditional = null;
+  redraw();
+  return steer("none", [], t0);
+}
+
+// --------------------------------------------------------------------------------- gestures
+
+let gesture = null;
+
+function onDown(e) {
+  if (!itps.scene || e.button !== 0) return;
+  const canvas = $("scene");
+  canvas.setPointerCapture(e.pointerId);
+  const q = eventPoint(canvas, e);
+  gesture = { shift: e.shiftKey, pts: [q], moved: 0 };
+}
+
+function onMove(e) {
+  if (!gesture) return;
+  const q = eventPoint($("scene"), e), last = gesture.pts[gesture.pts.length - 1];
+  const d = Math.hypot(q.px - last.px, q.py - last.py);
+  if (d < SAMPLE_PX) return;
+  gesture.pts.push(q);
+  gesture.moved += d;
+  const kind = gesture.shift || $("mode").value === "correction" ? "correction" : "sketch";
+  itps.drawing = { kind, points: gesture.pts.map((x) => x.p) };
+  redraw();
+}
+
+function onUp(e) {
+  if (!gesture) return;
+  const t0 = performance.now();
+  const g = gesture; gesture = null;
+  const q = eventPoint($("scene"), e);
+  if (g.pts.length === 1 || Math.hypot(q.px - g.pts[g.pts.length - 1].px, q.py - g.pts[g.pts.length - 1].py) >= SAMPLE_PX) g.pts.push(q);
+  const isClick = g.moved < CLICK_PX;
+  let mode = $("mode").value;
+  if (mode === "auto" && !itps.start) mode = "start";
+  if (mode === "start") {
+    $("mode").value = "auto";
+    if (!isClick) { setStatus("Click (without dragging) a free cell to set the start.", "error"); return; }
+    setStart(g.pts[0].p, t0);
+    return;
+  }
+  let kind;
+  if (mode === "auto") kind = isClick ? "point" : (g.shift ? "correction" : "sketch");
+  else kind = mode;
+  const points = kind === "point" ? [g.pts[0].p] : g.pts.map((x) => x.p);
+  itps.drawing = { kind, points };
+  redraw();
+  steer(kind, points, t0);
+}
+
+// -------------------------------------------------------------------------------- play
+
+async function play() {
+  const resp = itps.last || itps.unconditional;
+  if (!resp) { setStatus("Nothing to play yet: set a start and steer.", "error"); return; }
+  const m = pickMain(resp), r = resp.methods[m];
+  const plan = r.actions[r.best];
+  setStatus(`rolling out the best ${METHOD_NAMES[m]} plan ...`, "busy");
+  let out;
+  try { out = await api("/api/play", { start: itps.start, plan }); } catch (e) {
+    setStatus(e.superseded ? `superseded: ${e.error}` : `Error: ${e.error}`, e.superseded ? "" : "error"); return;
+  }
+  const canvas = $("scene"), g = canvas.getContext("2d"), path = out.path;
+  const hits = new Set(out.collision_steps);
+  let i = 0;
+  const frame = () => {
+    redraw();
+    g.strokeStyle = "#111"; g.lineWidth = 2; g.beginPath();
+    path.slice(0, i + 1).forEach((p, k) => { const [x, y] = toCanvas(canvas, p); k ? g.lineTo(x, y) : g.moveTo(x, y); });
+    g.stroke();
+    drawAgent(canvas, path[i], hits.has(i) ? "#000" : "#e00000");
+    if (++i < path.length) requestAnimationFrame(frame);
+    else setStatus(`played the best ${METHOD_NAMES[m]} plan: ${out.collided ? "it collides" : "no collision"} (${path.length} waypoints, ${out.latency_ms.toFixed(0)} ms rollout).`);
+  };
+  requestAnimationFrame(frame);
+}
+
+// -------------------------------------------------------------------------------- trials
+
+async function refreshTrialFiles() {
+  try {
+    const r = await api("/api/trials");
+    const sel = $("trial-files");
+    sel.replaceChildren(...r.files.map((f) => { const o = document.createElement("option"); o.value = o.textContent = f; return o; }));
+  } catch (e) { setStatus(`Error: ${e.error}`, "error"); }
+}
+
+async function saveTrials() {
+  if (!itps.recorded.length) { setStatus("Nothing recorded: tick 'record sketches' and draw some.", "error"); return; }
+  try {
+    const r = await api("/api/trials/save", { name: $("trial-name").value.trim(), trials: itps.recorded });
+    setStatus(`saved ${r.count} trials to ${r.path}`);
+    refreshTrialFiles();
+  } catch (e) { setStatus(`Error: ${e.error}`, "error"); }
+}
+
+async function loadTrials() {
+  const path = $("trial-files").value;
+  if (!path) { setStatus("No trial file in the trial folders yet.", "error"); return; }
+  try {
+    const r = await api("/api/trials/load", { path });
+    itps.trials = r.trials;
+    $("replay").disabled = !r.trials.length;
+    setStatus(`loaded ${r.trials.length} trials from ${r.path}; press Replay.`);
+  } catch (e) { setStatus(`Error: ${e.error}`, "error"); }
+}
+
+async function replay() {
+  itps.replaying = true; $("stop").disabled = false; $("replay").disabled = true;
+  for (let i = 0; i < itps.trials.length && itps.replaying; i++) {
+    const t = itps.trials[i];
+    $("replay-pos").textContent = `${i + 1}/${itps.trials.length}`;
+    const t0 = performance.now();
+    if (!(await setStart(t.start, t0))) break;
+    itps.drawing = { kind: "sketch", points: t.sketch };
+    if (!(await steer("sketch", t.sketch, performance.now()))) break;
+  }
+  itps.replaying = false; $("stop").disabled = true; $("replay").disabled = !itps.trials.length;
+}
+
+// ---------------------------------------------------------------------------------- start-up
+
+async function init() {
+  try {
+    itps.scene = await api("/api/scene");
+  } catch (e) { setStatus(`Error: ${e.error}`, "error"); return; }
+  $("scene-title").textContent = `· ${itps.scene.title}`;
+  const canvas = $("scene");
+  canvas.height = Math.round(canvas.width * itps.scene.size[1] / itps.scene.size[0]);
+  for (const o of $("method").options) if (o.value !== "all" && !itps.scene.methods.includes(o.value)) o.disabled = true;
+  $("batch").value = itps.scene.defaults.batch_size;
+  canvas.addEventListener("pointerdown", onDown);
+  canvas.addEventListener("pointermove", onMove);
+  canvas.addEventListener("pointerup", onUp);
+  $("play").addEventListener("click", play);
+  $("resample").addEventListener("click", () => {
+    $("seed").value = String(numberOr("seed", 0) + 1);
+    const t0 = performance.now();
+    if (itps.drawing && itps.start) steer(itps.drawing.kind, itps.drawing.points, t0);
+    else if (itps.start) setStart(itps.start, t0);
+  });
+  $("method").addEventListener("change", () => {
+    if (itps.drawing && itps.start) steer(itps.drawing.kind, itps.drawing.points, performance.now());
+  });
+  $("save").addEventListener("click", saveTrials);
+  $("load").addEventListener("click", loadTrials);
+  $("replay").addEventListener("click", replay);
+  $("stop").addEventListener("click", () => { itps.replaying = false; });
+  redraw();
+  refreshTrialFiles();
+  setStatus("Click a free cell to set the agent's start.");
+  document.body.dataset.ready = "1";
+}
+
+init();
