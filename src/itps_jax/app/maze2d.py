@@ -24,8 +24,8 @@ from itps_jax.app.scenes import InputError, Rollout, SceneAdapter, Scored
 __all__ = ["Maze2DAdapter"]
 
 # Waypoint tracking: a PD force on D4RL's point mass (gear 100, ~4.2 kg). kp = 2 gives a
-# stiffness of 200 N per maze unit and kd = 0.57 critical damping with the joint damping of 1;
-# 10 physics steps of 0.01 s per waypoint let the agent settle on each one.
+# stiffness of 200 N per maze unit and kd = 0.57 about critical damping with the joint damping
+# of 1; each waypoint is held for 10 physics steps of 0.01 s.
 _KP, _KD, _SUBSTEPS = 2.0, 0.57, 10
 
 
@@ -123,15 +123,21 @@ class Maze2DAdapter(SceneAdapter):
             self._mx = put_model()
 
             def roll(mx, start, plan):
+                # Feed-forward on the waypoints' velocity, so a plan moving at constant speed
+                # is tracked without lag; the PD terms pull the agent back onto the path.
+                prev = jnp.concatenate([start[None], plan[:-1]])
+                vel = (plan - prev) / (_SUBSTEPS * mx.opt.timestep)
+
                 def substep(d, target):
-                    u = jnp.clip(_KP * (target - d.qpos) - _KD * d.qvel, -1.0, 1.0)
+                    pos, v = target
+                    u = jnp.clip(_KP * (pos - d.qpos) + _KD * (v - d.qvel), -1.0, 1.0)
                     return step(mx, d, u), None
 
                 def waypoint(d, target):
                     d, _ = jax.lax.scan(lambda dd, _: substep(dd, target), d, None, length=_SUBSTEPS)
                     return d, d.qpos
 
-                _, path = jax.lax.scan(waypoint, reset_data(mx, start), plan)
+                _, path = jax.lax.scan(waypoint, reset_data(mx, start), (plan, vel))
                 return path
 
             self._roll = jax.jit(roll)
