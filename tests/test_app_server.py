@@ -145,6 +145,16 @@ def test_unconditional_then_point_and_correction(client):
                                np.broadcast_to(corr, (8,) + corr.shape), atol=1e-3)
 
 
+def test_all_methods_side_by_side(client):
+    out = client.post("/api/steer", json=steer_body(method="all")).json()
+    assert list(out["methods"]) == list(itps_jax.METHODS)
+    for m, r in out["methods"].items():
+        assert np.asarray(r["actions"]).shape == (8, 15, 2) and len(r["cost"]) == 8, m
+    # BI cannot take a correction, so "all" leaves it out rather than failing.
+    corr = client.post("/api/steer", json=steer_body(method="all", kind="correction")).json()
+    assert list(corr["methods"]) == [m for m in itps_jax.METHODS if m != "bi"]
+
+
 def test_latest_wins_replaces_the_waiting_job():
     w = LatestWins()
     gate, entered = threading.Event(), threading.Event()

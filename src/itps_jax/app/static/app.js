@@ -99,7 +99,7 @@ function drawDrawing(canvas, drawing) {
   const color = drawing.kind === "correction" ? "#e07b00" : "#0a8f3c";
   g.strokeStyle = color; g.fillStyle = color;
   g.lineWidth = Math.max(2, s / 12);
-  g.globalAlpha = 0.75;
+  g.globalAlpha = 0.55;
   if (drawing.kind === "point") {
     const [x, y] = toCanvas(canvas, drawing.points[0]);
     g.beginPath(); g.arc(x, y, Math.max(4, s / 6), 0, 2 * Math.PI); g.fill();
@@ -131,8 +131,8 @@ function redraw() {
   drawScene(canvas);
   let drawn = 0;
   const resp = itps.last || itps.unconditional;
-  if (resp) drawn = drawBatch(canvas, resp.methods[pickMain(resp)], 0.45);
   drawDrawing(canvas, itps.drawing);
+  if (resp) drawn = drawBatch(canvas, resp.methods[pickMain(resp)], 0.45);
   drawAgent(canvas, itps.start);
   drawMultiples();
   itps.drawn = drawn;
@@ -149,9 +149,9 @@ function drawMultiples() {
   const figs = Object.entries(resp.methods).map(([m, r]) => {
     const fig = document.createElement("figure");
     const c = document.createElement("canvas");
-    c.width = 240; c.height = Math.round(240 * itps.scene.size[1] / itps.scene.size[0]);
+    c.width = 196; c.height = Math.round(240 * itps.scene.size[1] / itps.scene.size[0]);
     c.dataset.method = m;
-    drawScene(c); drawBatch(c, r, 0.45); drawDrawing(c, itps.drawing); drawAgent(c, itps.start);
+    drawScene(c); drawDrawing(c, itps.drawing); drawBatch(c, r, 0.45); drawAgent(c, itps.start);
     const cap = document.createElement("figcaption");
     cap.textContent = `${METHOD_NAMES[m]}: cost ${r.mean_cost.toFixed(3)}, collisions ${(100 * r.collision_rate).toFixed(0)}%, ${r.latency_ms.toFixed(0)} ms`;
     fig.append(c, cap);
@@ -204,10 +204,11 @@ function showStats(resp, rtt) {
 
 // Sends one interaction; the newest one wins (older answers are dropped here, and the server
 // answers 409 "superseded" for those it never ran).
-async function steer(kind, points, t0) {
-  if (!itps.start) { setStatus("Set the start first: click a free cell.", "error"); return null; }
+async function steer(kind, points, t0, start) {
+  start = start || itps.start;
+  if (!start) { setStatus("Set the start first: click a free cell.", "error"); return null; }
   const method = kind === "none" ? "rs" : $("method").value;
-  const body = { start: itps.start, kind, points, method, ...settings() };
+  const body = { start, kind, points, method, ...settings() };
   const seq = ++itps.seq;
   setStatus(`steering with ${method.toUpperCase()} ...`, "busy");
   let resp;
@@ -220,7 +221,10 @@ async function steer(kind, points, t0) {
     return null;
   }
   if (seq !== itps.seq) return null;
-  if (kind === "none") { itps.unconditional = resp; itps.last = null; } else itps.last = resp;
+  if (kind === "none") {
+    // A start becomes the agent's only once the server accepted it (not in a wall).
+    itps.start = start; itps.drawing = null; itps.unconditional = resp; itps.last = null;
+  } else itps.last = resp;
   const drawn = redraw();
   const rtt = performance.now() - t0;
   itps.rtts.push(rtt);
@@ -241,9 +245,7 @@ async function steer(kind, points, t0) {
 }
 
 function setStart(p, t0) {
-  itps.start = p; itps.drawing = null; itps.last = null; itps.unconditional = null;
-  redraw();
-  return steer("none", [], t0);
+  return steer("none", [], t0, p);
 }
 
 // --------------------------------------------------------------------------------- gestures

@@ -1,0 +1,135 @@
+"""The steering page in a real headless Chromium, on the shipped maze DP.
+
+Starts ``python -m itps_jax.app``, sets a start, sketches along a corridor with SS chosen and
+reads from the page that the steered batch was drawn and that its mean cost is below the
+unconditional samples'. Saves a screenshot (its path is printed; run with ``-s`` to see it).
+"""
+
+import os
+import queue
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+
+import pytest
+
+webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed")
+pytest.importorskip("fastapi", reason="the app extra (fastapi) is not installed")
+from selenium.webdriver.chrome.options import Options  # noqa: E402
+from selenium.webdriver.chrome.service import Service  # noqa: E402
+from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
+from selenium.webdriver.common.by import By  # noqa: E402
+from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+DRIVER = shutil.which("chromedriver")
+pytestmark = pytest.mark.skipif(not (CHROMIUM and DRIVER),
+                                reason="needs chromium and chromedriver (apt-get install chromium chromium-driver)")
+
+START = (3.0, 1.0)  # west end of the corridor along row 3
+# East along row 3, then north up column 4 (a hand's stroke: a few mouse events per cell).
+SKETCH = [(3.0, 1.0 + 0.25 * i) for i in range(1, 13)] + [(3.0 - 0.25 * i, 4.0) for i in range(1, 7)]
+
+
+@pytest.fixture
+def server(tmp_path):
+    env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"), PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "itps_jax.app", "--scene", "maze2d", "--port", "0",
+         "--trials-dir", str(tmp_path / "trials"), "--precompile", "rs,ss"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines: "queue.Queue[str]" = queue.Queue()
+    log = []
+
+    def drain():
+        for line in proc.stdout:
+            log.append(line)
+            lines.put(line)
+        lines.put("")
+
+    threading.Thread(target=drain, daemon=True).start()
+    url = None
+    while url is None:
+        try:
+            line = lines.get(timeout=120)
+        except queue.Empty:
+            break
+        if not line:
+            break
+        if " at http://" in line:
+            url = line.rsplit(" at ", 1)[1].strip()
+    try:
+        assert url, "the app printed no URL:\n" + "".join(log)
+        assert url.startswith("http://127.0.0.1:"), url  # localhost unless --host says otherwise
+        yield url, log
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+@pytest.fixture
+def browser():
+    opts = Options()
+    opts.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
+                "--window-size=1000,860", "--hide-scrollbars"):
+        opts.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(DRIVER), options=opts)
+    try:
+        yield driver
+    finally:
+        driver.quit()
+
+
+def canvas_offset(driver, canvas, p):
+    """Offset from the canvas centre (Selenium's origin) of maze point p, in CSS pixels."""
+    w, h, cols, rows = driver.execute_script(
+        "const r = arguments[0].getBoundingClientRect(); return [r.width, r.height, itps.scene.size[0], itps.scene.size[1]];",
+        canvas)
+    return round((p[1] + 0.5) * w / cols - w / 2), round((p[0] + 0.5) * h / rows - h / 2)
+
+
+def test_sketch_with_ss_is_drawn_and_beats_unconditional(server, browser, tmp_path):
+    url, log = server
+    d = browser
+    d.get(url)
+    WebDriverWait(d, 30).until(lambda d: d.execute_script("return document.body.dataset.ready === '1'"))
+    canvas = d.find_element(By.ID, "scene")
+    d.find_element(By.CSS_SELECTOR, "#method option[value='ss']").click()
+
+    # A start inside a wall is refused in the status line.
+    ActionChains(d).move_to_element_with_offset(canvas, *canvas_offset(d, canvas, (0.0, 0.0))).click().perform()
+    WebDriverWait(d, 120).until(lambda d: "inside a wall" in d.find_element(By.ID, "status").text)
+    assert "error" in d.find_element(By.ID, "status").get_attribute("class")
+    assert d.execute_script("return itps.start") is None
+
+    ActionChains(d).move_to_element_with_offset(canvas, *canvas_offset(d, canvas, START)).click().perform()
+    WebDriverWait(d, 120).until(lambda d: d.execute_script("return itps.unconditional !== null"))
+    assert d.execute_script("return itps.drawn") == 32
+
+    chain = ActionChains(d).move_to_element_with_offset(canvas, *canvas_offset(d, canvas, START)).click_and_hold()
+    for p in SKETCH:
+        chain.move_to_element_with_offset(canvas, *canvas_offset(d, canvas, p))
+    chain.release().perform()
+    WebDriverWait(d, 120).until(
+        lambda d: d.execute_script("return itps.lastInfo && itps.lastInfo.kind === 'sketch'"))
+    info = d.execute_script("return itps.lastInfo")
+    status = d.find_element(By.ID, "status")
+    assert "error" not in status.get_attribute("class"), status.text
+    assert info["method"] == "ss" and info["methods"] == ["ss"]
+    assert info["drawn"] == 32 and d.execute_script("return document.body.dataset.drawn") == "32"
+    cost = float(d.find_element(By.ID, "cost").text)
+    unconditional = float(d.find_element(By.ID, "uncond-cost").text)
+    assert cost < unconditional, (cost, unconditional)
+    assert info["mean_cost"] < info["unconditional_cost"]
+    shot = tmp_path / "app_ss.png"
+    d.save_screenshot(str(shot))
+    assert shot.stat().st_size > 10_000
+    print(f"\nscreenshot: {shot}\nround trip mouse-up -> drawn: {info['rtt']:.0f} ms "
+          f"(server {d.find_element(By.ID, 'server-ms').text}); SS cost {cost:.3f} vs unconditional {unconditional:.3f}")
+    print("".join(log))
