@@ -56,7 +56,11 @@ function drawScene(canvas) {
   g.fillStyle = "#f4f1ea";
   g.fillRect(0, 0, canvas.width, canvas.height);
   g.fillStyle = "#3d3d52";
-  for (const [u, v, w, h] of itps.scene.rects) g.fillRect(u * s, v * s, w * s, h * s);
+  // Whole-pixel edges, so neighbouring walls leave no anti-aliased seams between them.
+  for (const [u, v, w, h] of itps.scene.rects) {
+    const x0 = Math.round(u * s), y0 = Math.round(v * s);
+    g.fillRect(x0, y0, Math.round((u + w) * s) - x0, Math.round((v + h) * s) - y0);
+  }
 }
 
 function timeColor(t) {
@@ -149,7 +153,7 @@ function drawMultiples() {
   const figs = Object.entries(resp.methods).map(([m, r]) => {
     const fig = document.createElement("figure");
     const c = document.createElement("canvas");
-    c.width = 196; c.height = Math.round(240 * itps.scene.size[1] / itps.scene.size[0]);
+    c.width = 196; c.height = Math.round(c.width * itps.scene.size[1] / itps.scene.size[0]);
     c.dataset.method = m;
     drawScene(c); drawDrawing(c, itps.drawing); drawBatch(c, r, 0.45); drawAgent(c, itps.start);
     const cap = document.createElement("figcaption");
