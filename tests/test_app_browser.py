@@ -8,7 +8,6 @@ unconditional samples'. Saves a screenshot (its path is printed; run with ``-s``
 import os
 import queue
 import shutil
-import socket
 import subprocess
 import sys
 import threading
