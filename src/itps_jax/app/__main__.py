@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import ipaddress
 import socket
 import sys
 from pathlib import Path
@@ -27,6 +29,10 @@ def main(argv=None) -> int:
     ap.add_argument("--precompile", default="rs,ss",
                     help="methods compiled at startup, comma-separated, 'all' or 'none' (the rest compile on first use)")
     ap.add_argument("--batch-size", type=int, default=32, help="B of the precompiled programs and the page's default")
+    ap.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
+                    help="a diffusion policy's U-Net arithmetic (DiffusionPolicy.compute_dtype)")
+    ap.add_argument("--unet-impl", default="reference",
+                    help="a diffusion policy's U-Net implementation (DiffusionPolicy.unet_impl), e.g. gemm")
     args = ap.parse_args(argv)
 
     try:
@@ -37,10 +43,17 @@ def main(argv=None) -> int:
     import itps_jax
     from itps_jax.app.scenes import load_scene
     from itps_jax.app.server import create_app
+    from itps_jax.policies.unet import IMPLS
 
     print(f"loading the {args.scene} scene and its policy ...", flush=True)
     policy = itps_jax.load_pretrained(args.policy) if args.policy else None
     scene = load_scene(args.scene, policy=policy)
+    if (args.dtype, args.unet_impl) != ("float32", "reference"):
+        if not isinstance(scene.policy, itps_jax.DiffusionPolicy):
+            ap.error("--dtype and --unet-impl apply to a diffusion policy only")
+        if args.unet_impl not in IMPLS:
+            ap.error(f"--unet-impl must be one of {IMPLS}")
+        scene.policy = dataclasses.replace(scene.policy, compute_dtype=args.dtype, unet_impl=args.unet_impl)
     precompile = [] if args.precompile == "none" else [m.strip() for m in args.precompile.split(",") if m.strip()]
     app = create_app(scene, args.trials_dir or [DEFAULT_TRIALS_DIR], precompile=precompile,
                      batch_size=args.batch_size)
@@ -54,6 +67,8 @@ def main(argv=None) -> int:
     host, port = sock.getsockname()[:2]
     shown = f"[{host}]" if family == socket.AF_INET6 else host
     print(f"trial folders: {', '.join(str(d) for d in app.state.trials_dirs)}", flush=True)
+    if not ipaddress.ip_address(host).is_loopback:
+        print(f"note: listening on {host}, so other machines on the network can reach the app", flush=True)
     print(f"itps_jax app ({args.scene}) at http://{shown}:{port}/", flush=True)
     uvicorn.Server(uvicorn.Config(app, log_level="warning")).run(sockets=[sock])
     return 0
