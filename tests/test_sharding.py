@@ -25,6 +25,7 @@ import numpy as np
 
 import itps_jax
 from benchmarks import maze_sweep
+from envs.maze2d.demos import training_arrays
 from envs.maze2d.trials import load_trials
 from itps_jax.train import TrainConfig, checkpoint_template, dp_config, load_checkpoint, train
 
@@ -69,8 +70,8 @@ for _ in range(8):
     n = int(rng.integers(30, 61))
     v = np.cumsum(rng.normal(0.0, 0.02, (n, 2)), axis=0) + rng.normal(0.0, 0.1, 2)
     obs.append(rng.uniform(1.0, 4.0, 2) + np.cumsum(v, axis=0))
-data = {"observations": np.concatenate(obs).astype(np.float32),
-        "episode_ends": np.cumsum([len(o) for o in obs]).astype(np.int64)}
+data = training_arrays({"observations": np.concatenate(obs).astype(np.float32),
+                       "episode_ends": np.cumsum([len(o) for o in obs]).astype(np.int64)})
 cfg = TrainConfig(policy=dp_config(down_dims=(16, 32), diffusion_step_embed_dim=16, horizon=16, n_action_steps=15),
                   steps=6, batch=16, lr=1e-3, warmup_steps=2, log_every=3, ckpt_every=100, seed=0,
                   progress=False, fast_compile=True)

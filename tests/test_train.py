@@ -1,7 +1,7 @@
 """Training: window sampling, loss descent, exact resumption, checkpoints and the exported model.
 
 Everything runs on CPU with tiny networks. Runs that share a config share one compiled step (the
-compile cache in :mod:`itps_jax.train`), so the diffusion-policy tests compile once in all and the
+compile cache in :mod:`itps_jax.train.loop`), so the diffusion-policy tests compile once in all and the
 ACT test once. ``fast_compile`` keeps XLA:CPU compilation to seconds.
 """
 
@@ -17,6 +17,7 @@ import optax
 import pytest
 from safetensors.numpy import load_file
 
+from envs.maze2d.demos import training_arrays
 from itps_jax import load_pretrained
 from itps_jax.policies import ACTPolicy, DiffusionPolicy
 from itps_jax.train import (
@@ -89,10 +90,11 @@ def _assert_loss_falls(records):
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
-    data = _synthetic_demos()
+    """The trainer's arrays, and the maze-layout file they come from (which the CLI converts)."""
+    raw = _synthetic_demos()
     path = tmp_path_factory.mktemp("demos") / "demos.npz"
-    np.savez(path, **data)
-    return data, path
+    np.savez(path, **raw)
+    return training_arrays(raw), path
 
 
 @pytest.fixture(scope="module")
@@ -154,12 +156,12 @@ def test_window_starts_never_cross_episode_ends():
 
 def test_stats_follow_normalisation_modes(demos):
     data, _ = demos
-    x = data["observations"]
-    dp = compute_stats(x, dp_config())
+    x = data["observation.state"]
+    dp = compute_stats(data, dp_config())
     assert set(dp) == {"observation.state", "observation.environment_state", "action"}
     np.testing.assert_array_equal(dp["action"]["min"], x.min(0))
     np.testing.assert_array_equal(dp["observation.state"]["max"], x.max(0))
-    act = compute_stats(x, act_config())
+    act = compute_stats(data, act_config())
     np.testing.assert_allclose(act["action"]["mean"], x.mean(0), rtol=1e-5)
     np.testing.assert_allclose(act["observation.environment_state"]["std"], x.std(0), rtol=1e-5)
 
@@ -284,7 +286,7 @@ def test_exported_dp_loads(dp_runs):
     # The export holds the EMA weights of the final checkpoint.
     tree, _, meta = load_checkpoint(out / "checkpoint", checkpoint_template(_dp_cfg()))
     assert meta["step"] == 200
-    stats = jax.tree_util.tree_map(jnp.asarray, compute_stats(dp_runs["data"]["observations"], loaded.config))
+    stats = jax.tree_util.tree_map(jnp.asarray, compute_stats(dp_runs["data"], loaded.config))
     train_result = DiffusionPolicy(params={"params": tree["ema"]}, stats=stats, config=_dp_cfg().policy)
     _assert_export_matches(loaded, train_result)
     cfg = json.loads((out / "pretrained_model" / "config.json").read_text())
@@ -298,7 +300,7 @@ def test_exported_dp_loads(dp_runs):
         return jax.eval_shape(lambda x: p.denoiser(p.global_cond(p.normalize_obs(obs)))(x, 50), x)
 
     assert shape(loaded).shape == shape(train_result).shape == (3, 16, 2)
-    np.testing.assert_allclose(loaded.stats["action"]["min"], dp_runs["data"]["observations"].min(0))
+    np.testing.assert_allclose(loaded.stats["action"]["min"], dp_runs["data"]["action"].min(0))
     assert (out / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     lines = (out / "command.txt").read_text().splitlines()
     assert len(lines) == 2 and lines[0].startswith("python -m itps_jax.train --policy dp")
@@ -340,13 +342,14 @@ def test_init_from_starts_at_the_given_weights(dp_runs, tmp_path):
     data whose own statistics differ; a policy of another shape is refused by name."""
     start = dp_runs["a"] / "pretrained_model"
     init = load_pretrained(start)
-    shifted = {**dp_runs["data"], "observations": dp_runs["data"]["observations"] + 1.0}
+    shifted = training_arrays({"observations": dp_runs["data"]["observation.state"] + 1.0,
+                               "episode_ends": dp_runs["data"]["episode_ends"]})
     # lr ~0: one step leaves the weights where they started (the EMA mixes two equal vectors).
     tuned = train(_dp_cfg(steps=1, lr=1e-12, warmup_steps=0, init_from=start), shifted, tmp_path / "ft")
     for a, b in zip(jax.tree_util.tree_leaves(tuned.params), jax.tree_util.tree_leaves(init.params)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b, np.float32), rtol=0, atol=1e-6)
     np.testing.assert_array_equal(tuned.stats["action"]["min"], init.stats["action"]["min"])
-    assert not np.allclose(init.stats["action"]["min"], shifted["observations"].min(0))
+    assert not np.allclose(init.stats["action"]["min"], shifted["action"].min(0))
     meta = json.loads((tmp_path / "ft" / "checkpoint" / "checkpoint.json").read_text())
     assert meta["train_config_math"]["init_from"] == str(start)
     other = dp_config(down_dims=(16, 64), diffusion_step_embed_dim=16, horizon=16, n_action_steps=15)

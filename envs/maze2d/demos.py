@@ -321,6 +321,36 @@ def load_demos(path: str | os.PathLike) -> dict[str, np.ndarray]:
         return {k: f[k] for k in f.files}
 
 
+def training_arrays(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The trainer's dataset (:mod:`itps_jax.train.data`) from maze demonstrations.
+
+    As in the ITPS maze setup, the policy learns the demonstrated trajectory
+    itself: the position is the robot state, the environment state and the
+    action (the policy outputs future positions, not the controller's forces).
+
+    Args:
+        data: :func:`generate_demos` / :func:`load_demos` output; only
+            ``observations`` (N, 2) and ``episode_ends`` are read.
+
+    Returns:
+        ``observation.state``, ``observation.environment_state`` and ``action``
+        (each the (N, 2) float32 positions) and ``episode_ends`` (E,) int64.
+
+    Example:
+        >>> arrays = training_arrays(load_demos("data/maze2d_demos.npz"))
+        >>> sorted(arrays)
+        ['action', 'episode_ends', 'observation.environment_state', 'observation.state']
+    """
+    for key in ("observations", "episode_ends"):
+        if key not in data:
+            raise KeyError(f"Maze demonstrations lack {key!r} (have {sorted(data)}).")
+    pos = np.asarray(data["observations"], np.float32)
+    if pos.ndim != 2 or pos.shape[1] != 2:
+        raise ValueError(f"observations must be (N, 2) positions, got {pos.shape}.")
+    return {"observation.state": pos, "observation.environment_state": pos,
+            "action": pos, "episode_ends": np.asarray(data["episode_ends"])}
+
+
 def mean_distance_per_window(data: dict[str, np.ndarray],
                              window: int = 64) -> tuple[float, float]:
     """Mean (path length, net displacement) over ``window``-step windows.

@@ -1,0 +1,7 @@
+"""``python -m itps_jax.train``: see :mod:`itps_jax.train.cli`."""
+
+import sys
+
+from itps_jax.train.cli import main
+
+sys.exit(main())
