@@ -121,7 +121,8 @@ def test_exported_and_checkpoint_files_have_normal_permissions(run, tmp_path):
 def test_flipped_bit_in_a_checkpoint_is_an_error_naming_the_file(run, copy):
     path = copy / "checkpoint" / "state-00000004.safetensors"
     blob = bytearray(path.read_bytes())
-    blob[-3] ^= 0x10  # inside the tensor data: the file still parses
+    start = 8 + int.from_bytes(blob[:8], "little")  # safetensors: u64 header length, header, data
+    blob[(start + len(blob)) // 2] ^= 0x10  # a weight in the middle of the data: the file still parses
     path.write_bytes(bytes(blob))
     with pytest.raises(ValueError, match=r"state-00000004\.safetensors is corrupt: its sha256"):
         load_checkpoint(copy / "checkpoint", checkpoint_template(_cfg()))

@@ -97,6 +97,7 @@ def fit_to_data(config: PolicyConfig, data: Mapping[str, np.ndarray]) -> PolicyC
     of ``observation.state``. An environment state absent from ``data`` is dropped.
 
     Example:
+      >>> from itps_jax.train import act_config
       >>> data = {"observation.state": np.zeros((4, 3)), "action": np.zeros((4, 1)),
       ...         "episode_ends": np.array([4])}
       >>> fit_to_data(act_config(chunk_size=2), data).input_shapes
