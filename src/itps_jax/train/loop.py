@@ -211,11 +211,12 @@ def train(cfg: TrainConfig, data: Mapping[str, np.ndarray], out,
         raise ValueError(f"devices must be a non-empty sequence of distinct devices, got {devices}.")
     if cfg.batch % len(devices):
         raise ValueError(f"batch ({cfg.batch}) must be divisible by the number of devices ({len(devices)}).")
-    prepare_out(out, cfg.resume, cfg.overwrite)
     repl = NamedSharding(_mesh(devices), PartitionSpec())
     init = _init_policy(cfg)
     init_stats = None if init is None else jax.tree_util.tree_map(np.asarray, init.stats)
     dataset, stats, digest = _device_dataset(cfg, data, repl, init_stats)
+    # After the inputs are checked: a bad call must not delete the run --overwrite replaces.
+    prepare_out(out, cfg.resume, cfg.overwrite)
     state, consts, base_key, prior_time = _start_state(cfg, out, digest, len(devices), init)
     state, consts = place(state, repl), place(consts, repl)
     # The batch stream uses a key independent of the one that initialised the network.
