@@ -21,7 +21,7 @@ from itps_jax.app.scenes import InputError, SceneAdapter
 __all__ = ["SteerRequest", "Steerer", "PAPER_BETA", "MAX_PROGRAMS"]
 
 #: The paper's guide ratios (§III-A), used when the request leaves β empty.
-PAPER_BETA = {"gd": 20.0, "ss": 60.0}
+PAPER_BETA = {"gd": itps_jax.DEFAULTS["gd_guide_ratio"], "ss": itps_jax.DEFAULTS["ss_guide_ratio"]}
 #: Compiled programs kept (each B or M is a new shape, so a new program).
 MAX_PROGRAMS = 24
 _MAX_UNCONDITIONAL = 16
