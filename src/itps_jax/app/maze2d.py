@@ -17,7 +17,8 @@ import numpy as np
 
 import itps_jax
 from envs.maze2d import MAZE2D_LARGE, is_wall_cell, put_model, reset_data, step
-from envs.maze2d import metrics
+from envs.maze2d import SCENE, metrics
+from itps_jax.objectives import mean_l2, resample_sketch
 from envs.maze2d import trials as maze_trials
 from itps_jax.app.scenes import InputError, Rollout, SceneAdapter, Scored
 
@@ -86,8 +87,7 @@ class Maze2DAdapter(SceneAdapter):
 
     def observation(self, start: np.ndarray) -> dict:
         # The agent is at rest, so every observed step sees the start (as the benchmark).
-        s = np.repeat(np.asarray(start, np.float32)[None], self.policy.config.n_obs_steps, 0)
-        return {k: s for k in self.policy.config.input_keys}
+        return SCENE.observation(maze_trials.Trial(start=np.asarray(start), sketch=None), self.policy)
 
     def _nudge(self, points: np.ndarray):
         return metrics.op_nudge(points, grid=self.grid, max_len=self.horizon)
@@ -110,12 +110,14 @@ class Maze2DAdapter(SceneAdapter):
         if kind == "none":
             cost = np.zeros(a.shape[0])
         elif kind == "sketch":
-            cost = metrics.per_sample_l2(a, metrics.resample_sketch(points, a.shape[1]))
+            cost = metrics.per_sample_l2(a, resample_sketch(np.asarray(points, np.float64), a.shape[1]))
         elif kind == "point":
-            cost = np.linalg.norm(a - points[0], axis=-1).mean(-1)
-        else:
+            cost = metrics.per_sample_l2(a, np.broadcast_to(np.asarray(points[0], np.float64), a.shape[1:]))
+        else:  # a correction: the distance over its k corrected steps
             corr = np.asarray(self._nudge(points).points, np.float64)
-            cost = np.linalg.norm(a[:, :len(corr)] - corr, axis=-1).mean(-1)
+            target = np.zeros(a.shape[1:])
+            target[:len(corr)] = corr
+            cost = mean_l2(a, target, np.arange(a.shape[1]) < len(corr), xp=np)
         return Scored(cost=cost, collision_steps=hits)
 
     def _rollout_fn(self):
