@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs.maze2d.scene import (AGENT_RADIUS, MAZE2D_LARGE, _CULL_RADIUS_LIMIT,
+from envs.maze2d.scene import (AGENT_RADIUS, MAZE2D_LARGE, CULL_RADIUS_LIMIT,
                                agent_geom_id)
 
 
@@ -128,7 +128,7 @@ def mjx_collision(
         >>> mx = put_model()
         >>> per_step, per_traj = mjx_collision(mx, traj, radius=1e-3)
     """
-    if _max_geom_pairs(mx) > -1 and not radius < _CULL_RADIUS_LIMIT:
+    if _max_geom_pairs(mx) > -1 and not radius < CULL_RADIUS_LIMIT:
         raise ValueError(
             f"radius {radius} is too large for the model's max_geom_pairs cull; "
             "build it with make_model(max_geom_pairs=None)")

@@ -54,7 +54,8 @@ _WALL_HALF_HEIGHT = 0.2
 # within distance < 1, and at most 4 lattice points are that close to any
 # point, so k = 4 is exact while cutting ~60 contact rows to 4.
 _MAX_GEOM_PAIRS = 4
-_CULL_RADIUS_LIMIT = 1.0 - np.sqrt(0.5)
+#: Agent radius below which the default pair cull (:data:`_MAX_GEOM_PAIRS` walls) is exact.
+CULL_RADIUS_LIMIT = 1.0 - np.sqrt(0.5)
 
 
 def free_cells(grid: np.ndarray = MAZE2D_LARGE) -> np.ndarray:
@@ -120,10 +121,10 @@ def maze2d_mjcf(
         >>> model = mujoco.MjModel.from_xml_string(xml)
     """
     grid = np.asarray(grid)
-    if max_geom_pairs is not None and agent_radius >= _CULL_RADIUS_LIMIT:
+    if max_geom_pairs is not None and agent_radius >= CULL_RADIUS_LIMIT:
         raise ValueError(
             f"max_geom_pairs culling is only exact for agent_radius < "
-            f"{_CULL_RADIUS_LIMIT:.3f}; pass max_geom_pairs=None")
+            f"{CULL_RADIUS_LIMIT:.3f}; pass max_geom_pairs=None")
     rows, cols = grid.shape
     walls = "\n".join(
         f'    <geom name="wall_{i}_{j}" class="wall" pos="{i} {j} 0"/>'
