@@ -1,0 +1,204 @@
+"""Block-stacking demonstrations: scripted plans executed in MJX, failures dropped and counted.
+
+Each episode is planned by :func:`envs.block_stacking.planner.plan_episodes` and executed, in
+batches of ``batch`` scenes (one compiled program per batch shape), by
+:func:`envs.tabletop.rollout_actions` through the physics. The recorded observations are the
+physics' own (not the plan's), and every episode is checked: after each move every cube must
+be within ``CHECK_TOL`` of where the planner put it and upright, otherwise the episode is
+dropped (and counted). So every demonstration kept is one the physics carried out.
+
+Arrays saved (``N`` control steps, ``E`` kept episodes, ``M`` moves per episode):
+``observations`` (N, 32) float32, :func:`envs.block_stacking.flat_observation` before each
+action; ``actions`` (N, 4) float32, xyz target and grip; ``episode_ends`` (E,) int64
+cumulative exclusive ends; ``src`` / ``dst_block`` (E, M) int8, each move's cube and the cube it
+went on (-1: the table); ``num_episodes`` () int64 episodes executed; ``num_dropped`` () int64
+episodes that failed the check.
+
+CLI (the multi-million-step set on a GPU: 20,163 episodes of 4 moves, 248 control steps each,
+~5.0 M steps, in batches of 8,192 scenes)::
+
+    python -m envs.block_stacking.demos --episodes 20163 --moves 4 --batch 8192 \\
+        --seed 0 --out data/block_stacking_demos.npz
+
+and a CPU-sized set::
+
+    python -m envs.block_stacking.demos --episodes 32 --moves 4 --batch 16 --seed 0 \\
+        --out data/block_stacking_demos_small.npz
+
+Example:
+    >>> data = generate_demos(jax.random.key(0), num_episodes=4, num_moves=2, batch=4,
+    ...                       progress=False)
+    >>> data["observations"].shape[1], data["actions"].shape[1]
+    (32, 4)
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import tempfile
+import time
+
+import envs.tabletop  # noqa: F401  (CPU XLA flag first)
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from envs.block_stacking.planner import MOVE_STEPS, plan_episodes
+from envs.block_stacking.scene import (NUM_BLOCKS, OBS_DIM, SUBSTEPS, block_grasp_spec,
+                                       make_model, put_model, reset_data)
+from envs.block_stacking.success import upright
+from envs.tabletop import rollout_actions
+
+__all__ = ["CHECK_TOL", "check_episodes", "execute_plans", "generate_demos", "load_demos",
+           "save_demos"]
+
+#: Largest distance (m) of a cube from its planned centre after a move.
+CHECK_TOL = 0.015
+
+
+@functools.lru_cache(maxsize=1)
+def _scene():
+    model = make_model()
+    return put_model(model), block_grasp_spec(model)
+
+
+def execute_plans(plan: dict, substeps: int = SUBSTEPS) -> dict:
+    """Executes planned episodes (a :func:`plan_episodes` dict) in MJX.
+
+    Returns:
+        :func:`envs.tabletop.rollout_actions`'s dict, as numpy arrays (``data`` dropped).
+    """
+    mx, spec = _scene()
+    data = jax.vmap(reset_data, in_axes=(None, 0, 0))(mx, plan["block_xy"], plan["gripper_pos"])
+    out = rollout_actions(mx, data, plan["actions"], spec=spec, substeps=substeps)
+    return {k: np.asarray(v) for k, v in out.items() if k != "data"}
+
+
+def check_episodes(plan: dict, qpos: np.ndarray) -> np.ndarray:
+    """Whether each executed episode did what was planned: (B,) bool.
+
+    Args:
+        plan: :func:`plan_episodes` output (``block_pos`` (B, M + 1, 4, 3)).
+        qpos: (B, M * MOVE_STEPS + 1, 31) executed states.
+    """
+    planned = np.asarray(plan["block_pos"])
+    num_moves = planned.shape[1] - 1
+    ends = qpos[:, ::MOVE_STEPS][:, : num_moves + 1]              # before, then after each move
+    free = ends[..., 3:3 + 7 * NUM_BLOCKS].reshape(ends.shape[:2] + (NUM_BLOCKS, 7))
+    close = np.linalg.norm(free[..., :3] - planned, axis=-1) <= CHECK_TOL
+    stand = np.asarray(upright(jnp.asarray(free[..., 3:])))
+    return (close & stand).all(axis=(1, 2))
+
+
+def _flat_obs(rec: dict) -> np.ndarray:
+    q = rec["qpos"][:, :-1]
+    free = q[..., 3:3 + 7 * NUM_BLOCKS].reshape(q.shape[:2] + (NUM_BLOCKS, 7))
+    return np.concatenate([q[..., 0:3], rec["grip"][:, :-1, None],
+                           free[..., 0:3].reshape(q.shape[:2] + (-1,)),
+                           free[..., 3:7].reshape(q.shape[:2] + (-1,))], axis=-1)
+
+
+def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, batch: int = 16,
+                   p_stack: float = 0.7, progress: bool = True) -> dict[str, np.ndarray]:
+    """Plans, executes and checks ``num_episodes`` episodes; keeps those that pass.
+
+    Args:
+        key: PRNG key; the same key and ``batch`` give the same arrays.
+        num_episodes: episodes executed (rounded up to a multiple of ``batch``; the extra
+            ones are discarded before anything is counted).
+        num_moves: moves per episode (``num_moves * 62`` control steps of 0.1 s).
+        batch: scenes per compiled rollout.
+        p_stack: see :func:`plan_episodes`.
+        progress: tqdm bar over control steps.
+
+    Returns:
+        The arrays described in the module docstring.
+    """
+    obs, acts, srcs, dsts = [], [], [], []
+    dropped = 0
+    steps = num_moves * MOVE_STEPS
+    with tqdm(total=num_episodes * steps, disable=not progress, unit="step", unit_scale=True,
+              desc="block stacking demos") as bar:
+        for b, k in enumerate(jax.random.split(key, -(-num_episodes // batch))):
+            plan = plan_episodes(k, batch, num_moves, p_stack)
+            rec = execute_plans(plan)
+            take = min(batch, num_episodes - b * batch)
+            ok = check_episodes(plan, rec["qpos"])[:take]
+            dropped += int(take - ok.sum())
+            obs.append(_flat_obs(rec)[:take][ok])
+            acts.append(np.asarray(plan["actions"])[:take][ok])
+            srcs.append(np.asarray(plan["src"])[:take][ok])
+            dsts.append(np.asarray(plan["dst_block"])[:take][ok])
+            bar.update(take * steps)
+    obs = np.concatenate(obs).astype(np.float32)
+    kept = len(obs)
+    return {
+        "observations": obs.reshape(-1, OBS_DIM),
+        "actions": np.concatenate(acts).astype(np.float32).reshape(-1, 4),
+        "episode_ends": (np.arange(1, kept + 1) * steps).astype(np.int64),
+        "src": np.concatenate(srcs).astype(np.int8),
+        "dst_block": np.concatenate(dsts).astype(np.int8),
+        "num_episodes": np.asarray(num_episodes, np.int64),
+        "num_dropped": np.asarray(dropped, np.int64),
+    }
+
+
+def save_demos(path: str | os.PathLike, data: dict[str, np.ndarray]) -> None:
+    """Atomically writes ``data`` as a compressed npz (temp file, fsync, ``os.replace``)."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".block_demos.", suffix=".npz.tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **{k: np.asarray(v) for k, v in data.items()})
+            f.flush()
+            os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_demos(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Loads a :func:`save_demos` archive (no pickles)."""
+    with np.load(path, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m envs.block_stacking.demos", description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=32, help="episodes executed")
+    parser.add_argument("--moves", type=int, default=4, help="moves per episode")
+    parser.add_argument("--batch", type=int, default=16, help="scenes per compiled rollout")
+    parser.add_argument("--p-stack", type=float, default=0.7)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="data/block_stacking_demos.npz")
+    args = parser.parse_args(argv)
+
+    start = time.perf_counter()
+    data = generate_demos(jax.random.key(args.seed), args.episodes, args.moves,
+                          batch=args.batch, p_stack=args.p_stack)
+    wall = time.perf_counter() - start
+    save_demos(args.out, data)
+    steps = args.episodes * args.moves * MOVE_STEPS
+    print(f"block stacking demos -> {args.out}  (device: {jax.devices()[0].device_kind})")
+    print(f"  episodes executed : {args.episodes} ({steps} control steps, "
+          f"{steps * SUBSTEPS} physics steps)")
+    print(f"  episodes dropped  : {int(data['num_dropped'])} (failed the physics check)")
+    print(f"  steps kept        : {len(data['observations'])}")
+    print(f"  wall time         : {wall:.1f} s ({steps * SUBSTEPS / wall:,.0f} physics "
+          "steps/s incl. compile)")
+
+
+if __name__ == "__main__":
+    main()

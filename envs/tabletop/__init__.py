@@ -1,0 +1,71 @@
+"""Reusable pieces of tabletop scenes: a free-floating gripper, its grasp rule, and execution.
+
+CPU note: a ``lax.scan`` over a vmapped contact-rich ``mjx.step`` hung on a 2-core CPU at batch
+>= 32 under XLA's concurrency-optimised CPU scheduler. Importing this package therefore adds
+``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` (the flag only
+concerns XLA's CPU backend; GPU runs ignore it). XLA reads the flags when JAX first initialises a
+backend, so import ``envs.tabletop`` (or a scene using it) before the first JAX computation; if a
+backend is already up, a warning says the flag came too late.
+
+Example:
+    >>> from envs.tabletop import execute, rollout_actions, grasp_spec, gripper_body_mjcf
+"""
+
+import contextlib
+import io
+import os
+import warnings
+
+_CPU_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+
+def _set_cpu_flag() -> None:
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_enable_concurrency_optimized_scheduler" in flags:
+        return
+    os.environ["XLA_FLAGS"] = (flags + " " + _CPU_FLAG).strip()
+    import jax._src.xla_bridge as xb  # the only place that tells whether a backend is up
+    if getattr(xb, "_backends", None):
+        warnings.warn("envs.tabletop was imported after JAX initialised its backend; "
+                      f"set XLA_FLAGS={_CPU_FLAG} yourself for CPU rollouts", stacklevel=3)
+
+
+_set_cpu_flag()
+
+# MJX prints a notice at import when its optional Warp backend is missing; only MJX's JAX backend
+# is used here, so the notice is noise.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
+del mjx
+
+from envs.tabletop.control import control_step, execute, rollout_actions  # noqa: E402
+from envs.tabletop.grasp import (GRASP_TOL_ANGLE, GRASP_TOL_XY, GRASP_TOL_Z,  # noqa: E402
+                                 GraspSpec, apply_grip, graspable, grasp_spec, held_object,
+                                 quat_to_mat)
+from envs.tabletop.gripper import (CUBE_HALF, GRIPPER_BODY, GRIPPER_GEOMS,  # noqa: E402
+                                   GRIPPER_JOINTS, KP, KV, gripper_actuators_mjcf,
+                                   gripper_body_mjcf, weld_mjcf)
+
+__all__ = [
+    "CUBE_HALF",
+    "GRASP_TOL_ANGLE",
+    "GRASP_TOL_XY",
+    "GRASP_TOL_Z",
+    "GRIPPER_BODY",
+    "GRIPPER_GEOMS",
+    "GRIPPER_JOINTS",
+    "GraspSpec",
+    "KP",
+    "KV",
+    "apply_grip",
+    "control_step",
+    "execute",
+    "graspable",
+    "grasp_spec",
+    "gripper_actuators_mjcf",
+    "gripper_body_mjcf",
+    "held_object",
+    "quat_to_mat",
+    "rollout_actions",
+    "weld_mjcf",
+]
