@@ -12,12 +12,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs.block_stacking import (CUBE_HALF, SUBSTEPS, block_geom_ids, gripper_geom_ids,
-                                 make_model, put_model)
+from envs.block_stacking import (CUBE_HALF, SUBSTEPS, block_geom_ids, block_grasp_spec,
+                                 gripper_geom_ids, make_model, put_model)
 from envs.block_stacking.collision import COLLISION_TOL, contact_depths, plan_collision
 from envs.block_stacking.demos import (check_episodes, execute_plans, generate_demos,
                                        load_demos, save_demos)
 from envs.block_stacking.planner import MOVE_SEGMENTS, MOVE_STEPS, minimum_jerk, plan_episodes
+from envs.tabletop import rollout_actions_c
 from envs.block_stacking.success import (on_table, on_top, on_top_matrix, tower_standing,
                                          upright)
 
@@ -116,6 +117,25 @@ def test_mjx_physics_matches_c_mujoco(episodes):
         cube_err = np.abs(_free(c)[0] - _free(mjx_q)[0]).max()
         assert err < 1e-3, err
         assert cube_err < 2e-3, cube_err
+
+
+def test_c_rollout_engine_matches_mjx(episodes):
+    plan, batch, rec = episodes
+    model = make_model()
+    out = rollout_actions_c(model, rec["qpos"][:, 0], np.asarray(batch["actions"]),
+                            spec=block_grasp_spec(model))
+    # Same grasps at the same steps, and the same outcome of every episode.
+    np.testing.assert_array_equal(out["held"], rec["held"])
+    assert check_episodes(plan, out["qpos"][:_PLANNED]).all()
+    pos, quat = _free(out["qpos"][_PLANNED:, -1])
+    standing = [bool(tower_standing(jnp.asarray(p), jnp.asarray(q), jnp.array([0, 1])))
+                for p, q in zip(pos, quat)]
+    assert standing == [True, False]
+    # Positions agree to millimetres over the first move (the toppling cube, last, is left out:
+    # how a falling cube lands is chaotic).
+    c, m = out["qpos"][:-1, : MOVE_STEPS + 1], rec["qpos"][:-1, : MOVE_STEPS + 1]
+    assert np.abs(c[..., :3] - m[..., :3]).max() < 2e-3
+    assert np.abs(_free(c)[0] - _free(m)[0]).max() < 3e-3
 
 
 def _c_min_depth(model, qpos, held):
@@ -233,3 +253,15 @@ def test_demos_cli_help():
     out = subprocess.run([sys.executable, "-m", "envs.block_stacking.demos", "--help"],
                          capture_output=True, text=True, check=True)
     assert "--episodes" in out.stdout and "--batch" in out.stdout
+
+
+def test_shipped_small_demo_set_is_consistent():
+    from pathlib import Path
+    data = load_demos(Path(__file__).parents[1] / "envs/block_stacking/data/demos_small.npz")
+    n = len(data["observations"])
+    assert data["observations"].shape == (n, 32) and data["actions"].shape == (n, 4)
+    assert data["episode_ends"][-1] == n
+    assert int(data["num_episodes"]) == len(data["episode_ends"]) + int(data["num_dropped"])
+    quat = data["observations"][:, 16:].reshape(n, 4, 4)
+    np.testing.assert_allclose(np.linalg.norm(quat, axis=-1), 1.0, atol=1e-4)
+    assert set(np.unique(data["actions"][:, 3])) == {0.0, 1.0}

@@ -8,7 +8,7 @@ backend, so import ``envs.tabletop`` (or a scene using it) before the first JAX 
 backend is already up, a warning says the flag came too late.
 
 Example:
-    >>> from envs.tabletop import execute, rollout_actions, grasp_spec, gripper_body_mjcf
+    >>> from envs.tabletop import execute, rollout_actions, rollout_actions_c, grasp_spec
 """
 
 import contextlib
@@ -38,6 +38,7 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 del mjx
 
+from envs.tabletop.c_rollout import rollout_actions_c, state_slices  # noqa: E402
 from envs.tabletop.control import control_step, execute, rollout_actions  # noqa: E402
 from envs.tabletop.grasp import (GRASP_TOL_ANGLE, GRASP_TOL_XY, GRASP_TOL_Z,  # noqa: E402
                                  GraspSpec, apply_grip, graspable, grasp_spec, held_object,
@@ -67,5 +68,7 @@ __all__ = [
     "held_object",
     "quat_to_mat",
     "rollout_actions",
+    "rollout_actions_c",
+    "state_slices",
     "weld_mjcf",
 ]
