@@ -265,3 +265,30 @@ def test_shipped_small_demo_set_is_consistent():
     quat = data["observations"][:, 16:].reshape(n, 4, 4)
     np.testing.assert_allclose(np.linalg.norm(quat, axis=-1), 1.0, atol=1e-4)
     assert set(np.unique(data["actions"][:, 3])) == {0.0, 1.0}
+
+
+def test_draw_shows_table_cubes_and_plans(tmp_path):
+    import matplotlib
+    matplotlib.use("Agg")
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
+
+    from envs.block_stacking import draw
+    pos = np.array([[0, 0, 0.025], [0, 0, 0.075], [0.1, 0.1, 0.025], [-0.1, 0.1, 0.025]])
+    plans = np.random.default_rng(0).uniform(-0.1, 0.2, size=(3, 16, 4))
+    ax = draw(pos, np.tile(_UP, (4, 1)), plans, sketch=plans[0, :, :3], title="t")
+    polys = [c for c in ax.collections if isinstance(c, Poly3DCollection)]
+    lines = [c for c in ax.collections if isinstance(c, Line3DCollection)]
+    assert len(polys) == 5 and len(lines) == 3                 # table + 4 cubes, 3 plans
+    # Colours run from blue (start) to red (end) along a plan.
+    rgba = lines[0].get_colors()
+    assert rgba[0][2] > rgba[0][0] and rgba[-1][0] > rgba[-1][2]
+    ax.figure.savefig(tmp_path / "plans.png")
+
+
+@pytest.mark.parametrize("module", ["envs.block_stacking", "envs.tabletop"])
+def test_public_names(module):
+    import importlib
+    mod = importlib.import_module(module)
+    for name in mod.__all__:
+        assert getattr(mod, name) is not None, name
+    assert not [n for n in mod.__all__ if n.startswith("_")]

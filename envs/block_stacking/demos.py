@@ -14,16 +14,17 @@ cumulative exclusive ends; ``src`` / ``dst_block`` (E, M) int8, each move's cube
 went on (-1: the table); ``num_episodes`` () int64 episodes executed; ``num_dropped`` () int64
 episodes that failed the check.
 
-CLI (the multi-million-step set on a GPU: 20,163 episodes of 4 moves, 248 control steps each,
-~5.0 M steps, in batches of 8,192 scenes)::
+CLI (the multi-million-step set on a GPU: 20,480 episodes of 4 moves, 248 control steps each,
+5.08 M control steps = 50.8 M physics steps, in 5 batches of 4,096 scenes, one compile)::
 
-    python -m envs.block_stacking.demos --episodes 20163 --moves 4 --batch 8192 \\
+    python -m envs.block_stacking.demos --episodes 20480 --moves 4 --batch 4096 \\
         --seed 0 --out data/block_stacking_demos.npz
 
-and a CPU-sized set::
+and the CPU-sized set shipped as ``envs/block_stacking/data/demos_small.npz`` (MJX on a 2-core
+CPU; ``--engine c`` runs the same episodes through C MuJoCo, several times faster there)::
 
     python -m envs.block_stacking.demos --episodes 32 --moves 4 --batch 16 --seed 0 \\
-        --out data/block_stacking_demos_small.npz
+        --out envs/block_stacking/data/demos_small.npz
 
 Example:
     >>> data = generate_demos(jax.random.key(0), num_episodes=4, num_moves=2, batch=4,
@@ -51,7 +52,7 @@ from envs.block_stacking.planner import MOVE_STEPS, plan_episodes
 from envs.block_stacking.scene import (NUM_BLOCKS, OBS_DIM, SUBSTEPS, block_grasp_spec,
                                        make_model, put_model, reset_data)
 from envs.block_stacking.success import upright
-from envs.tabletop import rollout_actions
+from envs.tabletop import rollout_actions, rollout_actions_c
 
 __all__ = ["CHECK_TOL", "check_episodes", "execute_plans", "generate_demos", "load_demos",
            "save_demos"]
@@ -66,13 +67,27 @@ def _scene():
     return put_model(model), block_grasp_spec(model)
 
 
-def execute_plans(plan: dict, substeps: int = SUBSTEPS) -> dict:
-    """Executes planned episodes (a :func:`plan_episodes` dict) in MJX.
+def execute_plans(plan: dict, substeps: int = SUBSTEPS, engine: str = "mjx") -> dict:
+    """Executes planned episodes (a :func:`plan_episodes` dict) in the physics.
+
+    Args:
+        plan: planned episodes.
+        substeps: physics steps per action.
+        engine: ``"mjx"`` (:func:`envs.tabletop.rollout_actions`, any JAX device) or ``"c"``
+            (:func:`envs.tabletop.rollout_actions_c`, C MuJoCo's threaded rollout on the CPU).
 
     Returns:
-        :func:`envs.tabletop.rollout_actions`'s dict, as numpy arrays (``data`` dropped).
+        ``qpos``, ``grip`` and ``held`` records as numpy arrays.
     """
     mx, spec = _scene()
+    if engine == "c":
+        model = make_model()
+        data = jax.vmap(reset_data, in_axes=(None, 0, 0))(mx, plan["block_xy"],
+                                                          plan["gripper_pos"])
+        return rollout_actions_c(model, np.asarray(data.qpos), np.asarray(plan["actions"]),
+                                 spec=spec, substeps=substeps, nthread=os.cpu_count() or 1)
+    if engine != "mjx":
+        raise ValueError(f"engine must be 'mjx' or 'c', got {engine!r}")
     data = jax.vmap(reset_data, in_axes=(None, 0, 0))(mx, plan["block_xy"], plan["gripper_pos"])
     out = rollout_actions(mx, data, plan["actions"], spec=spec, substeps=substeps)
     return {k: np.asarray(v) for k, v in out.items() if k != "data"}
@@ -103,7 +118,8 @@ def _flat_obs(rec: dict) -> np.ndarray:
 
 
 def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, batch: int = 16,
-                   p_stack: float = 0.7, progress: bool = True) -> dict[str, np.ndarray]:
+                   p_stack: float = 0.7, engine: str = "mjx",
+                   progress: bool = True) -> dict[str, np.ndarray]:
     """Plans, executes and checks ``num_episodes`` episodes; keeps those that pass.
 
     Args:
@@ -113,6 +129,7 @@ def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, bat
         num_moves: moves per episode (``num_moves * 62`` control steps of 0.1 s).
         batch: scenes per compiled rollout.
         p_stack: see :func:`plan_episodes`.
+        engine: physics engine, see :func:`execute_plans` (``"c"`` is the faster one on a CPU).
         progress: tqdm bar over control steps.
 
     Returns:
@@ -125,7 +142,7 @@ def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, bat
               desc="block stacking demos") as bar:
         for b, k in enumerate(jax.random.split(key, -(-num_episodes // batch))):
             plan = plan_episodes(k, batch, num_moves, p_stack)
-            rec = execute_plans(plan)
+            rec = execute_plans(plan, engine=engine)
             take = min(batch, num_episodes - b * batch)
             ok = check_episodes(plan, rec["qpos"])[:take]
             dropped += int(take - ok.sum())
@@ -182,16 +199,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch", type=int, default=16, help="scenes per compiled rollout")
     parser.add_argument("--p-stack", type=float, default=0.7)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--engine", choices=("mjx", "c"), default="mjx",
+                        help="mjx (GPU or CPU) or c (C MuJoCo's threaded rollout, CPU)")
     parser.add_argument("--out", default="data/block_stacking_demos.npz")
     args = parser.parse_args(argv)
 
     start = time.perf_counter()
     data = generate_demos(jax.random.key(args.seed), args.episodes, args.moves,
-                          batch=args.batch, p_stack=args.p_stack)
+                          batch=args.batch, p_stack=args.p_stack, engine=args.engine)
     wall = time.perf_counter() - start
     save_demos(args.out, data)
     steps = args.episodes * args.moves * MOVE_STEPS
-    print(f"block stacking demos -> {args.out}  (device: {jax.devices()[0].device_kind})")
+    device = "CPU (C MuJoCo)" if args.engine == "c" else jax.devices()[0].device_kind
+    print(f"block stacking demos -> {args.out}  (engine {args.engine}, device: {device})")
     print(f"  episodes executed : {args.episodes} ({steps} control steps, "
           f"{steps * SUBSTEPS} physics steps)")
     print(f"  episodes dropped  : {int(data['num_dropped'])} (failed the physics check)")
