@@ -116,6 +116,14 @@ def test_grasp_rule_in_physics(grasp_rollout):
     np.testing.assert_allclose(out["qpos"][:, -1, 10:12], np.tile(_FAR[0], (_B, 1)), atol=2e-3)
 
 
+_TRACES = []
+
+
+def _counted_plan(obs, key, task):
+    _TRACES.append(1)                      # runs once per trace, never at run time
+    return scripted_plan_fn(obs, key, task)
+
+
 def test_execute_closed_loop_scripted_builds_a_tower():
     model = make_model()
     mx, spec = put_model(model), block_grasp_spec(model)
@@ -124,8 +132,9 @@ def test_execute_closed_loop_scripted_builds_a_tower():
     # Put red (0) on green (1); the target is green's centre one cube up.
     target = jax.vmap(lambda d: observation(d)["block_pos"][1] + jnp.array([0, 0, 0.05]))(data)
     task = {"block": jnp.zeros(2, jnp.int32), "target": target}
-    out = execute(mx, data, jax.random.key(0), task, plan_fn=scripted_plan_fn,
-                  obs_fn=observation, spec=spec, num_replans=30, n_action_steps=2)
+    run = lambda task: execute(mx, data, jax.random.key(0), task, plan_fn=_counted_plan,
+                               obs_fn=observation, spec=spec, num_replans=30, n_action_steps=2)
+    out = run(task)
     assert out["plans"].shape == (2, 30, 8, 4)
     assert out["actions"].shape == (2, 60, 4)
     # The executed actions are the first steps of each plan.
@@ -135,3 +144,9 @@ def test_execute_closed_loop_scripted_builds_a_tower():
         assert (np.asarray(out["held"][b]) == 0).any()                 # it did pick red up
         assert bool(tower_standing(obs["block_pos"][b], obs["block_quat"][b],
                                    jnp.array([1, 0])))
+    # A new task is traced data: no retrace, and it changes what happens (red goes elsewhere).
+    elsewhere = {"block": task["block"], "target": target.at[:, 0].add(0.1).at[:, 2].set(0.025)}
+    moved = run(elsewhere)
+    assert len(_TRACES) == 1
+    red = jax.vmap(observation)(moved["data"])["block_pos"][:, 0]
+    np.testing.assert_allclose(red, elsewhere["target"], atol=0.01)

@@ -24,8 +24,12 @@ def _set_cpu_flag() -> None:
     if "xla_cpu_enable_concurrency_optimized_scheduler" in flags:
         return
     os.environ["XLA_FLAGS"] = (flags + " " + _CPU_FLAG).strip()
-    import jax._src.xla_bridge as xb  # the only place that tells whether a backend is up
-    if getattr(xb, "_backends", None):
+    try:
+        # JAX has no public way to ask whether a backend is up; this is best effort only.
+        from jax._src import xla_bridge
+    except ImportError:
+        return
+    if getattr(xla_bridge, "_backends", None):
         warnings.warn("envs.tabletop was imported after JAX initialised its backend; "
                       f"set XLA_FLAGS={_CPU_FLAG} yourself for CPU rollouts", stacklevel=3)
 
