@@ -32,9 +32,8 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from envs.block_stacking.scene import CUBE_HALF, NUM_BLOCKS, WORKSPACE
+from envs.block_stacking.scene import CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS, WORKSPACE
 
 __all__ = [
     "MIN_SEPARATION",
@@ -175,8 +174,6 @@ def plan_episodes(key: jax.Array, num_scenes: int, num_moves: int,
         on, -1 for the table; ``block_pos`` (B, M + 1, 4, 3) planned cube centres before the
         first move and after each move.
     """
-    from envs.block_stacking.scene import GRIPPER_HOME
-
     def one(k):
         k_layout, k_moves = jax.random.split(k)
         xy = sample_layout(k_layout)

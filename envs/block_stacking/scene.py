@@ -36,7 +36,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 from mujoco import mjx
 
 from envs.tabletop.grasp import GraspSpec, grasp_spec

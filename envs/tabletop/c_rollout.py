@@ -88,7 +88,6 @@ def rollout_actions_c(model: mujoco.MjModel, qpos: np.ndarray, actions: np.ndarr
     sl = state_slices(model)
     scratch = mujoco.MjData(model)
     state = np.empty((batch, mujoco.mj_stateSize(model, _FULL)))
-    g = spec.gripper_qpos
     for b in range(batch):
         mujoco.mj_resetData(model, scratch)
         scratch.qpos[:] = qpos[b]
