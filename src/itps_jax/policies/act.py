@@ -44,9 +44,9 @@ class ACTPolicy(NormalizedIO):
             feedforward_activation=c.feedforward_activation,
             n_encoder_layers=c.n_encoder_layers,
             n_decoder_layers=c.n_decoder_layers,
-            # The ITPS fork of LeRobot builds its VAE encoder with n_encoder_layers and ignores
-            # n_vae_encoder_layers; following it is what lets its published weights load.
-            n_vae_encoder_layers=c.n_encoder_layers,
+            # A fork-layout config has n_vae_encoder_layers set to n_encoder_layers when read
+            # (the fork builds its VAE encoder that way), so this is right for both layouts.
+            n_vae_encoder_layers=c.n_vae_encoder_layers,
             latent_dim=c.latent_dim,
             use_vae=c.use_vae,
             pre_norm=c.pre_norm,

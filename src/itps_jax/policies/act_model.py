@@ -263,9 +263,8 @@ class ACTModel(nn.Module):
     training time.
 
     Note: the ITPS fork of LeRobot builds its VAE encoder with ``n_encoder_layers`` layers and
-    ignores ``n_vae_encoder_layers``; when porting one of its checkpoints set
-    ``n_vae_encoder_layers`` to the checkpoint's ``n_encoder_layers`` (the loader reports
-    missing/unexpected layers otherwise).
+    ignores ``n_vae_encoder_layers`` (LeRobot 0.4 uses ``n_vae_encoder_layers``);
+    :func:`itps_jax.load_pretrained` sets it from the layout of the folder it reads.
 
     Attributes:
         state_dim: Size of ``observation.state``.
