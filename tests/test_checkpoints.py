@@ -14,7 +14,7 @@ from itps_jax.checkpoints import policy_state_dict
 @pytest.mark.parametrize("name", ["dp_small", "act_small"])
 def test_round_trip_reproduces_reference_file(ref_dir, tmp_path, name):
     policy = it.load_pretrained(ref_dir / name)
-    it.save_pretrained(policy, tmp_path / name)
+    it.save_pretrained(policy, tmp_path / name, layout="fork")
     original, written = load_file(ref_dir / name / "model.safetensors"), load_file(tmp_path / name / "model.safetensors")
     assert set(original) == set(written)
     for k in original:

@@ -34,6 +34,7 @@ __all__ = [
     "params_from_state_dict",
     "params_to_state_dict",
     "sinusoidal_pos_embedding",
+    "state_dict_shapes",
 ]
 
 # torch.nn.LayerNorm's default; flax's default (1e-6) would be a visible semantic difference.
@@ -464,6 +465,11 @@ def _variable_layout(module: ACTModel) -> dict[str, tuple[tuple[str, ...], tuple
         scopes = [re.sub(r"^layers_(\d+)$", r"layers.\1", n) for n in names[1:-1]]
         layout[".".join(scopes + [torch_leaf])] = (names, tuple(leaf.shape), transposed)
     return layout
+
+
+def state_dict_shapes(module: ACTModel) -> dict[str, tuple[int, ...]]:
+    """Torch key (without prefix) -> torch shape of every variable, without allocating any."""
+    return {k: shape[::-1] if transposed else shape for k, (_, shape, transposed) in _variable_layout(module).items()}
 
 
 def _set_path(tree: dict, path: tuple[str, ...], value) -> None:
