@@ -22,6 +22,7 @@ import json
 import os
 import secrets
 import struct
+import warnings
 from pathlib import Path
 from typing import Union
 
@@ -46,7 +47,8 @@ CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 PREPROCESSOR_NAME = "policy_preprocessor.json"
 POSTPROCESSOR_NAME = "policy_postprocessor.json"
-# Fields of ours that LeRobot's config parser would refuse, kept beside config.json.
+# Fields of ours that LeRobot's config parser would refuse, kept beside config.json; its presence
+# also says the folder was written by itps_jax.
 OWN_NAME = "itps_jax.json"
 _WEIGHTS_DIR = Path(__file__).parent / "weights"
 _PREFIX = {DiffusionConfig: "diffusion.unet.", ACTConfig: "model."}
@@ -233,6 +235,8 @@ def _pipeline_step(folder: Path, pipeline: str, registry_name: str, config) -> t
             found = step
         elif name == "rename_observations_processor" and step.get("config", {}).get("rename_map"):
             raise ValueError(f"{path}: steps[{i}] renames observations ({step['config']['rename_map']}); not implemented.")
+        elif name == "device_processor" and step.get("config", {}).get("float_dtype") not in (None, "float32"):
+            raise ValueError(f"{path}: steps[{i}] casts to {step['config']['float_dtype']}; itps_jax computes in float32.")
         elif name not in _INERT_STEPS:
             raise ValueError(
                 f"{path}: steps[{i}] is {name or step.get('class')!r}, a processor itps_jax does not implement "
@@ -342,10 +346,18 @@ def load_pretrained(path_or_name, *, latent_sampling: str | None = None) -> Poli
     try:
         layout = detect_layout(raw) if isinstance(raw, dict) else "fork"
         config = config_from_dict(raw, layout)
+        own = _read_json(folder / OWN_NAME) if layout == "lerobot" and (folder / OWN_NAME).is_file() else None
+        if own is not None and (not isinstance(own, dict) or set(own) - {"written_by", "latent_sampling"}):
+            raise ValueError(f"{OWN_NAME} may hold only 'written_by' and 'latent_sampling', got {own!r}.")
+        if isinstance(config, DiffusionConfig) and layout == "lerobot" and own is None and config.n_groups != 8:
+            # LeRobot's final U-Net block normalises with 8 groups whatever n_groups says; the
+            # U-Net here uses n_groups there, so only its own files with other values load.
+            raise ValueError(
+                f"n_groups={config.n_groups}: LeRobot's final conv block uses 8 GroupNorm groups regardless, "
+                "which itps_jax's U-Net does not reproduce yet; only n_groups=8 loads faithfully."
+            )
+        own = own or {}
         if isinstance(config, ACTConfig):
-            own = _read_json(folder / OWN_NAME) if layout == "lerobot" and (folder / OWN_NAME).is_file() else {}
-            if not isinstance(own, dict) or set(own) - {"latent_sampling"}:
-                raise ValueError(f"{OWN_NAME} may hold only 'latent_sampling', got {own!r}.")
             choice = latent_sampling or own.get("latent_sampling") or (
                 config.latent_sampling if layout == "fork" else _LATENT_DEFAULT[layout])
             config = dataclasses.replace(config, latent_sampling=choice)
@@ -463,8 +475,8 @@ def save_pretrained(policy: Policy, path, dtype=np.float32, *, layout: str = "le
       dtype: storage dtype of the network weights (``np.float16`` halves the file; statistics
         stay float32). :func:`load_pretrained` reads either.
       layout: ``"lerobot"`` (LeRobot 0.4: ``config.json``, network-only ``model.safetensors``,
-        the two processor pipelines with their statistics, and for ACT ``itps_jax.json`` with
-        the latent choice) or ``"fork"`` (the ITPS fork: ``config.json`` and a
+        the two processor pipelines with their statistics, and ``itps_jax.json`` saying who
+        wrote it and, for ACT, the latent choice) or ``"fork"`` (the ITPS fork: ``config.json`` and a
         ``model.safetensors`` with normalisation buffers).
 
     Raises:
@@ -482,8 +494,16 @@ def save_pretrained(policy: Policy, path, dtype=np.float32, *, layout: str = "le
     else:
         files = {WEIGHTS_NAME: st_save(network_state_dict(policy, dtype), metadata={"format": "pt"}),
                  **_processor_files(policy)}
+        own = {"written_by": "itps_jax"}
         if isinstance(policy.config, ACTConfig):
-            files[OWN_NAME] = _json_bytes({"latent_sampling": policy.config.latent_sampling})
+            own["latent_sampling"] = policy.config.latent_sampling
+        elif policy.config.n_groups != 8:
+            warnings.warn(
+                f"n_groups={policy.config.n_groups}: LeRobot's final U-Net block uses 8 GroupNorm groups, so "
+                "LeRobot will not reproduce this policy's outputs (itps_jax reads it back as saved).",
+                stacklevel=2,
+            )
+        files[OWN_NAME] = _json_bytes(own)
     files[CONFIG_NAME] = _json_bytes(config_dict)  # last: a folder with a config is complete
     for name, data in files.items():
         atomic_write_bytes(path / name, data)

@@ -448,6 +448,9 @@ def _from_lerobot(cls, d: Mapping[str, Any]):
     def modes(types):  # LeRobot normalises a feature type with no entry as identity
         return {k: _LEROBOT_MODES[mapping.get(t, "IDENTITY")] for k, t in types.items()}
 
+    used = set(in_types.values()) | set(out_types.values())
+    # Entries for feature types the policy has none of (VISUAL) change nothing; kept for writing back.
+    extra["normalization_mapping"] = {t: m for t, m in mapping.items() if t not in used}
     known.update(input_shapes=in_shapes, output_shapes=out_shapes,
                  input_normalization_modes=modes(in_types), output_normalization_modes=modes(out_types))
     return cls._build(known, extra)
@@ -529,9 +532,10 @@ def config_to_dict(config, layout: str = "lerobot") -> dict[str, Any]:
     out = {k: v for k, v in config.to_dict().items()
            if k not in _SHAPE_FIELDS + _MODE_FIELDS + _OWN_FIELDS
            and (k not in config.extra or k in _LEROBOT_EXTRAS[kind])}
+    # LeRobot's default entry for images when the config came from elsewhere; no feature uses it.
+    mapping = dict(config.extra.get("normalization_mapping", {"VISUAL": "MEAN_STD"}))
     types = {STATE_KEY: "STATE", ENV_STATE_KEY: "ENV", ACTION_KEY: "ACTION"}
     feats = lambda shapes: {k: {"type": types[k], "shape": list(s)} for k, s in shapes.items()}  # noqa: E731
-    mapping = {"VISUAL": "MEAN_STD"}  # LeRobot's default entry; no image feature uses it here
     for k, m in {**config.input_normalization_modes, **config.output_normalization_modes}.items():
         if m != "identity":  # LeRobot reads a missing type as identity
             mapping[types[k]] = m.upper()
