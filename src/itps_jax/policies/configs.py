@@ -92,6 +92,8 @@ _INERT_VALUE = {"temporal_ensemble_momentum": None, "temporal_ensemble_coeff": N
 # LeRobot 0.4's feature types and normalisation modes, and the key each feature must have.
 _FEATURE_KEYS = {"STATE": STATE_KEY, "ENV": ENV_STATE_KEY, "ACTION": ACTION_KEY}
 _LEROBOT_MODES = {m.upper(): m for m in MODES}
+# LeRobot's default entry for image features, which a state-only policy never uses.
+_UNUSED_MAPPING_DEFAULT = {"VISUAL": "MEAN_STD"}
 
 
 def _freeze(value):
@@ -450,7 +452,9 @@ def _from_lerobot(cls, d: Mapping[str, Any]):
 
     used = set(in_types.values()) | set(out_types.values())
     # Entries for feature types the policy has none of (VISUAL) change nothing; kept for writing back.
-    extra["normalization_mapping"] = {t: m for t, m in mapping.items() if t not in used}
+    unused = {t: m for t, m in mapping.items() if t not in used}
+    if unused != _UNUSED_MAPPING_DEFAULT:  # the default is what config_to_dict writes anyway
+        extra["normalization_mapping"] = unused
     known.update(input_shapes=in_shapes, output_shapes=out_shapes,
                  input_normalization_modes=modes(in_types), output_normalization_modes=modes(out_types))
     return cls._build(known, extra)
@@ -533,7 +537,7 @@ def config_to_dict(config, layout: str = "lerobot") -> dict[str, Any]:
            if k not in _SHAPE_FIELDS + _MODE_FIELDS + _OWN_FIELDS
            and (k not in config.extra or k in _LEROBOT_EXTRAS[kind])}
     # LeRobot's default entry for images when the config came from elsewhere; no feature uses it.
-    mapping = dict(config.extra.get("normalization_mapping", {"VISUAL": "MEAN_STD"}))
+    mapping = dict(config.extra.get("normalization_mapping", _UNUSED_MAPPING_DEFAULT))
     types = {STATE_KEY: "STATE", ENV_STATE_KEY: "ENV", ACTION_KEY: "ACTION"}
     feats = lambda shapes: {k: {"type": types[k], "shape": list(s)} for k, s in shapes.items()}  # noqa: E731
     for k, m in {**config.input_normalization_modes, **config.output_normalization_modes}.items():
