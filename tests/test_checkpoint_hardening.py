@@ -128,6 +128,15 @@ def test_processor_norm_map_must_agree_with_config(tmp_path):
         it.load_pretrained(folder)
 
 
+def test_processor_must_list_every_feature(tmp_path):
+    # LeRobot's normaliser passes a feature it does not list through unchanged.
+    folder = _copy(LR / "dp_default", tmp_path / "p")
+    _edit_pipeline(folder, "policy_preprocessor.json",
+                   lambda r: r["steps"][3]["config"]["features"].pop("observation.state"))
+    with pytest.raises(ValueError, match=r"lists features.*observation\.state"):
+        it.load_pretrained(folder)
+
+
 def test_statistics_are_found_through_the_pipeline_json(tmp_path):
     folder = _copy(LR / "dp_default", tmp_path / "p")
     old = "policy_postprocessor_step_0_unnormalizer_processor.safetensors"

@@ -254,6 +254,13 @@ def _pipeline_step(folder: Path, pipeline: str, registry_name: str, config) -> t
         raise ValueError(f"{path}: {registry_name} normalize_observation_keys is not implemented.")
     want = config_to_dict(config, "lerobot")
     feats = {**want["input_features"], **want["output_features"]}
+    # The preprocessor (un)normalises inputs and actions, the postprocessor actions; a feature it
+    # does not list passes through it unchanged, so the set must be exactly that.
+    need = set(feats) if registry_name == "normalizer_processor" else set(want["output_features"])
+    if set(cfg.get("features", {})) != need:
+        raise ValueError(
+            f"{path}: {registry_name} lists features {sorted(cfg.get('features', {}))}; {CONFIG_NAME} needs {sorted(need)}."
+        )
     for key, ft in cfg.get("features", {}).items():
         if key not in feats or feats[key] != {"type": ft.get("type"), "shape": list(ft.get("shape", []))}:
             raise ValueError(f"{path}: {registry_name} feature {key!r} = {ft!r} disagrees with {CONFIG_NAME} ({feats.get(key)!r}).")
