@@ -3,13 +3,16 @@
 The folders in tests/data/lerobot/ were written by LeRobot 0.4.4's ``save_pretrained`` and its
 processor pipelines with random weights and statistics; the ``*_vectors.npz`` beside them hold
 LeRobot's outputs. No torch is needed, except by the round-trip test, which runs LeRobot from
-the Python in ``$LEROBOT_PYTHON`` (default /work/venv-lerobot/bin/python) and is skipped without it.
+``$LEROBOT_PYTHON``, this Python if it has lerobot, or /work/venv-lerobot, and is skipped
+without any of them.
 """
 
+import importlib.util
 import json
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -124,8 +127,12 @@ def test_lerobot_layout_round_trip(tmp_path, name):
 
 
 def _lerobot_python():
-    exe = os.environ.get("LEROBOT_PYTHON", "/work/venv-lerobot/bin/python")
-    return exe if shutil.which(exe) else None
+    """$LEROBOT_PYTHON, else this Python if it has lerobot, else the venv the script's doc names."""
+    if os.environ.get("LEROBOT_PYTHON"):
+        return shutil.which(os.environ["LEROBOT_PYTHON"])
+    if importlib.util.find_spec("lerobot") is not None:
+        return sys.executable
+    return shutil.which("/work/venv-lerobot/bin/python")
 
 
 @pytest.mark.skipif(_lerobot_python() is None, reason="no Python with lerobot (set LEROBOT_PYTHON)")
