@@ -73,6 +73,10 @@ DP_CASES = {
                      extra=dict(noise_scheduler_type="DDIM", beta_schedule="linear", n_obs_steps=1,
                                 clip_sample_range=1.5)),
 }
+#: LeRobot's final U-Net block normalises with 8 GroupNorm groups whatever n_groups says.
+LATER_DP_CASES = {
+    "dp_groups4": dict(dims=(2, 2, 2), mapping=None, n_groups=4, extra=dict(noise_scheduler_type="DDIM")),
+}
 ACT_CASES = {
     # n_vae_encoder_layers differs from n_encoder_layers (the fork would build 1 VAE layer).
     "act_vae": dict(dims=(2, 2, 2), mapping=None, extra=dict(n_encoder_layers=1, n_vae_encoder_layers=2)),
@@ -90,9 +94,9 @@ def _make(name, case, kind, rng):
     if case["mapping"] is not None:
         common["normalization_mapping"] = case["mapping"]
     if kind == "dp":
-        cfg = DiffusionConfig(horizon=8, n_action_steps=4, down_dims=(16, 32), kernel_size=3, n_groups=8,
-                              diffusion_step_embed_dim=16, num_train_timesteps=50, num_inference_steps=5,
-                              **common)
+        cfg = DiffusionConfig(horizon=8, n_action_steps=4, down_dims=(16, 32), kernel_size=3,
+                              n_groups=case.get("n_groups", 8), diffusion_step_embed_dim=16,
+                              num_train_timesteps=50, num_inference_steps=5, **common)
         policy, make = DiffusionPolicy(cfg), make_diffusion_pre_post_processors
     else:
         cfg = ACTConfig(chunk_size=6, n_action_steps=6, dim_model=32, n_heads=4, dim_feedforward=48,
@@ -173,6 +177,9 @@ def main(argv=None) -> int:
         _make(name, case, "dp", rng)
     for name, case in ACT_CASES.items():
         _make(name, case, "act", rng)
+    # Added later with its own generator, so the cases above stay as they were made.
+    for name, case in LATER_DP_CASES.items():
+        _make(name, case, "dp", np.random.default_rng(21))
     return 0
 
 

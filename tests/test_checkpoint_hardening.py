@@ -85,7 +85,6 @@ def test_missing_noise_scheduler_type_is_an_error(tmp_path, src):
     (REF / "act_small", "temporal_ensemble_momentum", 0.5, "temporal_ensemble_momentum"),
     (LR / "dp_default", "use_peft", True, "use_peft"),
     (LR / "dp_default", "normalization_mapping", {"STATE": "ROBUST", "ACTION": "MIN_MAX"}, "ROBUST"),
-    (LR / "dp_default", "n_groups", 4, "n_groups"),  # LeRobot's final block keeps 8 groups
 ])
 def test_unimplemented_keys_are_refused_by_name(tmp_path, src, key, value, match):
     folder = _copy(src, tmp_path / "p")

@@ -26,7 +26,7 @@ from tests.conftest import rel_err
 DATA = Path(__file__).parent / "data" / "lerobot"
 SCRIPT = Path(__file__).parents[1] / "scripts" / "make_lerobot_fixtures.py"
 STATE, ENV = "observation.state", "observation.environment_state"
-DP_CASES, ACT_CASES = ["dp_default", "dp_modes"], ["act_vae", "act_modes"]
+DP_CASES, ACT_CASES = ["dp_default", "dp_modes", "dp_groups4"], ["act_vae", "act_modes"]
 TOL = 1e-4
 
 

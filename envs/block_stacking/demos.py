@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import functools
 import os
-import tempfile
 import time
 
 import envs.tabletop  # noqa: F401  (CPU XLA flag first)
@@ -49,6 +48,7 @@ import numpy as np
 from tqdm import tqdm
 
 from envs.block_stacking.planner import MOVE_STEPS, plan_episodes
+from envs.storage import load_npz, save_npz
 from envs.block_stacking.scene import (NUM_BLOCKS, OBS_DIM, SUBSTEPS, block_grasp_spec,
                                        make_model, put_model, reset_data)
 from envs.block_stacking.success import upright
@@ -165,30 +165,13 @@ def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, bat
 
 
 def save_demos(path: str | os.PathLike, data: dict[str, np.ndarray]) -> None:
-    """Atomically writes ``data`` as a compressed npz (temp file, fsync, ``os.replace``)."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".block_demos.", suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **{k: np.asarray(v) for k, v in data.items()})
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Atomically writes the demonstrations as a compressed npz (:func:`envs.storage.save_npz`)."""
+    save_npz(path, data)
 
 
 def load_demos(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Loads a :func:`save_demos` archive (no pickles)."""
-    with np.load(path, allow_pickle=False) as f:
-        return {k: f[k] for k in f.files}
+    return load_npz(path)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -31,7 +31,6 @@ import argparse
 import collections
 import functools
 import os
-import tempfile
 import time
 from typing import NamedTuple
 
@@ -42,6 +41,7 @@ from mujoco import mjx
 from tqdm import tqdm
 
 from envs.maze2d.collision import grid_collision
+from envs.storage import load_npz, save_npz
 from envs.maze2d.scene import (MAZE2D_LARGE, free_cells, make_model,
                                reset_data, step)
 
@@ -284,41 +284,13 @@ def generate_demos(
 
 
 def save_demos(path: str | os.PathLike, data: dict[str, np.ndarray]) -> None:
-    """Atomically writes ``data`` with ``np.savez_compressed``.
-
-    The file is written next to ``path`` and moved into place with
-    ``os.replace`` so readers never see a partial archive.
-
-    Example:
-        >>> save_demos("data/maze2d_demos.npz", data)
-    """
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".maze2d_demos.",
-                               suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **{k: np.asarray(v) for k, v in data.items()})
-        # mkstemp creates 0600; give the archive the usual umask permissions.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Atomically writes the demonstrations as a compressed npz (:func:`envs.storage.save_npz`)."""
+    save_npz(path, data)
 
 
 def load_demos(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Loads a :func:`save_demos` archive into a dict of numpy arrays.
-
-    Example:
-        >>> data = load_demos("data/maze2d_demos.npz")
-    """
-    with np.load(path, allow_pickle=False) as f:
-        return {k: f[k] for k in f.files}
+    """Loads a :func:`save_demos` archive (no pickles)."""
+    return load_npz(path)
 
 
 def training_arrays(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

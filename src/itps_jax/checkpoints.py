@@ -22,7 +22,6 @@ import json
 import os
 import secrets
 import struct
-import warnings
 from pathlib import Path
 from typing import Union
 
@@ -356,13 +355,6 @@ def load_pretrained(path_or_name, *, latent_sampling: str | None = None) -> Poli
         own = _read_json(folder / OWN_NAME) if layout == "lerobot" and (folder / OWN_NAME).is_file() else None
         if own is not None and (not isinstance(own, dict) or set(own) - {"written_by", "latent_sampling"}):
             raise ValueError(f"{OWN_NAME} may hold only 'written_by' and 'latent_sampling', got {own!r}.")
-        if isinstance(config, DiffusionConfig) and layout == "lerobot" and own is None and config.n_groups != 8:
-            # LeRobot's final U-Net block normalises with 8 groups whatever n_groups says; the
-            # U-Net here uses n_groups there, so only its own files with other values load.
-            raise ValueError(
-                f"n_groups={config.n_groups}: LeRobot's final conv block uses 8 GroupNorm groups regardless, "
-                "which itps_jax's U-Net does not reproduce yet; only n_groups=8 loads faithfully."
-            )
         own = own or {}
         if isinstance(config, ACTConfig):
             choice = latent_sampling or own.get("latent_sampling") or (
@@ -504,12 +496,6 @@ def save_pretrained(policy: Policy, path, dtype=np.float32, *, layout: str = "le
         own = {"written_by": "itps_jax"}
         if isinstance(policy.config, ACTConfig):
             own["latent_sampling"] = policy.config.latent_sampling
-        elif policy.config.n_groups != 8:
-            warnings.warn(
-                f"n_groups={policy.config.n_groups}: LeRobot's final U-Net block uses 8 GroupNorm groups, so "
-                "LeRobot will not reproduce this policy's outputs (itps_jax reads it back as saved).",
-                stacklevel=2,
-            )
         files[OWN_NAME] = _json_bytes(own)
     files[CONFIG_NAME] = _json_bytes(config_dict)  # last: a folder with a config is complete
     for name, data in files.items():

@@ -327,6 +327,9 @@ class DiffusionConfig(_ConfigBase):
             )
         if any(int(d) % self.n_groups for d in self.down_dims):
             raise ValueError(f"Every down_dim must be divisible by n_groups={self.n_groups}: {self.down_dims}.")
+        if int(self.down_dims[0]) % 8:
+            raise ValueError(f"down_dims[0] ({self.down_dims[0]}) must be divisible by 8: the U-Net's final conv "
+                             "block normalises with 8 GroupNorm groups (as LeRobot's does).")
         if self.num_inference_steps is not None:
             _check_int("DiffusionConfig", "num_inference_steps", self.num_inference_steps, 1, self.num_train_timesteps)
 

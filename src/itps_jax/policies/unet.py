@@ -50,6 +50,8 @@ def _sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
 
 
 IMPLS = ("reference", "gemm", "pallas")
+#: GroupNorm groups of the final conv block, fixed as in LeRobot's ``DiffusionConditionalUnet1d``.
+FINAL_BLOCK_GROUPS = 8
 
 
 class _Conv1d(nn.Module):
@@ -509,8 +511,10 @@ class ConditionalUnet1D(nn.Module):
             h = res_block(f"up_modules_{j}_1")(h)
             h = _ConvTranspose1d(dim_out, dtype=self.dtype, impl=self.impl, name=f"up_modules_{j}_2")(h)
 
+        # LeRobot's (and the published fork's) final block keeps its default 8 groups whatever
+        # n_groups says; so does this one, or n_groups != 8 checkpoints would load wrong.
         h = _Conv1dBlock(
-            self.down_dims[0], self.kernel_size, self.n_groups, self.dtype, self.impl,
+            self.down_dims[0], self.kernel_size, FINAL_BLOCK_GROUPS, self.dtype, self.impl,
             name="final_conv_0",
         )(h)
         h = _Conv1d(self.action_dim, 1, self.impl, self.dtype, name="final_conv_1")(h)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any, Mapping
@@ -22,7 +21,7 @@ import numpy as np
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
-from itps_jax.checkpoints import CONFIG_NAME, WEIGHTS_NAME, policy_state_dict
+from itps_jax.checkpoints import atomic_write_bytes, save_pretrained
 
 __all__ = [
     "CKPT_META",
@@ -36,38 +35,18 @@ __all__ = [
 
 CKPT_META = "checkpoint.json"
 CKPT_FORMAT = 2  # 2: checkpoint.json holds the tensor file's sha256
+#: How the temp files of :func:`write_atomic` end (``.<name>.<random>.tmp``).
 TEMP_SUFFIX = ".tmp"
 
 
-def _umask() -> int:
-    # os.umask can only be read by setting it; restore at once (process-wide, so keep it brief).
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
 def write_atomic(path, data: bytes) -> Path:
-    """Writes ``data`` to ``path`` atomically, with the permissions ``open`` would give it.
-
-    ``tempfile.mkstemp`` creates files 0600; the temp file is given ``0666 & ~umask`` (0644
-    under the usual 022 umask) before it replaces ``path``, so readers and other users see the
-    file as if written in place. The temp file is ``.<name>.<random>.tmp`` in the same folder;
-    a killed write leaves it behind for :func:`itps_jax.train.remove_temp_files`.
+    """:func:`itps_jax.checkpoints.atomic_write_bytes` (the project's one atomic writer), returning
+    ``path``: a temp file ``.<name>.<random>.tmp`` in the same folder, fsynced, then renamed over
+    ``path``, with the permissions ``open`` would give (0644 under a 022 umask). A killed write
+    leaves the temp file for :func:`itps_jax.train.remove_temp_files`.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMP_SUFFIX)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fchmod(f.fileno(), 0o666 & ~_umask())
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, data)
     return path
 
 
@@ -203,16 +182,12 @@ def load_checkpoint(directory, template: dict) -> tuple[dict, jax.Array, dict]:
 
 
 def export_pretrained(policy, folder, dtype=np.float16) -> Path:
-    """Writes ``policy`` as a LeRobot ``pretrained_model`` folder (what
-    :func:`itps_jax.save_pretrained` writes), each file by :func:`write_atomic`.
+    """Writes ``policy`` as a LeRobot ``pretrained_model`` folder: :func:`itps_jax.save_pretrained`
+    (LeRobot 0.4's layout, every file written atomically).
 
     Args:
       policy: the trained policy.
       folder: the ``pretrained_model`` folder (created if needed).
-      dtype: storage dtype of the network weights; normalisation buffers stay float32.
+      dtype: storage dtype of the network weights; normalisation statistics stay float32.
     """
-    folder = Path(folder)
-    state = policy_state_dict(policy, dtype)
-    write_atomic(folder / WEIGHTS_NAME, st_save(state, metadata={"format": "pt"}))
-    write_atomic(folder / CONFIG_NAME, (policy.config.to_json() + "\n").encode())
-    return folder
+    return save_pretrained(policy, Path(folder), dtype)
