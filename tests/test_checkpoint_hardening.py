@@ -253,3 +253,14 @@ def test_fork_layout_round_trip_of_lerobot_policy(tmp_path):
     assert want.pop("temporal_ensemble_momentum") is None  # inert, and not a LeRobot 0.4 key
     assert json.loads((tmp_path / "fork" / "config.json").read_text()) == want
     assert back.config.latent_sampling == policy.config.latent_sampling == "normal"
+
+
+def test_non_finite_weights_are_refused_at_load(tmp_path):
+    folder = _copy(REF / "dp_small", tmp_path / "p")
+    weights = load_file(folder / "model.safetensors")
+    name = sorted(k for k in weights if k.endswith("weight"))[0]
+    weights[name] = weights[name].copy()
+    weights[name].flat[0] = np.nan
+    save_file(weights, folder / "model.safetensors", metadata={"format": "pt"})
+    with pytest.raises(ValueError, match="NaN or inf"):
+        it.load_pretrained(folder)

@@ -134,10 +134,12 @@ def test_block_stacking_shapes_train_and_export(tmp_path, kind):
     losses = np.array(_losses(out))
     assert len(losses) == 12 and np.all(np.isfinite(losses))
     assert losses[-3:].mean() < 0.8 * losses[:3].mean(), losses
-    cfg = json.loads((out / "pretrained_model" / "config.json").read_text())
-    assert cfg["input_shapes"] == {"observation.state": [4], "observation.environment_state": [28]}
-    assert cfg["output_shapes"] == {"action": [4]}
+    cfg = json.loads((out / "pretrained_model" / "config.json").read_text())  # LeRobot 0.4's layout
+    assert {k: f["shape"] for k, f in cfg["input_features"].items()} == {
+        "observation.state": [4], "observation.environment_state": [28]}
+    assert {k: f["shape"] for k, f in cfg["output_features"].items()} == {"action": [4]}
     loaded = load_pretrained(out / "pretrained_model")
+    assert dict(loaded.config.input_shapes) == {"observation.state": (4,), "observation.environment_state": (28,)}
     assert isinstance(loaded, DiffusionPolicy if kind == "dp" else ACTPolicy)
     for key, width in (("observation.state", 4), ("observation.environment_state", 28), ("action", 4)):
         for value in loaded.stats[key].values():

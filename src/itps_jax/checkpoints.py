@@ -161,9 +161,13 @@ def read_safetensors(path: Path, max_values: int | None = None) -> dict[str, np.
             f"{8 + n + end} bytes, the file has {size}."
         )
     try:
-        return st_load(path.read_bytes())
+        tensors = st_load(path.read_bytes())
     except Exception as e:  # safetensors raises its own error type for corrupt data
         raise ValueError(f"{path} is not a readable safetensors file (truncated or corrupt?): {e}") from None
+    bad = [k for k, v in tensors.items() if not np.all(np.isfinite(v))]
+    if bad:  # a NaN/inf weight would only show later, as diverged plans
+        raise ValueError(f"{path}: tensors {bad[:5]}{' ...' if len(bad) > 5 else ''} hold NaN or inf values.")
+    return tensors
 
 
 def _check_stat(name: str, value, dim: int, where: str) -> jax.Array:
