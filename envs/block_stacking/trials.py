@@ -1,0 +1,263 @@
+"""Block-stacking steering trials and the synthetic user who draws their 3-D sketches.
+
+The paper's users sketched in VR after watching the policy's unconditional rollouts (§IV-B);
+those trials are not public. :func:`synthesize_trials` stands in for the user:
+
+1. **The scene.** A state the demonstrations visit: the scripted planner
+   (:func:`envs.block_stacking.plan_episodes`) runs 0-3 random moves from a random layout, so
+   trials see single cubes and partial towers; the gripper is where the last move left it (above
+   the workspace centre before the first), open, holding nothing.
+2. **What the user wants.** A *clear* cube (nothing on it) to pick next. With ``samples_fn``
+   (the policy's unconditional samples from that state), the user first looks at them and
+   prefers a clear cube that at most ``MISS_SHARE`` of the samples go for (uniformly among
+   those; the least-covered clear cube when every one is popular): steering is asked for what the
+   policy mostly would not do. Without it (no trained policy yet) the cube is uniform among the
+   clear ones, and the trial says so (``choice = "uniform_clear"``).
+3. **The stroke.** From near the gripper to near the cube's centre (the grasp point), drawn
+   the way a hand draws: a quadratic curve whose middle is lifted by 0-8 cm and bowed sideways
+   by ~4 cm, start and end off by ~1 cm (the end a little high, ~1 cm), uneven pen speed
+   (minimum-jerk timing with jitter), and a 2 mm tremor. With probability ``P_CUT`` the stroke is
+   drawn low through another cube (its middle passes that cube's centre), as a hurried user does;
+   ``cuts`` records whether any point of the stroke lies inside another cube, whichever the cause.
+
+Trials are JSON lines, one object each: ``qpos`` (31,) the scene configuration
+(:mod:`envs.block_stacking.scene`), ``grip`` the gripper's last command, ``sketch`` (L, 3),
+``intended_block`` (0-3, :data:`envs.block_stacking.BLOCK_NAMES`), ``target`` (3,) its grasp
+point, ``placement`` (3,) or ``null`` where the cube should go (``null``: a pick trial, which is
+what is shipped), ``choice`` and ``cuts``. ``envs/block_stacking/data/trials.jsonl`` holds 100
+pick trials drawn without a policy::
+
+    python -m envs.block_stacking.trials --n 100 --seed 0 --out envs/block_stacking/data/trials.jsonl
+
+Example:
+    >>> trials = synthesize_trials(4, seed=0)
+    >>> trials[0].sketch.shape[1], trials[0].choice
+    (3, 'uniform_clear')
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+
+from envs.block_stacking.metrics import targeted_block
+from envs.block_stacking.scene import CUBE_HALF, NUM_BLOCKS
+from itps_jax.checkpoints import atomic_write_bytes
+
+__all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "Trial", "clear_blocks", "draw_stroke",
+           "load_trials", "save_trials", "sketch_cuts", "synthesize_trials", "trial_states"]
+
+#: The shipped trials.
+DEFAULT_PATH = Path(__file__).parent / "data" / "trials.jsonl"
+#: A cube at most this share of the unconditional samples go for counts as "mostly missed".
+MISS_SHARE = 0.25
+#: Probability that the stroke is drawn through another cube.
+P_CUT = 0.3
+# Margin (m) around a cube inside which a sketch point counts as cutting through it.
+_CUT_MARGIN = 0.005
+
+
+@dataclasses.dataclass(frozen=True)
+class Trial:
+    """One steering trial (metres, the scene's frame).
+
+    Attributes:
+      qpos: ``(31,)`` gripper xyz, then each cube's centre and quaternion ``(w, x, y, z)``.
+      grip: the gripper's last command (0 open).
+      sketch: ``(L, 3)`` the user's stroke, in drawing order.
+      intended_block: the cube the user wants picked.
+      target: ``(3,)`` that cube's grasp point (its centre).
+      placement: ``(3,)`` where the user wants it put, or ``None`` for a pick trial.
+      choice: how the cube was chosen: ``"uniform_clear"`` or ``"missed_by_samples"``.
+      cuts: whether the stroke passes through another cube.
+    """
+
+    qpos: np.ndarray
+    grip: float
+    sketch: np.ndarray
+    intended_block: int
+    target: np.ndarray
+    placement: Optional[np.ndarray]
+    choice: str
+    cuts: bool
+
+    @property
+    def gripper_pos(self) -> np.ndarray:
+        """``(3,)`` the gripper's position."""
+        return self.qpos[0:3]
+
+    @property
+    def block_pos(self) -> np.ndarray:
+        """``(4, 3)`` the cubes' centres."""
+        return self.qpos[3:3 + 7 * NUM_BLOCKS].reshape(NUM_BLOCKS, 7)[:, 0:3]
+
+    @property
+    def block_quat(self) -> np.ndarray:
+        """``(4, 4)`` the cubes' orientations."""
+        return self.qpos[3:3 + 7 * NUM_BLOCKS].reshape(NUM_BLOCKS, 7)[:, 3:7]
+
+
+def clear_blocks(block_pos: np.ndarray) -> np.ndarray:
+    """Which cubes have nothing on top, ``(K, 3) -> (K,)`` bool."""
+    p = np.asarray(block_pos)
+    dxy = np.linalg.norm(p[:, None, :2] - p[None, :, :2], axis=-1)
+    above = (dxy < 2 * CUBE_HALF) & (p[None, :, 2] > p[:, None, 2] + CUBE_HALF)   # [k, j]: j on k
+    return ~above.any(axis=1)
+
+
+def sketch_cuts(sketch: np.ndarray, block_pos: np.ndarray, intended: int) -> bool:
+    """Whether a stroke passes through a cube other than ``intended`` (upright cubes, 5 mm margin)."""
+    s = np.asarray(sketch)[:, None, :]
+    inside = (np.abs(s - np.asarray(block_pos)[None]) <= CUBE_HALF + _CUT_MARGIN).all(-1)   # (L, K)
+    inside[:, intended] = False
+    return bool(inside.any())
+
+
+def draw_stroke(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
+                through: Optional[np.ndarray] = None) -> np.ndarray:
+    """A hand-drawn 3-D stroke from near ``start`` to near ``goal`` (see the module docstring).
+
+    Args:
+        rng: numpy generator.
+        start: ``(3,)`` where the hand starts (the gripper).
+        goal: ``(3,)`` what it aims at (a grasp point).
+        through: optional ``(3,)`` point the stroke's middle passes (a cube it cuts through).
+
+    Returns:
+        ``(L, 3)`` points, ``L`` in 16-40.
+    """
+    a = np.asarray(start, np.float64) + rng.normal(0.0, 0.01, 3)
+    b = np.asarray(goal, np.float64) + np.concatenate([rng.normal(0.0, 0.008, 2), [rng.uniform(0.0, 0.02)]])
+    if through is None:
+        mid = (a + b) / 2
+        d = (b - a)[:2]
+        side = np.array([-d[1], d[0]]) / max(np.linalg.norm(d), 1e-6)
+        mid[:2] += side * rng.normal(0.0, 0.04)
+        mid[2] += rng.uniform(0.0, 0.08)
+        ctrl = 2 * mid - (a + b) / 2       # the curve's middle (s = 1/2) lands on ``mid``
+    else:
+        ctrl = 2 * np.asarray(through, np.float64) - (a + b) / 2
+    n = int(rng.integers(16, 41))
+    tau = np.sort(np.clip(np.linspace(0, 1, n) + rng.normal(0, 0.3 / n, n), 0, 1))
+    s = (tau ** 3 * (10 - 15 * tau + 6 * tau ** 2))[:, None]
+    pts = (1 - s) ** 2 * a + 2 * s * (1 - s) * ctrl + s ** 2 * b
+    tremor = rng.normal(0.0, 0.002, (n, 3))
+    tremor = np.apply_along_axis(lambda c: np.convolve(c, np.ones(3) / 3, mode="same"), 0, tremor)
+    return (pts + tremor).astype(np.float32)
+
+
+def trial_states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` scene states the demonstrations visit: ``(qpos (n, 31), grip (n,))``.
+
+    Each is a random layout after 0-3 of the scripted planner's moves (uniformly), the gripper
+    where that move's retreat ended, open.
+    """
+    import jax
+
+    from envs.block_stacking.planner import MOVE_STEPS, plan_episodes
+
+    plan = plan_episodes(jax.random.key(seed), n, 3)
+    moves = np.random.default_rng(seed).integers(0, 4, n)
+    pos = np.asarray(plan["block_pos"])[np.arange(n), moves]                       # (n, 4, 3)
+    acts = np.asarray(plan["actions"])
+    last = np.maximum(moves * MOVE_STEPS - 1, 0)
+    grip_xyz = np.where((moves > 0)[:, None], acts[np.arange(n), last, :3], np.asarray(plan["gripper_pos"]))
+    quat = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), (n, NUM_BLOCKS, 4))
+    qpos = np.concatenate([grip_xyz, np.concatenate([pos, quat], -1).reshape(n, -1)], axis=1)
+    return qpos.astype(np.float32), np.zeros(n, np.float32)
+
+
+def synthesize_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = None) -> list[Trial]:
+    """``n`` pick trials from the synthetic user (see the module docstring).
+
+    Args:
+        n: trials.
+        seed: seeds the states and the user.
+        samples_fn: optional ``(qpos (31,), grip) -> (B, T, 4)`` unconditional samples of the
+            policy from that state; the user prefers cubes they mostly miss.
+    """
+    qpos, grips = trial_states(n, seed)
+    rng = np.random.default_rng([seed, 1])
+    out = []
+    for q, g in zip(qpos, grips):
+        blocks = q[3:3 + 7 * NUM_BLOCKS].reshape(NUM_BLOCKS, 7)[:, :3]
+        clear = np.flatnonzero(clear_blocks(blocks))
+        if samples_fn is None:
+            intended, choice = int(rng.choice(clear)), "uniform_clear"
+        else:
+            samples = np.asarray(samples_fn(q, g))
+            share = np.array([(targeted_block(samples, blocks) == k).mean() for k in clear])
+            missed = clear[share <= MISS_SHARE]
+            pool = missed if missed.size else clear[share == share.min()]
+            intended, choice = int(rng.choice(pool)), "missed_by_samples"
+        through = None
+        others = [k for k in range(NUM_BLOCKS) if k != intended]
+        if rng.uniform() < P_CUT:
+            mid = (q[0:3] + blocks[intended]) / 2
+            through = blocks[min(others, key=lambda k: np.linalg.norm(blocks[k] - mid))]
+        sketch = draw_stroke(rng, q[0:3], blocks[intended], through)
+        out.append(Trial(qpos=q, grip=float(g), sketch=sketch, intended_block=intended,
+                         target=blocks[intended].astype(np.float32), placement=None, choice=choice,
+                         cuts=sketch_cuts(sketch, blocks, intended)))
+    return out
+
+
+def _to_json(t: Trial) -> dict:
+    r = lambda a: np.round(np.asarray(a, np.float64), 6).tolist()  # noqa: E731
+    return {"qpos": r(t.qpos), "grip": float(t.grip), "sketch": r(t.sketch),
+            "intended_block": int(t.intended_block), "target": r(t.target),
+            "placement": None if t.placement is None else r(t.placement),
+            "choice": t.choice, "cuts": bool(t.cuts)}
+
+
+def save_trials(path, trials: Sequence[Trial]) -> None:
+    """Writes trials as JSON lines, atomically."""
+    text = "".join(json.dumps(_to_json(t)) + "\n" for t in trials)
+    atomic_write_bytes(Path(path), text.encode())
+
+
+def load_trials(path=DEFAULT_PATH) -> list[Trial]:
+    """Reads a :func:`save_trials` file.
+
+    Raises:
+      ValueError: naming the line whose fields are missing or malformed.
+    """
+    trials = []
+    for i, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            d = json.loads(line)
+            qpos = np.asarray(d["qpos"], np.float32)
+            sketch = np.asarray(d["sketch"], np.float32)
+            if qpos.shape != (3 + 7 * NUM_BLOCKS,) or sketch.ndim != 2 or sketch.shape[1] != 3:
+                raise ValueError(f"qpos {qpos.shape} / sketch {sketch.shape}")
+            trials.append(Trial(qpos=qpos, grip=float(d["grip"]), sketch=sketch,
+                                intended_block=int(d["intended_block"]),
+                                target=np.asarray(d["target"], np.float32),
+                                placement=None if d["placement"] is None else np.asarray(d["placement"], np.float32),
+                                choice=str(d["choice"]), cuts=bool(d["cuts"])))
+        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}:{i}: not a block-stacking trial ({e})") from None
+    return trials
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m envs.block_stacking.trials",
+                                 description="Synthetic block-stacking pick trials (no policy needed).")
+    ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=DEFAULT_PATH)
+    args = ap.parse_args(argv)
+    trials = synthesize_trials(args.n, args.seed)
+    save_trials(args.out, trials)
+    print(f"{len(trials)} trials -> {args.out} ({sum(t.cuts for t in trials)} strokes cut through a cube)")
+
+
+if __name__ == "__main__":
+    main()
