@@ -86,15 +86,20 @@ def tiny_policies(scene, seed: int = 0) -> dict:
     """Tiny random DP (horizon 16) and ACT (chunk 8) in the scene's action space, for CI only.
 
     Both observe ``observation.state`` and ``observation.environment_state`` of the action's
-    size and are normalised to the scene's ``bounds`` (min-max for the DP, mean-std for ACT);
-    their samples are noise, they exercise the pipeline in seconds.
+    size (or of the sizes in the scene's optional ``input_dims``; an input of another size than
+    the action is normalised to [-1, 1]) and are normalised to the scene's ``bounds`` (min-max
+    for the DP, mean-std for ACT); their samples are noise, they exercise the pipeline in
+    seconds. Only the roles in ``scene.policies`` are returned.
     """
     from itps_jax import ACTConfig, ACTPolicy, DiffusionConfig, DiffusionPolicy
 
     d = scene.action_dim
     lo, hi = (np.asarray(b, np.float32) for b in scene.bounds)
     keys = ("observation.state", "observation.environment_state", "action")
-    shapes = dict(input_shapes={k: (d,) for k in keys[:2]}, output_shapes={"action": (d,)})
+    # A scene whose inputs are not action-sized says so in ``input_dims``; those inputs are
+    # normalised to [-1, 1] (the policy is noise either way).
+    dims = {k: d for k in keys[:2]} | dict(getattr(scene, "input_dims", {}))
+    shapes = dict(input_shapes={k: (dims[k],) for k in keys[:2]}, output_shapes={"action": (d,)})
     k_dp, k_act = jax.random.split(jax.random.key(seed))
     dcfg = DiffusionConfig(horizon=16, n_action_steps=15, down_dims=(8, 16), kernel_size=3, n_groups=4,
                            diffusion_step_embed_dim=8, noise_scheduler_type="DDIM", num_inference_steps=10,
@@ -106,11 +111,15 @@ def tiny_policies(scene, seed: int = 0) -> dict:
                      n_encoder_layers=1, n_decoder_layers=1, n_vae_encoder_layers=1, latent_dim=4, dropout=0.0,
                      **shapes)
     act = ACTPolicy(params=None, stats=None, config=acfg)
-    act_params = random_variables(act.model.init, k_act, jnp.zeros((1, d)), jnp.zeros((1, d)), jnp.zeros((1, 4)))
-    min_max = {k: {"min": jnp.asarray(lo), "max": jnp.asarray(hi)} for k in keys}
-    mean_std = {k: {"mean": jnp.asarray((lo + hi) / 2), "std": jnp.asarray((hi - lo) / 4)} for k in keys}
-    return {"act": ACTPolicy(params=act_params, stats=mean_std, config=acfg),
-            "dp": DiffusionPolicy(params=dp_params, stats=min_max, config=dcfg)}
+    act_params = random_variables(act.model.init, k_act, jnp.zeros((1, dims[keys[0]])), jnp.zeros((1, dims[keys[1]])),
+                                  jnp.zeros((1, 4)))
+    sized = {k: (lo, hi) if k == "action" or dims[k] == d else (-np.ones(dims[k], np.float32), np.ones(dims[k], np.float32))
+             for k in keys}
+    min_max = {k: {"min": jnp.asarray(a), "max": jnp.asarray(b)} for k, (a, b) in sized.items()}
+    mean_std = {k: {"mean": jnp.asarray((a + b) / 2), "std": jnp.asarray((b - a) / 4)} for k, (a, b) in sized.items()}
+    out = {"act": ACTPolicy(params=act_params, stats=mean_std, config=acfg),
+           "dp": DiffusionPolicy(params=dp_params, stats=min_max, config=dcfg)}
+    return {role: p for role, p in out.items() if role in getattr(scene, "policies", out)}
 
 
 def load_policies(sources: dict) -> dict:

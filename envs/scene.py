@@ -23,7 +23,7 @@ import numpy as np
 __all__ = ["Scene", "SCENES", "load_scene"]
 
 #: Scenes that ship with the project, by name (the folder under ``envs/``).
-SCENES = ("maze2d",)
+SCENES = ("maze2d", "block_stacking")
 
 
 @runtime_checkable

@@ -33,6 +33,7 @@ __all__ = [
     "OBS_DIM",
     "ON_TOL_XY",
     "ON_TOL_Z",
+    "SCENE",
     "SUBSTEPS",
     "TIMESTEP",
     "TRAVEL_CLEARANCE",
@@ -77,4 +78,7 @@ def __getattr__(name):
     if name in _DEMOS:
         from envs.block_stacking import demos
         return getattr(demos, name)
+    if name == "SCENE":  # the scene contract's object (imports itps_jax, so only when asked)
+        from envs.block_stacking.stacking import SCENE
+        return SCENE
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -55,7 +55,7 @@ from envs.block_stacking.success import upright
 from envs.tabletop import rollout_actions, rollout_actions_c
 
 __all__ = ["CHECK_TOL", "check_episodes", "execute_plans", "generate_demos", "load_demos",
-           "save_demos"]
+           "save_demos", "training_arrays"]
 
 #: Largest distance (m) of a cube from its planned centre after a move.
 CHECK_TOL = 0.015
@@ -189,6 +189,40 @@ def load_demos(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """Loads a :func:`save_demos` archive (no pickles)."""
     with np.load(path, allow_pickle=False) as f:
         return {k: f[k] for k in f.files}
+
+
+def training_arrays(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The trainer's dataset (:mod:`itps_jax.train.data`) from saved block-stacking demonstrations.
+
+    The robot state is the gripper (xyz and its last grip command), the environment state the
+    cubes as recorded (centres, then quaternions), the action the commanded xyz target and grip:
+    the policy predicts where the gripper is sent, as the planner sends it.
+
+    Args:
+        data: :func:`generate_demos` / :func:`load_demos` output; ``observations`` (N, 32),
+            ``actions`` (N, 4) and ``episode_ends`` are read.
+
+    Returns:
+        ``observation.state`` (N, 4), ``observation.environment_state`` (N, 28) and ``action``
+        (N, 4) float32, ``episode_ends`` (E,) int64.
+
+    Raises:
+        KeyError: a needed array is missing. ValueError: shapes that are not the saved layout's.
+
+    Example:
+        >>> arrays = training_arrays(load_demos("envs/block_stacking/data/demos_small.npz"))
+        >>> arrays["observation.environment_state"].shape[1]
+        28
+    """
+    for key in ("observations", "actions", "episode_ends"):
+        if key not in data:
+            raise KeyError(f"block-stacking demonstrations lack {key!r} (have {sorted(data)}).")
+    obs = np.asarray(data["observations"], np.float32)
+    act = np.asarray(data["actions"], np.float32)
+    if obs.ndim != 2 or obs.shape[1] != OBS_DIM or act.shape != (len(obs), 4):
+        raise ValueError(f"observations must be (N, {OBS_DIM}) and actions (N, 4), got {obs.shape} and {act.shape}.")
+    return {"observation.state": obs[:, 0:4], "observation.environment_state": obs[:, 4:OBS_DIM],
+            "action": act, "episode_ends": np.asarray(data["episode_ends"], np.int64)}
 
 
 def main(argv: list[str] | None = None) -> None:

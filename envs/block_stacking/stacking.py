@@ -1,0 +1,259 @@
+"""Block stacking behind the scene contract (:class:`envs.scene.Scene`): ``envs.block_stacking.SCENE``.
+
+The paper's second experiment (§IV-B, Table "Block Stacking Results"): a multimodal
+pick-and-place policy steered by 3-D sketches toward the cube the user wants picked next.
+
+* Action (4,): the gripper's xyz target (m) and grip (> 0.5 closes). Interactions are 3-D
+  (``interaction_dim = 3``): a Sketch or Point constrains the xyz and leaves the grip free.
+* Observation: ``observation.state`` (4,) gripper xyz and grip; ``observation.environment_state``
+  (28,) the four cubes' centres (12) then quaternions (16), as the demonstrations record them
+  (:func:`envs.block_stacking.flat_observation` minus its first four entries).
+* Trials and the synthetic user: :mod:`envs.block_stacking.trials`; metrics:
+  :mod:`envs.block_stacking.metrics`. A method's executed sample (the one closest to the sketch)
+  is run through C MuJoCo (:func:`envs.tabletop.rollout_actions_c`) from the trial's state, so CS
+  is a physical outcome; collisions are MJX's (:func:`envs.block_stacking.plan_collision`).
+
+Example:
+    >>> from envs.scene import load_scene
+    >>> scene = load_scene("block_stacking")
+    >>> scene.action_dim, scene.interaction_dim, len(scene.load_trials())
+    (4, 3, 100)
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Mapping, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import itps_jax
+from envs.block_stacking import metrics
+from envs.block_stacking.collision import plan_collision
+from envs.block_stacking.scene import NUM_BLOCKS, block_grasp_spec, make_model, put_model
+from envs.block_stacking.trials import DEFAULT_PATH, Trial, load_trials, synthesize_trials
+from envs.tabletop import rollout_actions_c
+
+__all__ = ["BlockStacking", "SCENE", "STATE_KEY", "ENV_KEY"]
+
+STATE_KEY = "observation.state"
+ENV_KEY = "observation.environment_state"
+#: Plans per compiled collision call (a fixed shape, so no batch size recompiles).
+_COLLISION_CHUNK = 256
+
+
+def _paper(ta, cs, as_, af, ms, mf):
+    return {"ta": ta, "cs": cs, "as": as_, "af": af, "ms": ms, "mf": mf}
+
+
+class BlockStacking:
+    """The block-stacking scene; see :class:`envs.scene.Scene` for what each member means."""
+
+    name = "block_stacking"
+    action_dim = 4
+    interaction_dim = 3
+    #: ``{input key: dim}`` (used by :func:`benchmarks.runner.tiny_policies`). The contract's
+    #: ``observation`` descriptions are shadowed by its ``observation`` method (as in the maze).
+    input_dims = {STATE_KEY: 4, ENV_KEY: 7 * NUM_BLOCKS}
+    observation = {STATE_KEY: "(4,) gripper xyz and grip",
+                   ENV_KEY: "(28,) cube centres (4 x 3) then quaternions (4 x 4)"}
+    policies = {"dp": "block_stacking_dp"}
+    methods = {"dp": ("rs", "pr", "bi", "gd", "ss")}
+    #: The paper's Table "Block Stacking Results" (fractions). Its text says GD ran at β = 25 for
+    #: every step, its table shows GD with β_{i<50} = 0 and with β = 100; the table is kept.
+    paper = {"dp": {"pr": _paper(0.33, 1.00, 0.33, 0.00, 0.67, 0.00),
+                    "gd_late0": _paper(0.83, 0.84, 0.67, 0.16, 0.17, 0.00),
+                    "gd_beta100": _paper(0.86, 0.15, 0.15, 0.71, 0.00, 0.14)}}
+    metric_rows = (("ta", "TA ↑"), ("cs", "CS ↑"), ("as", "AS ↑"), ("af", "AF"), ("ms", "MS"),
+                   ("mf", "MF ↓"), ("collision", "Collision ↓"))
+    units = "fractions of trials (collision: of samples)"
+    bounds = (np.array([-0.2, -0.2, 0.0, 0.0], np.float32), np.array([0.2, 0.2, 0.3, 1.0], np.float32))
+    default_trials = DEFAULT_PATH
+
+    @functools.cached_property
+    def _mx(self):
+        return put_model()
+
+    @functools.cached_property
+    def _c_model(self):
+        model = make_model()
+        return model, block_grasp_spec(model)
+
+    @functools.cached_property
+    def _collide_chunk(self):
+        mx = self._mx
+        one = lambda state, plan: plan_collision(mx, state, plan)[0]  # noqa: E731
+        return jax.jit(jax.vmap(one))
+
+    def mjx_model(self):
+        return self._mx
+
+    def collision(self, mx, plan, state=None, held=-1):
+        """:func:`envs.block_stacking.plan_collision` of one plan ``(T, 4)`` in a trial's state.
+
+        The contract's ``collision(mx, plan)`` has no state; a block-stacking plan only collides
+        relative to where the cubes are, so the trial's ``qpos`` (31,) comes as ``state`` (and
+        the held cube as ``held``): vmap with ``in_axes=(None, 0, 0)`` over plans and states.
+
+        Raises:
+          ValueError: without ``state``.
+        """
+        if state is None:
+            raise ValueError("block stacking checks a plan against the cubes of a trial's state: "
+                             "pass state=trial.qpos (31,)")
+        per_step = plan_collision(mx, state, plan, held)[0]
+        return per_step, per_step.any(-1)
+
+    def collided(self, samples: np.ndarray, states: np.ndarray) -> np.ndarray:
+        """Whether each sample collides: ``samples (N, B, T, 4)``, ``states (N, 31)`` -> ``(N, B)``."""
+        n, b, t, _ = samples.shape
+        plans = np.nan_to_num(np.asarray(samples, np.float32), nan=1e3, posinf=1e3, neginf=-1e3)
+        plans = plans.reshape(n * b, t, -1)
+        st = np.repeat(np.asarray(states, np.float32), b, axis=0)
+        out = np.zeros((n * b,), bool)
+        for i in range(0, n * b, _COLLISION_CHUNK):
+            p, s = plans[i:i + _COLLISION_CHUNK], st[i:i + _COLLISION_CHUNK]
+            k = len(p)
+            pad = _COLLISION_CHUNK - k
+            if pad:
+                p = np.concatenate([p, np.repeat(p[-1:], pad, 0)])
+                s = np.concatenate([s, np.repeat(s[-1:], pad, 0)])
+            out[i:i + k] = np.asarray(self._collide_chunk(jnp.asarray(s), jnp.asarray(p))).any(-1)[:k]
+        return out.reshape(n, b)
+
+    def execute(self, plans: np.ndarray, states: np.ndarray) -> dict:
+        """Runs one plan per trial, ``(N, T, 4)`` from ``states (N, 31)``, in C MuJoCo.
+
+        A plan with a non-finite action is replaced by holding the start (it cannot succeed).
+        Returns :func:`envs.tabletop.rollout_actions_c`'s ``qpos``, ``grip`` and ``held``.
+        """
+        import os
+
+        model, spec = self._c_model
+        plans = np.asarray(plans, np.float64).copy()
+        bad = ~np.isfinite(plans).all(axis=(1, 2))
+        hold = np.concatenate([states[:, None, :3], np.zeros((len(states), 1, 1))], -1)
+        plans[bad] = np.broadcast_to(hold, plans.shape)[bad]
+        return rollout_actions_c(model, np.asarray(states, np.float64), plans, spec=spec,
+                                 nthread=min(os.cpu_count() or 1, 8))
+
+    def load_trials(self, path=None) -> list[Trial]:
+        return load_trials(DEFAULT_PATH if path is None else path)
+
+    def synthesize_trials(self, n: int, seed: int = 0, samples_fn=None) -> list[Trial]:
+        return synthesize_trials(n, seed, samples_fn)
+
+    def interaction(self, trial: Trial, method: str, policy):
+        """The trial's 3-D Sketch (OP corrects with its first points, as the library does)."""
+        return itps_jax.Sketch(np.asarray(trial.sketch, np.float32))
+
+    def observation(self, trial: Trial, policy) -> dict:
+        """The trial's state, held for n_obs_steps (the scene is at rest)."""
+        n = policy.config.n_obs_steps
+        state = np.concatenate([trial.gripper_pos, [trial.grip]]).astype(np.float32)
+        env = np.concatenate([trial.block_pos.reshape(-1), trial.block_quat.reshape(-1)]).astype(np.float32)
+        full = {STATE_KEY: state, ENV_KEY: env}
+        return {k: np.repeat(full[k][None], n, axis=0) for k in policy.config.input_keys}
+
+    def op_obs_fn(self, policy, trial: Optional[Trial] = None):
+        """OP's observation after a correction: the gripper moved to the correction's last xyz
+        (its grip unchanged), the cubes where the trial's state has them.
+
+        Returns ``obs_fn(states (n_obs, 4), obs=None) -> {key: (n_obs, dim)}``, traced, closing
+        over nothing traced. The cubes and the grip come from ``obs`` (the trial's observation,
+        ``{key: (n_obs, dim)}``) when the caller passes it. ``itps_jax.build_steer`` today calls
+        ``obs_fn(states)`` alone (a correction's states are all it gives), which cannot carry a
+        per-trial cube layout through a program vmapped over trials; the library needs
+        ``obs_fn(states, obs)`` with ``obs`` the un-normalised observation it was given. Until
+        then, ``trial=`` fixes one trial's cubes and grip as constants (one compile per trial:
+        fine for a single ``steer`` call, not for a benchmark), and without either the function
+        refuses rather than inventing cube poses.
+
+        Raises:
+          ValueError (when called): neither ``obs`` nor ``trial`` gives the cubes.
+        """
+        keys = tuple(policy.config.input_keys)
+        fixed = None if trial is None else {k: jnp.asarray(v[-1]) for k, v in self.observation(
+            trial, _ObsSteps(policy.config.n_obs_steps, keys)).items()}
+
+        def obs_fn(states, obs=None):
+            n = states.shape[0]
+            if obs is not None:
+                last = {k: jnp.asarray(obs[k])[-1] for k in keys}
+            elif fixed is not None:
+                last = fixed
+            else:
+                raise ValueError("block stacking's OP observation needs the cubes: call obs_fn(states, obs) "
+                                 "or build it with op_obs_fn(policy, trial=...)")
+            out = {}
+            for k in keys:
+                v = last[k]
+                if k == STATE_KEY:
+                    v = jnp.broadcast_to(v, (n,) + v.shape).at[:, 0:3].set(jnp.broadcast_to(states[-1, 0:3], (n, 3)))
+                else:
+                    v = jnp.broadcast_to(v, (n,) + v.shape)
+                out[k] = v
+            return out
+
+        return obs_fn
+
+    def evaluate(self, method: str, outputs: Mapping[str, np.ndarray], trials: Sequence[Trial], seed: int = 0):
+        """TA/CS/AS/AF/MS/MF and collision (:mod:`envs.block_stacking.metrics`): the sample
+        closest to each sketch is executed in C MuJoCo from the trial's state. OP is scored on
+        the policy's own samples from the restart state."""
+        samples = np.asarray(outputs["policy_actions"] if method == "op" else outputs["actions"])
+        states = np.stack([t.qpos for t in trials]).astype(np.float32)
+        blocks = np.stack([t.block_pos for t in trials])
+        l2 = np.stack([metrics.sample_l2(s, t.sketch) for s, t in zip(samples, trials)])
+        chosen = metrics.closest_sample(l2)
+        target = metrics.targeted_block(samples, blocks)                       # (N, B)
+        idx = np.arange(len(trials))
+        chosen_target = target[idx, chosen]
+        is_aligned = metrics.aligned(chosen_target, np.array([t.intended_block for t in trials]))
+        rec = self.execute(samples[idx, chosen], states)
+        success = metrics.pick_success(states, rec["qpos"][:, -1], rec["held"][:, -1], chosen_target)
+        collided = self.collided(samples, states)
+        per = {"l2": l2, "chosen": chosen, "target": target, "aligned": is_aligned, "success": success,
+               "collided": collided, "collision": collided.mean(-1),
+               **metrics.outcomes(is_aligned, success)}
+        return self.summarize(per), per
+
+    def summarize(self, per_trial):
+        out = metrics.outcome_rates(per_trial["aligned"], per_trial["success"])
+        out["collision"] = float(np.mean(per_trial["collision"]))
+        out["min_l2"] = float(np.mean(np.min(np.where(np.isfinite(per_trial["l2"]), per_trial["l2"], np.inf), -1)))
+        return out
+
+    def trial_groups(self, trials: Sequence[Trial]) -> dict[str, np.ndarray]:
+        cuts = np.array([t.cuts for t in trials], bool)
+        return {"cuts_cube": cuts, "clean": ~cuts}
+
+    def draw(self, ax, trial, samples, collided, widths, method: str = "rs") -> None:
+        """Table, cubes, samples (blue → red over time; colliding ones thin and pale) and the
+        sketch in black, in 3-D (a 2-D axis is replaced by a 3-D one in its place)."""
+        from envs.block_stacking.draw import draw as draw3d
+
+        if getattr(ax, "name", "") != "3d":
+            fig, spec = ax.figure, ax.get_subplotspec()
+            ax.remove()
+            ax = fig.add_subplot(spec, projection="3d")
+        samples = np.asarray(samples)
+        ok = ~np.asarray(collided, bool)
+        draw3d(trial.block_pos, trial.block_quat, samples[ok] if ok.any() else None,
+               sketch=None if trial is None else trial.sketch, ax=ax)
+        if (~ok).any():
+            for p in samples[~ok]:
+                ax.plot(*p[:, :3].T, color="0.7", lw=0.5)
+
+
+class _ObsSteps:
+    """The two config fields :meth:`BlockStacking.observation` reads, without a policy."""
+
+    def __init__(self, n_obs_steps: int, input_keys: tuple):
+        self.config = self
+        self.n_obs_steps, self.input_keys = n_obs_steps, input_keys
+
+
+SCENE = BlockStacking()

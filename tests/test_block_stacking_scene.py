@@ -1,0 +1,303 @@
+"""Block stacking behind the scene contract: trials, the synthetic user, the paper's metrics on
+hand-made cases, OP's observation, and physical pick outcomes (C MuJoCo) scored end to end."""
+
+from __future__ import annotations
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs.block_stacking import metrics
+from envs.block_stacking.planner import minimum_jerk
+from envs.block_stacking.trials import (Trial, clear_blocks, load_trials, save_trials, sketch_cuts,
+                                        synthesize_trials)
+from envs.scene import SCENES, Scene, load_scene
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return load_scene("block_stacking")
+
+
+@pytest.fixture(scope="module")
+def trials(scene):
+    return scene.load_trials()
+
+
+# --- contract and trials ---------------------------------------------------------------------
+
+def test_scene_satisfies_the_contract(scene):
+    assert "block_stacking" in SCENES and isinstance(scene, Scene)
+    assert (scene.action_dim, scene.interaction_dim) == (4, 3)
+    assert scene.policies == {"dp": "block_stacking_dp"}
+    lo, hi = scene.bounds
+    assert lo.shape == hi.shape == (4,) and (lo < hi).all()
+
+
+def test_shipped_trials_pick_a_clear_cube_with_a_3d_stroke(trials):
+    assert len(trials) >= 100
+    for t in trials:
+        assert t.qpos.shape == (31,) and t.sketch.ndim == 2 and t.sketch.shape[1] == 3
+        assert clear_blocks(t.block_pos)[t.intended_block]
+        assert t.choice == "uniform_clear" and t.placement is None
+        np.testing.assert_allclose(t.target, t.block_pos[t.intended_block])
+        # The stroke runs from near the gripper to near the cube (the user's imprecision is cm).
+        assert np.linalg.norm(t.sketch[0] - t.gripper_pos) < 0.06
+        assert np.linalg.norm(t.sketch[-1] - t.target) < 0.06
+        assert t.cuts == sketch_cuts(t.sketch, t.block_pos, t.intended_block)
+    # Partial towers appear, and some strokes cut through another cube (but not all).
+    assert any((~clear_blocks(t.block_pos)).any() for t in trials)
+    assert 0 < sum(t.cuts for t in trials) < len(trials)
+    assert len({t.intended_block for t in trials}) == 4
+
+
+def test_trials_reproduce_from_the_seed_and_round_trip(tmp_path, trials):
+    again = synthesize_trials(5, seed=0)
+    for a, b in zip(again, trials[:5]):
+        np.testing.assert_allclose(a.sketch, b.sketch, atol=1e-6)
+        assert a.intended_block == b.intended_block
+    path = tmp_path / "t.jsonl"
+    save_trials(path, again)
+    back = load_trials(path)
+    assert [t.intended_block for t in back] == [t.intended_block for t in again]
+    np.testing.assert_allclose(back[3].qpos, again[3].qpos, atol=1e-6)
+    assert not list(tmp_path.glob(".*tmp"))            # the atomic write left no temp file
+    path.write_text(json.dumps({"qpos": [0.0] * 5}) + "\n")
+    with pytest.raises(ValueError, match="t.jsonl:1"):
+        load_trials(path)
+
+
+def test_clear_blocks_and_cuts_on_a_hand_made_tower():
+    pos = np.array([[0.0, 0.0, 0.025], [0.001, 0.0, 0.075], [0.1, 0.1, 0.025], [-0.1, 0.1, 0.025]])
+    assert clear_blocks(pos).tolist() == [False, True, True, True]
+    through = np.array([[0.1, 0.0, 0.2], [0.1, 0.1, 0.03], [0.1, 0.2, 0.2]])
+    assert sketch_cuts(through, pos, intended=3) and not sketch_cuts(through, pos, intended=2)
+
+
+def _samples_for(blocks, ks, t_len=8):
+    """Fake samples (len(ks), T, 4) that close the gripper on cube ks[i]."""
+    out = np.zeros((len(ks), t_len, 4), np.float32)
+    for i, k in enumerate(ks):
+        out[i, :, :3] = blocks[k]
+        out[i, t_len // 2:, 3] = 1.0
+    return out
+
+
+def test_synthetic_user_prefers_the_cube_the_samples_miss():
+    seen = []
+
+    def samples_fn(qpos, grip):
+        blocks = qpos[3:].reshape(4, 7)[:, :3]
+        clear = np.flatnonzero(clear_blocks(blocks))
+        seen.append(clear)
+        # Every clear cube but the last is the target of many samples; the last of none.
+        return _samples_for(blocks, [k for k in clear[:-1] for _ in range(8)] or [clear[0]])
+
+    out = synthesize_trials(12, seed=3, samples_fn=samples_fn)
+    for t, clear in zip(out, seen):
+        assert t.choice == "missed_by_samples"
+        if len(clear) > 1:
+            assert t.intended_block == clear[-1]
+
+
+# --- metrics on hand-made cases ---------------------------------------------------------------
+
+@pytest.mark.parametrize("is_aligned, success, outcome", [
+    (True, True, "as"), (True, False, "af"), (False, True, "ms"), (False, False, "mf")])
+def test_each_outcome_combination(is_aligned, success, outcome):
+    r = metrics.outcome_rates(np.array([is_aligned]), np.array([success]))
+    assert r["ta"] == float(is_aligned) and r["cs"] == float(success)
+    assert {k: r[k] for k in metrics.OUTCOMES} == {k: float(k == outcome) for k in metrics.OUTCOMES}
+
+
+def test_outcome_rates_match_the_papers_definitions():
+    a = np.array([1, 1, 1, 0, 0, 1], bool)
+    s = np.array([1, 0, 1, 1, 0, 0], bool)
+    r = metrics.outcome_rates(a, s)
+    assert r["ta"] == pytest.approx(r["as"] + r["af"]) == pytest.approx(4 / 6)
+    assert r["cs"] == pytest.approx(r["as"] + r["ms"]) == pytest.approx(3 / 6)
+    assert (r["as"], r["af"], r["ms"], r["mf"]) == pytest.approx((2 / 6, 2 / 6, 1 / 6, 1 / 6))
+    with pytest.raises(ValueError):
+        metrics.outcome_rates(a, s[:3])
+
+
+BLOCKS = np.array([[0.0, 0.0, 0.025], [0.0, 0.0, 0.075], [0.1, 0.0, 0.025], [-0.1, 0.1, 0.025]])
+
+
+def test_targeted_block_at_the_close_point_or_the_end():
+    s = np.zeros((4, 6, 4))
+    s[0, :, :3] = [0.1, 0.0, 0.03]
+    s[0, 3:, 3] = 1                       # closes on cube 2
+    s[1, :, :3] = [0.0, 0.0, 0.2]         # never closes, ends above the tower: its top cube, 1
+    s[2, :, :3] = [0.0, 0.0, 0.025]
+    s[2, 2:, 3] = 1                       # closes at the tower's bottom: cube 0
+    s[3, :, :3] = [0.05, 0.05, 0.025]     # nowhere near a cube
+    s[3, -1, 3] = 1
+    assert metrics.targeted_block(s, BLOCKS).tolist() == [2, 1, 0, -1]
+    # The close point, not the end, decides: close on cube 3, then move over cube 2.
+    t = np.zeros((1, 6, 4))
+    t[0, :3, :3], t[0, 3:, :3], t[0, 2:, 3] = BLOCKS[3], BLOCKS[2], 1
+    assert metrics.targeted_block(t, BLOCKS).tolist() == [3]
+
+
+def test_closest_sample_and_alignment():
+    sketch = np.array([[0.0, 0.0, 0.2], [0.1, 0.0, 0.03]])
+    near = np.linspace(sketch[0], sketch[1], 8)
+    far = near + [0.0, 0.1, 0.0]
+    samples = np.concatenate([np.stack([far, near, np.full_like(near, np.nan)]), np.zeros((3, 8, 1))], -1)
+    l2 = metrics.sample_l2(samples, sketch)
+    assert l2[1] < l2[0] and not np.isfinite(l2[2])
+    assert metrics.closest_sample(l2[None]).tolist() == [1]
+    assert metrics.aligned(np.array([2, 1, -1]), np.array([2, 2, -1])).tolist() == [True, False, False]
+
+
+def _qpos(blocks, quats=None):
+    quats = np.tile([1.0, 0, 0, 0], (4, 1)) if quats is None else quats
+    return np.concatenate([[0.0, 0.0, 0.2], np.concatenate([blocks, quats], 1).reshape(-1)])
+
+
+def test_pick_success_needs_the_targeted_cube_held_and_the_rest_undisturbed():
+    start = _qpos(BLOCKS)
+    lifted = BLOCKS.copy()
+    lifted[2, 2] += 0.08
+    end = _qpos(lifted)
+    knocked = lifted.copy()
+    knocked[3, 0] += 0.03
+    tipped = np.tile([1.0, 0, 0, 0], (4, 1))
+    tipped[0] = [np.cos(0.25), np.sin(0.25), 0.0, 0.0]   # 29 degrees about x
+    cases = [(end, 2, 2, True), (end, 1, 2, False), (end, -1, 2, False), (_qpos(knocked), 2, 2, False),
+             (_qpos(lifted, tipped), 2, 2, False)]
+    got = metrics.pick_success(np.stack([start] * len(cases)), np.stack([c[0] for c in cases]),
+                               np.array([c[1] for c in cases]), np.array([c[2] for c in cases]))
+    assert got.tolist() == [c[3] for c in cases]
+
+
+def test_collision_rate_is_the_mean_share_of_colliding_samples():
+    assert metrics.collision_rate(np.array([[True, False], [False, False]])) == 0.25
+
+
+# --- observations, OP, interaction ------------------------------------------------------------
+
+class _Cfg:
+    n_obs_steps = 2
+    input_keys = ("observation.state", "observation.environment_state")
+
+
+class _Pol:
+    config = _Cfg()
+
+
+def test_observation_layout_matches_the_demonstrations(scene, trials):
+    t = trials[0]
+    obs = scene.observation(t, _Pol())
+    assert obs["observation.state"].shape == (2, 4) and obs["observation.environment_state"].shape == (2, 28)
+    np.testing.assert_allclose(obs["observation.state"][0, :3], t.gripper_pos)
+    np.testing.assert_allclose(obs["observation.environment_state"][0, :12], t.block_pos.reshape(-1))
+    np.testing.assert_allclose(obs["observation.environment_state"][0, 12:], t.block_quat.reshape(-1))
+    z = scene.interaction(t, "gd", _Pol())
+    assert np.asarray(z.points).shape == t.sketch.shape
+
+
+def test_op_observation_moves_the_gripper_and_keeps_the_trials_cubes(scene, trials):
+    t = trials[1]
+    obs = scene.observation(t, _Pol())
+    states = jnp.asarray([[0.1, 0.1, 0.1, 0.0], [0.05, -0.02, 0.12, 0.0]])
+    for fn, args in ((scene.op_obs_fn(_Pol()), (states, obs)), (scene.op_obs_fn(_Pol(), trial=t), (states,))):
+        out = fn(*args)
+        np.testing.assert_allclose(out["observation.state"][:, :3], np.tile([0.05, -0.02, 0.12], (2, 1)), atol=1e-6)
+        np.testing.assert_allclose(out["observation.state"][:, 3], t.grip)
+        np.testing.assert_allclose(out["observation.environment_state"], obs["observation.environment_state"], atol=1e-6)
+    with pytest.raises(ValueError, match="needs the cubes"):
+        scene.op_obs_fn(_Pol())(states)
+
+
+# --- physics: scripted picks executed in C MuJoCo, scored end to end ---------------------------
+
+def _seg(a, b, n, grip):
+    m = np.asarray(minimum_jerk(n))[:, None]
+    return np.concatenate([a + (b - a) * m, np.full((n, 1), grip)], 1)
+
+
+def _pick(t: Trial, k: int, offset=(0.0, 0.0)) -> np.ndarray:
+    """A scripted pick (32 steps) of cube k: over it, down, close, lift."""
+    g = t.gripper_pos.astype(float)
+    c = t.block_pos[k].astype(float) + [offset[0], offset[1], 0.0]
+    above = np.array([c[0], c[1], t.block_pos[:, 2].max() + 0.11])
+    return np.concatenate([_seg(g, above, 12, 0), _seg(above, c, 8, 0), _seg(c, c, 2, 0), _seg(c, c, 2, 1),
+                           _seg(c, c + [0, 0, 0.08], 8, 1)]).astype(np.float32)
+
+
+def test_evaluate_scores_physical_picks(scene, trials):
+    """Per trial, three samples: a clean pick of the intended cube, a clean pick of another clear
+    cube, and a pick 2.5 cm off the intended cube's centre. Which one is executed is decided by
+    the fake sketch each trial gets (it traces one of them exactly)."""
+    chosen_trials, samples, expect = [], [], []
+    for t in trials:
+        others = [k for k in np.flatnonzero(clear_blocks(t.block_pos)) if k != t.intended_block]
+        if not others:
+            continue
+        batch = np.stack([_pick(t, t.intended_block), _pick(t, others[0]), _pick(t, t.intended_block, (0.025, 0))])
+        which = len(chosen_trials) % 3
+        chosen_trials.append(Trial(t.qpos, t.grip, batch[which, :, :3], t.intended_block, t.target,
+                                   None, t.choice, t.cuts))
+        samples.append(batch)
+        expect.append(which)
+        if len(chosen_trials) == 6:
+            break
+    samples = np.stack(samples)
+    summary, per = scene.evaluate("gd", {"actions": samples, "policy_actions": samples}, chosen_trials)
+    assert per["chosen"].tolist() == expect
+    want_aligned = [w == 0 for w in expect]          # the off-centre pick may target nothing
+    assert per["aligned"][np.array(expect) != 2].tolist() == [a for a, w in zip(want_aligned, expect) if w != 2]
+    # Clean picks succeed by physics; the off-centre one is not grasped (the weld's tolerance).
+    assert per["success"].tolist() == [w != 2 for w in expect]
+    assert per["as"].sum() == 2 and per["ms"].sum() == 2 and per["af"].sum() + per["mf"].sum() == 2
+    # The off-centre descent drives a finger into the cube: MJX reports the collision.
+    assert per["collided"][:, 2].all() and not per["collided"][:, :2].any()
+    assert summary["cs"] == pytest.approx(4 / 6) and summary["collision"] == pytest.approx(1 / 3)
+    assert set(k for k, _ in scene.metric_rows) <= set(summary)
+
+
+def test_collision_wraps_plan_collision_with_the_trials_state(scene, trials):
+    t = trials[0]
+    plan = jnp.asarray(_pick(t, t.intended_block, (0.025, 0.0)))
+    per_step, hit = scene.collision(scene.mjx_model(), plan, state=jnp.asarray(t.qpos))
+    assert per_step.shape == (32,) and bool(hit)
+    with pytest.raises(ValueError, match="state"):
+        scene.collision(scene.mjx_model(), plan)
+
+
+def test_draw_puts_a_3d_scene_on_a_2d_axis(scene, trials):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    t = trials[0]
+    samples = np.stack([_pick(t, t.intended_block)] * 3)
+    scene.draw(ax, t, samples, np.array([False, True, False]), np.ones(3), "gd")
+    assert fig.axes[0].name == "3d"
+    plt.close(fig)
+
+
+# --- benchmark plumbing -----------------------------------------------------------------------
+
+def test_tiny_policies_fit_the_scene(scene):
+    from benchmarks.runner import tiny_policies
+
+    pols = tiny_policies(scene)
+    assert set(pols) == {"dp"}
+    cfg = pols["dp"].config
+    assert dict(cfg.input_shapes) == {"observation.state": (4,), "observation.environment_state": (28,)}
+    assert cfg.action_dim == 4
+    maze = tiny_policies(load_scene("maze2d"))
+    assert set(maze) == {"act", "dp"} and maze["dp"].config.input_shapes["observation.environment_state"] == (2,)
+
+
+def test_sweep_names_the_missing_shipped_policy(tmp_path):
+    from benchmarks import sweep
+
+    with pytest.raises(FileNotFoundError, match="block_stacking_dp"):
+        sweep.main("block_stacking", ["--out", str(tmp_path / "out"), "--no-sweep"])
