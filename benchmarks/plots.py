@@ -49,7 +49,7 @@ def plot_tradeoff(results: dict, paper: dict, metric_rows: Sequence[tuple[str, s
                 ax.annotate(f"{role.upper()}-{m.upper()}", (r[key], r["collision"]), fontsize=7,
                             xytext=(4, 3), textcoords="offset points")
                 p = paper.get(role, {}).get(m)
-                if p and key in p:
+                if p and key in p and "collision" in p:  # a paper table may give no collision rate
                     ax.scatter(p[key], p["collision"], facecolors="none", edgecolors=c, marker=mk, s=60, zorder=2)
         ax.set_xlabel(f"{label.rstrip(' ↓↑')} ({units})")
         ax.grid(alpha=0.3)

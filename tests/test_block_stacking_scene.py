@@ -269,7 +269,7 @@ def test_collision_wraps_plan_collision_with_the_trials_state(scene, trials):
         scene.collision(scene.mjx_model(), plan)
 
 
-def test_draw_puts_a_3d_scene_on_a_2d_axis(scene, trials):
+def test_draw_puts_a_3d_scene_on_a_2d_axis(scene, trials, tmp_path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -278,7 +278,9 @@ def test_draw_puts_a_3d_scene_on_a_2d_axis(scene, trials):
     t = trials[0]
     samples = np.stack([_pick(t, t.intended_block)] * 3)
     scene.draw(ax, t, samples, np.array([False, True, False]), np.ones(3), "gd")
-    assert fig.axes[0].name == "3d"
+    assert [a.name for a in fig.axes] == ["rectilinear", "3d"]
+    ax.set_title("the caller's axis still works")
+    fig.savefig(tmp_path / "draw.png")
     plt.close(fig)
 
 

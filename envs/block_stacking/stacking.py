@@ -232,13 +232,13 @@ class BlockStacking:
 
     def draw(self, ax, trial, samples, collided, widths, method: str = "rs") -> None:
         """Table, cubes, samples (blue → red over time; colliding ones thin and pale) and the
-        sketch in black, in 3-D (a 2-D axis is replaced by a 3-D one in its place)."""
+        sketch in black, in 3-D (on a 2-D axis, in a 3-D inset that fills it)."""
         from envs.block_stacking.draw import draw as draw3d
 
         if getattr(ax, "name", "") != "3d":
-            fig, spec = ax.figure, ax.get_subplotspec()
-            ax.remove()
-            ax = fig.add_subplot(spec, projection="3d")
+            # The caller keeps its axis (for titles); the 3-D view fills it as an inset.
+            ax.set_axis_off()
+            ax = ax.inset_axes([0.0, 0.0, 1.0, 1.0], projection="3d")
         samples = np.asarray(samples)
         ok = ~np.asarray(collided, bool)
         draw3d(trial.block_pos, trial.block_quat, samples[ok] if ok.any() else None,
