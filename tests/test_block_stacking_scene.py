@@ -278,7 +278,7 @@ def test_draw_puts_a_3d_scene_on_a_2d_axis(scene, trials, tmp_path):
     t = trials[0]
     samples = np.stack([_pick(t, t.intended_block)] * 3)
     scene.draw(ax, t, samples, np.array([False, True, False]), np.ones(3), "gd")
-    assert [a.name for a in fig.axes] == ["rectilinear", "3d"]
+    assert [a.name for a in ax.child_axes] == ["3d"] and len(ax.child_axes[0].collections) >= 5
     ax.set_title("the caller's axis still works")
     fig.savefig(tmp_path / "draw.png")
     plt.close(fig)
