@@ -1,0 +1,88 @@
+#!/usr/bin/env bash
+# Block stacking on one GPU, end to end: demonstrations, a diffusion policy, its export.
+#
+#   bash scripts/train_block_stacking.sh OUT
+#
+# 1. Generates the demonstrations with the scripted planner, executed and checked in MJX
+#    (python -m envs.block_stacking.demos): EPISODES episodes of 4 moves = EPISODES * 248
+#    control steps (default 4096: 1.02 M control steps, 10.2 M physics steps), failures dropped.
+# 2. Trains a DP (U-Net down dims 32,64,128, step embedding 64, horizon 32, 2 observation steps,
+#    30 action steps: a plan from a move's start reaches the grasp at step 24; 1.22 M parameters,
+#    2.45 MB in float16) for TRAIN_SECONDS of wall clock (python -m itps_jax.train --max-seconds).
+# 3. Exports it to OUT/block_stacking_dp (config.json + model.safetensors, float16), copies the
+#    loss log to OUT/loss.jsonl and checks the weights' size.
+#
+# Sized for one NVIDIA H100 with a 10-minute limit: every step runs under its own `timeout`,
+# 240 s + (TRAIN_SECONDS + 150) s + a few seconds in all (about 8.5 minutes at the default 300 s).
+# Every size is an environment variable, so the same script runs a CPU smoke test, e.g.
+#
+#   EPISODES=8 GEN_BATCH=8 ENGINE=c STEPS=3 TRAIN_SECONDS=60 BATCH=8 DOWN_DIMS=8,16 HORIZON=16 \
+#     N_ACTION_STEPS=8 STEP_EMBED=8 N_GROUPS=4 EXTRA="--fast-compile" bash scripts/train_block_stacking.sh /tmp/bs
+set -euo pipefail
+
+if [ $# -ne 1 ]; then
+  echo "usage: $0 OUT" >&2
+  exit 2
+fi
+OUT=$1
+cd "$(dirname "$0")/.."
+export PYTHONPATH="$PWD/src:$PWD${PYTHONPATH:+:$PYTHONPATH}"
+
+EPISODES=${EPISODES:-4096}
+GEN_BATCH=${GEN_BATCH:-4096}
+ENGINE=${ENGINE:-mjx}
+SEED=${SEED:-0}
+TRAIN_SECONDS=${TRAIN_SECONDS:-300}
+STEPS=${STEPS:-200000}
+BATCH=${BATCH:-256}
+DOWN_DIMS=${DOWN_DIMS:-32,64,128}
+STEP_EMBED=${STEP_EMBED:-64}
+N_GROUPS=${N_GROUPS:-8}
+HORIZON=${HORIZON:-32}
+N_ACTION_STEPS=${N_ACTION_STEPS:-30}
+MAX_BYTES=${MAX_BYTES:-2500000}
+EXTRA=${EXTRA:-}
+
+mkdir -p "$OUT"
+start=$(date +%s)
+stamp() { echo "[$(( $(date +%s) - start )) s] $*"; }
+
+stamp "device: $(python -c 'import jax; d = jax.devices()[0]; print(d.device_kind, d.platform)')"
+
+stamp "1/3 demonstrations: $EPISODES episodes x 4 moves, batch $GEN_BATCH, engine $ENGINE"
+timeout 240 python -m envs.block_stacking.demos --episodes "$EPISODES" --moves 4 --batch "$GEN_BATCH" \
+  --seed "$SEED" --engine "$ENGINE" --out "$OUT/demos.npz"
+
+stamp "2/3 training: DP $DOWN_DIMS, horizon $HORIZON, for at most $TRAIN_SECONDS s / $STEPS steps"
+# shellcheck disable=SC2086  # EXTRA holds extra flags, split on purpose
+timeout $(( TRAIN_SECONDS + 150 )) python -m itps_jax.train --policy dp --scene block_stacking \
+  --data "$OUT/demos.npz" --out "$OUT/run" --overwrite --seed "$SEED" \
+  --steps "$STEPS" --batch "$BATCH" --max-seconds "$TRAIN_SECONDS" --log-every 100 --ckpt-every 5000 \
+  --down-dims "$DOWN_DIMS" --step-embed "$STEP_EMBED" --kernel 5 --n-groups "$N_GROUPS" \
+  --horizon "$HORIZON" --n-obs-steps 2 --n-action-steps "$N_ACTION_STEPS" --num-inference-steps 10 \
+  --no-progress $EXTRA
+
+stamp "3/3 export to $OUT/block_stacking_dp"
+rm -rf "$OUT/block_stacking_dp.tmp"
+cp -r "$OUT/run/pretrained_model" "$OUT/block_stacking_dp.tmp"
+rm -rf "$OUT/block_stacking_dp"
+mv "$OUT/block_stacking_dp.tmp" "$OUT/block_stacking_dp"
+cp "$OUT/run/log.jsonl" "$OUT/loss.jsonl"
+timeout 60 python - "$OUT" "$MAX_BYTES" <<'EOF'
+import json, sys
+from pathlib import Path
+
+import itps_jax
+
+out, max_bytes = Path(sys.argv[1]), int(sys.argv[2])
+weights = out / "block_stacking_dp" / "model.safetensors"
+size = weights.stat().st_size
+policy = itps_jax.load_pretrained(out / "block_stacking_dp")
+log = [json.loads(line) for line in (out / "loss.jsonl").read_text().splitlines()]
+print(f"exported {weights} ({size:,} bytes; inputs {dict(policy.config.input_shapes)}, "
+      f"horizon {policy.horizon}); {len(log)} loss records, first {log[0]['loss']:.4f} "
+      f"at step {log[0].get('step')}, last {log[-1]['loss']:.4f} at step {log[-1].get('step')}")
+if size > max_bytes:
+    sys.exit(f"weights are {size:,} bytes, over the {max_bytes:,} allowed")
+EOF
+stamp "done"
