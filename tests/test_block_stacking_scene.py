@@ -303,3 +303,24 @@ def test_sweep_names_the_missing_shipped_policy(tmp_path):
 
     with pytest.raises(FileNotFoundError, match="block_stacking_dp"):
         sweep.main("block_stacking", ["--out", str(tmp_path / "out"), "--no-sweep"])
+
+
+def test_the_user_can_watch_a_policys_unconditional_samples(scene):
+    from benchmarks.runner import tiny_policies
+
+    fn = scene.samples_fn(tiny_policies(scene)["dp"], batch_size=4, num_inference_steps=2)
+    out = synthesize_trials(2, seed=1, samples_fn=fn)
+    assert [t.choice for t in out] == ["missed_by_samples"] * 2
+    assert np.asarray(fn(out[0].qpos, 0.0)).shape == (4, 15, 4)
+
+
+def test_tiny_sweep_runs_end_to_end(tmp_path):
+    from benchmarks import sweep
+
+    report = sweep.main("block_stacking", ["--tiny", "--n-trials", "2", "--batch", "4", "--steps", "2",
+                                           "--no-sweep", "--out", str(tmp_path)])
+    for m in ("rs", "pr", "bi", "gd", "ss"):
+        r = report["results"]["dp"][m]
+        assert r["as"] + r["af"] + r["ms"] + r["mf"] == pytest.approx(1.0)
+        assert 0.0 <= r["collision"] <= 1.0
+    assert (tmp_path / "qualitative.png").is_file() and (tmp_path / "results.json").is_file()

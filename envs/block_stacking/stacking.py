@@ -139,6 +139,21 @@ class BlockStacking:
         return rollout_actions_c(model, np.asarray(states, np.float64), plans, spec=spec,
                                  nthread=min(os.cpu_count() or 1, 8))
 
+    def samples_fn(self, policy, batch_size: int = 32, seed: int = 0, num_inference_steps: int = 10):
+        """The synthetic user's view of a policy: ``(qpos, grip) -> (B, T, 4)`` unconditional samples
+        (RS) from that state, for :func:`envs.block_stacking.trials.synthesize_trials`."""
+        key = jax.random.key(seed)
+        steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None
+
+        def fn(qpos, grip):
+            t = Trial(np.asarray(qpos, np.float32), float(grip), np.zeros((2, 3), np.float32), -1,
+                      np.zeros(3, np.float32), None, "", False)
+            out = itps_jax.steer(policy, None, method="rs", obs=self.observation(t, policy), key=key,
+                                 batch_size=batch_size, num_inference_steps=steps)
+            return np.asarray(out.actions)
+
+        return fn
+
     def load_trials(self, path=None) -> list[Trial]:
         return load_trials(DEFAULT_PATH if path is None else path)
 

@@ -29,6 +29,10 @@ pick trials drawn without a policy::
 
     python -m envs.block_stacking.trials --n 100 --seed 0 --out envs/block_stacking/data/trials.jsonl
 
+and, once a policy is trained, trials whose user first sees its 32 unconditional samples::
+
+    python -m envs.block_stacking.trials --n 100 --seed 0 --policy block_stacking_dp --out trials_dp.jsonl
+
 Example:
     >>> trials = synthesize_trials(4, seed=0)
     >>> trials[0].sketch.shape[1], trials[0].choice
@@ -253,8 +257,18 @@ def main(argv=None) -> None:
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=DEFAULT_PATH)
+    ap.add_argument("--policy", default=None,
+                    help="shipped name or folder of a policy whose unconditional samples the user sees first "
+                         "(default: none, the intended cube is uniform among the clear ones)")
+    ap.add_argument("--batch", type=int, default=32, help="unconditional samples the user sees")
     args = ap.parse_args(argv)
-    trials = synthesize_trials(args.n, args.seed)
+    samples_fn = None
+    if args.policy is not None:
+        import itps_jax
+        from envs.block_stacking.stacking import SCENE
+
+        samples_fn = SCENE.samples_fn(itps_jax.load_pretrained(args.policy), args.batch, args.seed)
+    trials = synthesize_trials(args.n, args.seed, samples_fn)
     save_trials(args.out, trials)
     print(f"{len(trials)} trials -> {args.out} ({sum(t.cuts for t in trials)} strokes cut through a cube)")
 
