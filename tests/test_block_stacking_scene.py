@@ -324,3 +324,17 @@ def test_tiny_sweep_runs_end_to_end(tmp_path):
         assert r["as"] + r["af"] + r["ms"] + r["mf"] == pytest.approx(1.0)
         assert 0.0 <= r["collision"] <= 1.0
     assert (tmp_path / "qualitative.png").is_file() and (tmp_path / "results.json").is_file()
+
+
+def test_every_shipped_trial_is_pickable_and_off_centre_picks_fail(scene, trials):
+    """The physics, not geometry, decides: a centred scripted pick of the intended cube succeeds
+    from every shipped state; 1.5 cm off centre none does (the grasp weld's tolerance is 1 cm)."""
+    states = np.stack([t.qpos for t in trials])
+    blocks = np.stack([t.block_pos for t in trials])
+    for offset, want in ((0.0, True), (0.015, False)):
+        plans = np.stack([_pick(t, t.intended_block, (offset, 0.0)) for t in trials])
+        target = metrics.targeted_block(plans[:, None], blocks)[:, 0]
+        assert (target == [t.intended_block for t in trials]).all()
+        rec = scene.execute(plans, states)
+        ok = metrics.pick_success(states, rec["qpos"][:, -1], rec["held"][:, -1], target)
+        assert ok.tolist() == [want] * len(trials)
