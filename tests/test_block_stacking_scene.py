@@ -338,3 +338,29 @@ def test_every_shipped_trial_is_pickable_and_off_centre_picks_fail(scene, trials
         rec = scene.execute(plans, states)
         ok = metrics.pick_success(states, rec["qpos"][:, -1], rec["held"][:, -1], target)
         assert ok.tolist() == [want] * len(trials)
+
+
+def test_op_steers_from_the_corrected_gripper_with_the_trials_cubes(scene, trials):
+    import dataclasses
+
+    import jax
+
+    import itps_jax
+    from benchmarks.runner import tiny_policies
+
+    policy = tiny_policies(scene)["dp"]
+    t = trials[2]
+    moved = dataclasses.replace(t, qpos=t.qpos + np.concatenate([np.zeros(3), np.tile([0.05, 0, 0, 0, 0, 0, 0], 4)]))
+    z = itps_jax.Sketch(t.sketch[:5])                  # a 5-state correction, then the policy's plan
+
+    def op(trial):
+        out = itps_jax.steer(policy, z, method="op", obs=scene.observation(t, policy), key=jax.random.key(0),
+                             batch_size=2, num_inference_steps=2, obs_fn=scene.op_obs_fn(policy, trial=trial))
+        return np.asarray(out.actions)
+
+    a, b = op(t), op(moved)
+    assert a.shape == (2, 15, 4) and np.isfinite(a).all()
+    np.testing.assert_allclose(a[:, :5, :3], np.broadcast_to(t.sketch[:5], (2, 5, 3)), atol=1e-6)
+    # After the correction the policy sees the trial's cubes: other cubes, another plan.
+    np.testing.assert_array_equal(a[:, :5], b[:, :5])
+    assert np.abs(a[:, 5:] - b[:, 5:]).max() > 1e-4
