@@ -263,8 +263,13 @@ def test_evaluate_scores_physical_picks(scene, trials):
 def test_collision_wraps_plan_collision_with_the_trials_state(scene, trials):
     t = trials[0]
     plan = jnp.asarray(_pick(t, t.intended_block, (0.025, 0.0)))
-    per_step, hit = scene.collision(scene.mjx_model(), plan, state=jnp.asarray(t.qpos))
-    assert per_step.shape == (32,) and bool(hit)
+    import jax
+
+    mx = scene.mjx_model()
+    check = jax.jit(lambda p, q: scene.collision(mx, p, state=q))
+    per_step, hit = check(plan, jnp.asarray(t.qpos))
+    assert per_step.shape == (32,) and bool(hit) and not per_step[:12].any()   # over the cube, then into it
+    assert not bool(check(jnp.asarray(_pick(t, t.intended_block)), jnp.asarray(t.qpos))[1])
     with pytest.raises(ValueError, match="state"):
         scene.collision(scene.mjx_model(), plan)
 
