@@ -23,6 +23,7 @@ Example:
 from __future__ import annotations
 
 import functools
+import os
 from typing import Mapping, Optional, Sequence
 
 import jax
@@ -54,11 +55,11 @@ class BlockStacking:
     name = "block_stacking"
     action_dim = 4
     interaction_dim = 3
-    #: ``{input key: dim}`` (used by :func:`benchmarks.runner.tiny_policies`). The contract's
-    #: ``observation`` descriptions are shadowed by its ``observation`` method (as in the maze).
+    #: ``{input key: dim}``: gripper xyz and grip; cube centres (4 x 3) then quaternions (4 x 4).
+    #: (The contract names both an ``observation`` description and an ``observation`` method; the
+    #: method wins in a class, so the sizes live here, read by
+    #: :func:`benchmarks.runner.tiny_policies`.)
     input_dims = {STATE_KEY: 4, ENV_KEY: 7 * NUM_BLOCKS}
-    observation = {STATE_KEY: "(4,) gripper xyz and grip",
-                   ENV_KEY: "(28,) cube centres (4 x 3) then quaternions (4 x 4)"}
     policies = {"dp": "block_stacking_dp"}
     methods = {"dp": ("rs", "pr", "bi", "gd", "ss")}
     #: The paper's Table "Block Stacking Results" (fractions). Its text says GD ran at β = 25 for
@@ -129,8 +130,6 @@ class BlockStacking:
         A plan with a non-finite action is replaced by holding the start (it cannot succeed).
         Returns :func:`envs.tabletop.rollout_actions_c`'s ``qpos``, ``grip`` and ``held``.
         """
-        import os
-
         model, spec = self._c_model
         plans = np.asarray(plans, np.float64).copy()
         bad = ~np.isfinite(plans).all(axis=(1, 2))
@@ -166,11 +165,8 @@ class BlockStacking:
 
     def observation(self, trial: Trial, policy) -> dict:
         """The trial's state, held for n_obs_steps (the scene is at rest)."""
-        n = policy.config.n_obs_steps
-        state = np.concatenate([trial.gripper_pos, [trial.grip]]).astype(np.float32)
-        env = np.concatenate([trial.block_pos.reshape(-1), trial.block_quat.reshape(-1)]).astype(np.float32)
-        full = {STATE_KEY: state, ENV_KEY: env}
-        return {k: np.repeat(full[k][None], n, axis=0) for k in policy.config.input_keys}
+        now = _observation_now(trial)
+        return {k: np.repeat(now[k][None], policy.config.n_obs_steps, axis=0) for k in policy.config.input_keys}
 
     def op_obs_fn(self, policy, trial: Optional[Trial] = None):
         """OP's observation after a correction: the gripper moved to the correction's last xyz
@@ -190,8 +186,7 @@ class BlockStacking:
           ValueError (when called): neither ``obs`` nor ``trial`` gives the cubes.
         """
         keys = tuple(policy.config.input_keys)
-        fixed = None if trial is None else {k: jnp.asarray(v[-1]) for k, v in self.observation(
-            trial, _ObsSteps(policy.config.n_obs_steps, keys)).items()}
+        fixed = None if trial is None else {k: jnp.asarray(v) for k, v in _observation_now(trial).items()}
 
         def obs_fn(states, obs=None):
             n = states.shape[0]
@@ -263,12 +258,11 @@ class BlockStacking:
                 ax.plot(*p[:, :3].T, color="0.7", lw=0.5)
 
 
-class _ObsSteps:
-    """The two config fields :meth:`BlockStacking.observation` reads, without a policy."""
-
-    def __init__(self, n_obs_steps: int, input_keys: tuple):
-        self.config = self
-        self.n_obs_steps, self.input_keys = n_obs_steps, input_keys
+def _observation_now(trial: Trial) -> dict:
+    """One observation step of a trial's state, ``{key: (dim,)}`` float32."""
+    state = np.concatenate([trial.gripper_pos, [trial.grip]]).astype(np.float32)
+    env = np.concatenate([trial.block_pos.reshape(-1), trial.block_quat.reshape(-1)]).astype(np.float32)
+    return {STATE_KEY: state, ENV_KEY: env}
 
 
 SCENE = BlockStacking()
