@@ -360,7 +360,7 @@ def test_op_steers_from_the_corrected_gripper_with_the_trials_cubes(scene, trial
 
     def op(trial):
         out = itps_jax.steer(policy, z, method="op", obs=scene.observation(t, policy), key=jax.random.key(0),
-                             batch_size=2, num_inference_steps=2, obs_fn=scene.op_obs_fn(policy, trial=trial))
+                             batch_size=2, num_inference_steps=2, obs_fn=scene.op_obs_fn(policy))
         return np.asarray(out.actions)
 
     a, b = op(t), op(moved)

@@ -170,17 +170,11 @@ class BlockStacking:
 
     def op_obs_fn(self, policy, trial: Optional[Trial] = None):
         """OP's observation after a correction: the gripper moved to the correction's last xyz
-        (its grip unchanged), the cubes where the trial's state has them.
+        (its grip unchanged), the cubes where the observation before the correction had them.
 
         Returns ``obs_fn(states (n_obs, 4), obs=None) -> {key: (n_obs, dim)}``, traced, closing
-        over nothing traced. The cubes and the grip come from ``obs`` (the trial's observation,
-        ``{key: (n_obs, dim)}``) when the caller passes it. ``itps_jax.build_steer`` today calls
-        ``obs_fn(states)`` alone (a correction's states are all it gives), which cannot carry a
-        per-trial cube layout through a program vmapped over trials; the library needs
-        ``obs_fn(states, obs)`` with ``obs`` the un-normalised observation it was given. Until
-        then, ``trial=`` fixes one trial's cubes and grip as constants (one compile per trial:
-        fine for a single ``steer`` call, not for a benchmark), and without either the function
-        refuses rather than inventing cube poses.
+        over nothing traced; ``itps_jax.steer`` passes each sample's observation as ``obs``.
+        ``trial=`` fixes one trial's cubes and grip instead, for callers without an observation.
 
         Raises:
           ValueError (when called): neither ``obs`` nor ``trial`` gives the cubes.

@@ -199,9 +199,10 @@ def prepare_interaction(policy, z, op_steps: int = DEFAULTS["op_steps"]) -> Inte
 def held_obs_fn(policy) -> Callable:
     """OP's default observation: the robot reset to the correction's last state and held there.
 
-    Returns ``obs_fn(states (n_obs_steps, D)) -> {key: (n_obs_steps, D)}`` giving every input
-    key the last state, repeated (the published OP; right where the state is the observation, as
-    in the maze). A policy whose inputs are not action-shaped needs its scene's ``obs_fn``.
+    Returns ``obs_fn(states (n_obs_steps, D), obs) -> {key: (n_obs_steps, dim)}`` giving every
+    input key the last state, repeated (the published OP; right where the state is the
+    observation, as in the maze); ``obs``, the observation before the correction, is not needed.
+    A policy whose inputs are not action-shaped needs its scene's ``obs_fn``.
 
     Raises:
       ValueError: if an input key's dimension differs from the action's.
@@ -212,7 +213,7 @@ def held_obs_fn(policy) -> Callable:
         raise ValueError(f"OP's default observation repeats the corrected action state, but inputs {wrong} "
                          f"are not {c.action_dim}-D like the action; pass obs_fn= (a scene's op_obs_fn).")
 
-    def obs_fn(states):
+    def obs_fn(states, obs=None):
         held = jnp.broadcast_to(states[-1], states.shape)
         return {k: held for k in c.input_keys}
 
@@ -299,10 +300,12 @@ def build_steer(
             # (k = 0) the robot stays where the observation has it.
             k = jnp.maximum(inter.correction_len, 1)
             idx = jnp.clip(k - c.n_obs_steps + jnp.arange(c.n_obs_steps), 0, None)
-            new_obs = obs_fn(inter.correction[idx])
+            states = inter.correction[idx]
+            # Each batch row's observation goes in too: what the correction does not move (a
+            # scene's objects) stays as that row observed it.
+            new_obs = jax.vmap(lambda o: obs_fn(states, o))(obs)
             moved = inter.correction_len > 0
-            obs = {kk: jnp.where(moved, jnp.broadcast_to(jnp.asarray(new_obs[kk], jnp.float32), obs[kk].shape),
-                                 obs[kk]) for kk in c.input_keys}
+            obs = {kk: jnp.where(moved, jnp.asarray(new_obs[kk], jnp.float32), obs[kk]) for kk in c.input_keys}
         plan, steps = sample_plans(pol, inter, pol.normalize_obs(obs), key, guide_ratio, noise)
         actions = pol.unnormalize_action(pol.action_slice(plan))
         if method == "op":
@@ -484,7 +487,9 @@ def steer(
       bi_start: BI starts at the first inference timestep ≤ this (50).
       bi_noise_std: BI's initial noise scale (0.5).
       op_steps: for OP with a Sketch, how many leading sketch points form the correction.
-      obs_fn: OP only, maps the correction's last ``(n_obs_steps, D)`` states to an obs dict;
+      obs_fn: OP only, ``obs_fn(states, obs)`` maps the correction's last ``(n_obs_steps, D)``
+        states and one sample's observation before it (``{key: (n_obs_steps, dim)}``, env units)
+        to the observation after it;
         by default every input key sees the last state, held (the maze's state is its
         observation; :func:`held_obs_fn`). It is part of the compile cache key: pass the same
         function object each call, not a fresh lambda, or every call recompiles.
