@@ -51,7 +51,7 @@ def normalize(x, stats: Mapping[str, jnp.ndarray], mode: str):
         return (x - stats["mean"]) / (stats["std"] + _EPS)
     if mode in STAT_NAMES:
         lo, span = _range(stats, mode)
-        return 2.0 * (x - lo) / span - 1.0
+        return (x - lo) / span * 2.0 - 1.0
     raise ValueError(f"Unknown normalisation mode {mode!r}; expected one of {MODES}.")
 
 
