@@ -1,6 +1,13 @@
-"""Shared fixtures: the reference checkpoints and vectors from the published ITPS code."""
+"""Shared fixtures: the reference checkpoints and vectors from the published ITPS code.
+
+Importing the tabletop package first sets its CPU XLA flag (a scan over a vmapped contact-rich
+MJX step can hang under XLA's concurrency-optimised CPU scheduler) before any test starts a JAX
+backend: XLA reads the flags once, at the first computation of the session.
+"""
 
 from pathlib import Path
+
+import envs.tabletop  # noqa: F401  (XLA_FLAGS before JAX initialises)
 
 import numpy as np
 import pytest

@@ -359,7 +359,7 @@ def test_op_steers_from_the_corrected_gripper_with_the_trials_cubes(scene, trial
     z = itps_jax.Sketch(t.sketch[:5])                  # a 5-state correction, then the policy's plan
 
     def op(trial):
-        out = itps_jax.steer(policy, z, method="op", obs=scene.observation(t, policy), key=jax.random.key(0),
+        out = itps_jax.steer(policy, z, method="op", obs=scene.observation(trial, policy), key=jax.random.key(0),
                              batch_size=2, num_inference_steps=2, obs_fn=scene.op_obs_fn(policy))
         return np.asarray(out.actions)
 
