@@ -1,1 +1,1 @@
-"""Simulated environments for itps_jax (currently only Maze2D)."""
+"""Scenes for itps_jax, each a package behind the contract in :mod:`envs.scene` (maze2d, block_stacking)."""
