@@ -40,6 +40,7 @@ from itps_jax.train import (
     train,
     window_starts,
 )
+from walks import random_walks  # tests/walks.py
 
 BATCH = 16
 DP_FLAGS = ["--policy", "dp", "--down-dims", "16,32", "--step-embed", "16", "--horizon", "16",
@@ -65,15 +66,7 @@ def _act_cfg(**kw) -> TrainConfig:
 
 def _synthetic_demos(seed=0, n_episodes=12) -> dict:
     """Smooth random walks (integrated random velocities), episodes of 30..60 frames."""
-    rng = np.random.default_rng(seed)
-    obs, vel = [], []
-    for _ in range(n_episodes):
-        n = int(rng.integers(30, 61))
-        v = np.cumsum(rng.normal(0.0, 0.02, (n, 2)), axis=0) + rng.normal(0.0, 0.1, 2)
-        obs.append(rng.uniform(1.0, 4.0, 2) + np.cumsum(v, axis=0))
-        vel.append(v)
-    ends = np.cumsum([len(v) for v in vel]).astype(np.int64)
-    obs, vel = np.concatenate(obs).astype(np.float32), np.concatenate(vel).astype(np.float32)
+    obs, vel, ends = random_walks(seed, n_episodes)
     return {"observations": obs, "velocities": vel, "actions": obs.copy(), "episode_ends": ends}
 
 

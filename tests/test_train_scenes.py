@@ -22,6 +22,7 @@ from itps_jax import load_pretrained
 from itps_jax.policies import ACTPolicy, DiffusionPolicy
 from itps_jax.train import (TrainConfig, act_config, compute_stats, dp_config, fit_to_data, gather_windows,
                             load_training_data, main, train, window_starts)
+from walks import random_walks  # tests/walks.py
 
 # Measured with the previous trainer (see the module docstring); float.hex of each logged loss.
 OLD = {
@@ -41,15 +42,7 @@ ACT = act_config(chunk_size=8, dim_model=32, n_heads=4, dim_feedforward=64, n_en
 
 def maze_layout(seed=0, n_episodes=10) -> dict:
     """Synthetic demonstrations in the maze's saved layout (what ``save_demos`` writes)."""
-    rng = np.random.default_rng(seed)
-    obs, vel = [], []
-    for _ in range(n_episodes):
-        n = int(rng.integers(30, 61))
-        v = np.cumsum(rng.normal(0.0, 0.02, (n, 2)), axis=0) + rng.normal(0.0, 0.1, 2)
-        obs.append(rng.uniform(1.0, 4.0, 2) + np.cumsum(v, axis=0))
-        vel.append(v)
-    ends = np.cumsum([len(v) for v in vel]).astype(np.int64)
-    obs, vel = np.concatenate(obs).astype(np.float32), np.concatenate(vel).astype(np.float32)
+    obs, vel, ends = random_walks(seed, n_episodes)
     act = np.clip(vel * 3.0, -1, 1).astype(np.float32)
     return {"observations": obs, "velocities": vel, "actions": act, "episode_ends": ends,
             "num_dropped": np.asarray(0, np.int64)}

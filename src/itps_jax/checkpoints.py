@@ -166,7 +166,7 @@ def read_safetensors(path: Path, max_values: int | None = None) -> dict[str, np.
         raise ValueError(f"{path} is not a readable safetensors file (truncated or corrupt?): {e}") from None
     bad = [k for k, v in tensors.items() if not np.all(np.isfinite(v))]
     if bad:  # a NaN/inf weight would only show later, as diverged plans
-        raise ValueError(f"{path}: tensors {bad[:5]}{' ...' if len(bad) > 5 else ''} hold NaN or inf values.")
+        raise ValueError(f"{path}: tensors {bad[:5]}{' ...' if len(bad) > 5 else ''} hold non-finite values (NaN or inf).")
     return tensors
 
 
