@@ -112,7 +112,7 @@ def run_mode(args: argparse.Namespace, platform: str) -> tuple[bool, str]:
     if args.quick or args.full:
         return bool(args.quick), "as asked"
     if platform == "cpu":
-        return True, "the default on a CPU; --full runs every trial and the whole β grid (about half an hour on 2 cores)"
+        return True, "the default on a CPU; --full runs every trial and the whole β grid, about half an hour on 2 cores"
     return False, f"the default on a {platform.upper()}; --quick runs 20 trials"
 
 
@@ -161,7 +161,7 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None) -> dict:
     trials = trials[:n]
     n_sweep = min(args.sweep_trials or (QUICK_SWEEP_TRIALS if quick else n), n)
     chunk = default_chunk(args.chunk, info["platform"])
-    print(f"{'quick' if quick else 'full'} run ({why}); device: {info['device']} ({info['platform']}) "
+    print(f"{'quick' if quick else 'full'} run: {why}.\ndevice: {info['device']} ({info['platform']}) "
           f"x {info['n_devices']} (trials sharded); {len(trials)} trials x batch {args.batch}")
 
     results, per, samples, timing, programs = {}, {}, {}, {}, {}
