@@ -24,7 +24,7 @@ __all__ = ["main"]
 
 def main(argv=None) -> dict:
     """``python -m benchmarks.maze_sweep``: :func:`benchmarks.sweep.main` on the maze."""
-    return sweep.main("maze2d", argv)
+    return sweep.main("maze2d", argv, prog="python -m benchmarks.maze_sweep")
 
 
 if __name__ == "__main__":

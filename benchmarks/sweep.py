@@ -116,8 +116,8 @@ def run_mode(args: argparse.Namespace, platform: str) -> tuple[bool, str]:
     return False, f"the default on a {platform.upper()}; --quick runs 20 trials"
 
 
-def build_parser(scene) -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=f"python -m benchmarks.{scene.name}_sweep",
+def build_parser(scene, prog: Optional[str] = None) -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog or f"python -m benchmarks.sweep {scene.name}",
                                  description=f"{scene.name}: steering sweep, every policy x method, beside the paper.")
     mode = ap.add_argument_group("run size (default: --quick on a CPU, --full elsewhere)")
     mode.add_argument("--quick", action="store_true",
@@ -144,10 +144,13 @@ def build_parser(scene) -> argparse.ArgumentParser:
     return ap
 
 
-def main(scene_name: str, argv: Optional[Sequence[str]] = None) -> dict:
-    """The sweep on scene ``scene_name``; returns the report it also writes to ``results.json``."""
+def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[str] = None) -> dict:
+    """The sweep on scene ``scene_name``; returns the report it also writes to ``results.json``.
+
+    ``prog`` names the command in ``--help`` (a scene's entry module passes its own).
+    """
     scene = load_scene(scene_name)
-    args = build_parser(scene).parse_args(argv)
+    args = build_parser(scene, prog).parse_args(argv)
     t_start = time.perf_counter()
     info = device_info()
     quick, why = run_mode(args, info["platform"])
@@ -238,3 +241,14 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None) -> dict:
     print(f"wall {wall:.1f} s; wrote {args.out}/table.md, results.json and PNGs")
     return report
 
+
+
+if __name__ == "__main__":
+    import sys
+
+    from envs.scene import SCENES
+
+    if len(sys.argv) < 2 or sys.argv[1] not in SCENES:
+        sys.exit(f"usage: python -m benchmarks.sweep SCENE [options]; SCENE is one of {list(SCENES)} "
+                 "(python -m benchmarks.sweep SCENE --help lists the options)")
+    main(sys.argv[1], sys.argv[2:])
