@@ -50,7 +50,7 @@ from tqdm import tqdm
 from envs.block_stacking.planner import MOVE_STEPS, plan_episodes
 from envs.storage import load_npz, save_npz
 from envs.block_stacking.scene import (NUM_BLOCKS, OBS_DIM, SUBSTEPS, block_grasp_spec,
-                                       make_model, put_model, reset_data)
+                                       make_model, observation_vector, put_model, reset_data)
 from envs.block_stacking.success import upright
 from envs.tabletop import rollout_actions, rollout_actions_c
 
@@ -109,14 +109,6 @@ def check_episodes(plan: dict, qpos: np.ndarray) -> np.ndarray:
     return (close & stand).all(axis=(1, 2))
 
 
-def _flat_obs(rec: dict) -> np.ndarray:
-    q = rec["qpos"][:, :-1]
-    free = q[..., 3:3 + 7 * NUM_BLOCKS].reshape(q.shape[:2] + (NUM_BLOCKS, 7))
-    return np.concatenate([q[..., 0:3], rec["grip"][:, :-1, None],
-                           free[..., 0:3].reshape(q.shape[:2] + (-1,)),
-                           free[..., 3:7].reshape(q.shape[:2] + (-1,))], axis=-1)
-
-
 def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, batch: int = 16,
                    p_stack: float = 0.7, engine: str = "mjx",
                    progress: bool = True) -> dict[str, np.ndarray]:
@@ -146,7 +138,7 @@ def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, bat
             take = min(batch, num_episodes - b * batch)
             ok = check_episodes(plan, rec["qpos"])[:take]
             dropped += int(take - ok.sum())
-            obs.append(_flat_obs(rec)[:take][ok])
+            obs.append(observation_vector(rec["qpos"][:, :-1], rec["grip"][:, :-1], np)[:take][ok])
             acts.append(np.asarray(plan["actions"])[:take][ok])
             srcs.append(np.asarray(plan["src"])[:take][ok])
             dsts.append(np.asarray(plan["dst_block"])[:take][ok])

@@ -57,6 +57,7 @@ __all__ = [
     "block_qpos",
     "block_stacking_mjcf",
     "flat_observation",
+    "observation_vector",
     "gripper_geom_ids",
     "make_model",
     "observation",
@@ -176,12 +177,20 @@ def observation(dx: mjx.Data) -> dict[str, jax.Array]:
     }
 
 
+def observation_vector(qpos, grip, xp=jnp):
+    """The (..., OBS_DIM) = (..., 32) observation layout from ``qpos (..., 31)`` and ``grip (...,)``:
+    gripper xyz, grip, then each cube's centre, then each cube's quaternion. The one definition
+    of the layout, for traced data (``xp=jax.numpy``) and recorded host arrays (``xp=numpy``)."""
+    qpos = xp.asarray(qpos)
+    free = qpos[..., 3:3 + 7 * NUM_BLOCKS].reshape(qpos.shape[:-1] + (NUM_BLOCKS, 7))
+    lead = qpos.shape[:-1]
+    return xp.concatenate([qpos[..., 0:3], xp.asarray(grip, qpos.dtype)[..., None],
+                           free[..., 0:3].reshape(lead + (-1,)), free[..., 3:7].reshape(lead + (-1,))], axis=-1)
+
+
 def flat_observation(dx: mjx.Data) -> jax.Array:
-    """:func:`observation` as one (OBS_DIM,) = (32,) vector: gripper xyz, grip, then each
-    cube's centre and quaternion."""
-    obs = observation(dx)
-    return jnp.concatenate([obs["gripper_pos"], obs["grip"],
-                            obs["block_pos"].reshape(-1), obs["block_quat"].reshape(-1)])
+    """:func:`observation` as one (OBS_DIM,) = (32,) vector (:func:`observation_vector`)."""
+    return observation_vector(dx.qpos, dx.userdata[0])
 
 
 def block_grasp_spec(model: mujoco.MjModel | None = None) -> GraspSpec:

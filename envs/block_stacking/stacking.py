@@ -33,7 +33,7 @@ import numpy as np
 import itps_jax
 from envs.block_stacking import metrics
 from envs.block_stacking.collision import plan_collision
-from envs.block_stacking.scene import NUM_BLOCKS, block_grasp_spec, make_model, put_model
+from envs.block_stacking.scene import NUM_BLOCKS, block_grasp_spec, make_model, observation_vector, put_model
 from envs.block_stacking.trials import DEFAULT_PATH, Trial, load_trials, synthesize_trials
 from envs.tabletop import rollout_actions_c
 
@@ -254,9 +254,8 @@ class BlockStacking:
 
 def _observation_now(trial: Trial) -> dict:
     """One observation step of a trial's state, ``{key: (dim,)}`` float32."""
-    state = np.concatenate([trial.gripper_pos, [trial.grip]]).astype(np.float32)
-    env = np.concatenate([trial.block_pos.reshape(-1), trial.block_quat.reshape(-1)]).astype(np.float32)
-    return {STATE_KEY: state, ENV_KEY: env}
+    flat = observation_vector(np.asarray(trial.qpos, np.float32), np.float32(trial.grip), np)
+    return {STATE_KEY: flat[:4], ENV_KEY: flat[4:]}
 
 
 SCENE = BlockStacking()
