@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import itps_jax
-from envs.maze2d import MAZE2D_LARGE, is_wall_cell, put_model, reset_data, step
+from envs.maze2d import MAZE2D_LARGE, grid_rule, put_model, reset_data, step
 from envs.maze2d import SCENE, metrics
 from itps_jax.objectives import mean_l2, resample_sketch
 from envs.maze2d import trials as maze_trials
@@ -74,7 +74,7 @@ class Maze2DAdapter(SceneAdapter):
         if not self._inside(start):
             raise InputError("start", f"start ({start[0]:.2f}, {start[1]:.2f}) lies outside the maze.")
         i, j = self._cell(start)
-        if is_wall_cell(i, j, self.grid):
+        if grid_rule(np.asarray(start, np.float64)[None], self.grid, np)[0]:  # the benchmarks' rule
             raise InputError("start", f"start ({start[0]:.2f}, {start[1]:.2f}) is inside a wall (cell {i}, {j}); "
                              "click a free cell.")
 
