@@ -85,20 +85,17 @@ def random_variables(init_fn, key, *args):
 def tiny_policies(scene, seed: int = 0) -> dict:
     """Tiny random DP (horizon 16) and ACT (chunk 8) in the scene's action space, for CI only.
 
-    Both observe ``observation.state`` and ``observation.environment_state`` of the action's
-    size (or of the sizes in the scene's optional ``input_dims``; an input of another size than
-    the action is normalised to [-1, 1]) and are normalised to the scene's ``bounds`` (min-max
-    for the DP, mean-std for ACT); their samples are noise, they exercise the pipeline in
-    seconds. Only the roles in ``scene.policies`` are returned.
+    Both observe the scene's ``input_dims`` and are normalised to its ``bounds`` (min-max for the
+    DP, mean-std for ACT; an input of another size than the action to [-1, 1]); their samples
+    are noise, they exercise the pipeline in seconds. Only the roles in ``scene.policies`` are
+    returned.
     """
     from itps_jax import ACTConfig, ACTPolicy, DiffusionConfig, DiffusionPolicy
 
     d = scene.action_dim
     lo, hi = (np.asarray(b, np.float32) for b in scene.bounds)
     keys = ("observation.state", "observation.environment_state", "action")
-    # A scene whose inputs are not action-sized says so in ``input_dims``; those inputs are
-    # normalised to [-1, 1] (the policy is noise either way).
-    dims = {k: d for k in keys[:2]} | dict(getattr(scene, "input_dims", {}))
+    dims = dict(scene.input_dims)
     shapes = dict(input_shapes={k: (dims[k],) for k in keys[:2]}, output_shapes={"action": (d,)})
     k_dp, k_act = jax.random.split(jax.random.key(seed))
     dcfg = DiffusionConfig(horizon=16, n_action_steps=15, down_dims=(8, 16), kernel_size=3, n_groups=4,
@@ -119,7 +116,7 @@ def tiny_policies(scene, seed: int = 0) -> dict:
     mean_std = {k: {"mean": jnp.asarray((a + b) / 2), "std": jnp.asarray((b - a) / 4)} for k, (a, b) in sized.items()}
     out = {"act": ACTPolicy(params=act_params, stats=mean_std, config=acfg),
            "dp": DiffusionPolicy(params=dp_params, stats=min_max, config=dcfg)}
-    return {role: p for role, p in out.items() if role in getattr(scene, "policies", out)}
+    return {role: p for role, p in out.items() if role in scene.policies}
 
 
 def load_policies(sources: dict) -> dict:

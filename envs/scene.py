@@ -35,7 +35,8 @@ class Scene(Protocol):
       action_dim: D of the policy's actions (the maze: xy; block stacking: xyz + grip).
       interaction_dim: the dimensions a person's Point/Sketch/Nudge gives (the first
         ``interaction_dim`` action dimensions; ≤ ``action_dim``).
-      observation: ``{input key: (dim,) description}`` of what a policy observes.
+      input_dims: ``{input key: size}`` of what a policy observes (the maze: both keys 2; block
+        stacking: gripper xyz + grip 4, the cubes' poses 28); :meth:`observation` fills them.
       policies: ``{role: shipped policy name}`` (roles are table rows, e.g. ``"dp"``, ``"act"``).
       methods: ``{role: methods}`` the benchmark runs for each role.
       paper: the paper's reported numbers, ``{role: {method: {metric: value}}}``.
@@ -49,7 +50,7 @@ class Scene(Protocol):
     name: str
     action_dim: int
     interaction_dim: int
-    observation: Mapping[str, str]
+    input_dims: Mapping[str, int]
     policies: Mapping[str, str]
     methods: Mapping[str, Sequence[str]]
     paper: Mapping[str, Mapping[str, Mapping[str, float]]]

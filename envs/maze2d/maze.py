@@ -34,8 +34,8 @@ class Maze2D:
     name = "maze2d"
     action_dim = 2
     interaction_dim = 2
-    observation = {"observation.state": "(2,) xy position",
-                   "observation.environment_state": "(2,) xy position (the same)"}
+    #: Both inputs are the xy position (the maze's state is its observation).
+    input_dims = {"observation.state": 2, "observation.environment_state": 2}
     policies = {"act": "maze2d_act", "dp": "maze2d_dp"}
     methods = {"act": ("rs", "pr", "op"), "dp": itps_jax.METHODS}
     #: The paper's Table "Maze2D Results": Min L2, Avg L2 (maze units / 9) and collision rate.
