@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 import itps_jax
 from itps_jax.policies.unet import IMPLS
+from itps_jax.steering import DEFAULT_GUIDE_RATIO
 from benchmarks import plots
 from benchmarks.runner import (CI_COMPILER_OPTIONS, Program, default_chunk, device_info, load_policies,
                                tiny_policies, write_text)
@@ -38,7 +39,7 @@ __all__ = [
 ]
 
 #: The guide ratios the sweep runs GD and SS at: the library's defaults (the paper's, §III-A).
-DEFAULT_BETA = {"gd": itps_jax.DEFAULTS["gd_guide_ratio"], "ss": itps_jax.DEFAULTS["ss_guide_ratio"]}
+DEFAULT_BETA = DEFAULT_GUIDE_RATIO
 BETA_GRID = (0.0, 5.0, 10.0, 20.0, 40.0, 60.0, 100.0, 150.0)
 QUICK_BETA_GRID = (0.0, 150.0)  # plus the default β, reused from the main run
 QUICK_TRIALS, QUICK_SWEEP_TRIALS = 20, 5

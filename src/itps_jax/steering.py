@@ -28,7 +28,7 @@ from itps_jax.policies.diffusion import DiffusionPolicy
 from itps_jax.samplers import diffusion as dsamp
 
 __all__ = [
-    "Point", "Sketch", "Nudge", "SteerOutput", "SteerInfo", "METHODS", "DEFAULTS", "steer", "build_steer",
+    "Point", "Sketch", "Nudge", "SteerOutput", "SteerInfo", "METHODS", "DEFAULTS", "DEFAULT_GUIDE_RATIO", "steer", "build_steer",
     "prepare_interaction", "Interaction", "held_obs_fn",
 ]
 
@@ -38,6 +38,8 @@ DIFFUSION_ONLY = ("bi", "gd", "ss")
 # noise std 0.5, 10 DDIM steps; OP takes (at most) the first 20 sketch points as the correction.
 DEFAULTS = dict(gd_guide_ratio=20.0, ss_guide_ratio=60.0, ss_mcmc_steps=4, bi_start=50,
                 bi_noise_std=0.5, num_inference_steps=10, op_steps=20)
+#: The default β by method, for the methods that guide (the others take none).
+DEFAULT_GUIDE_RATIO = {"gd": DEFAULTS["gd_guide_ratio"], "ss": DEFAULTS["ss_guide_ratio"]}
 
 
 class Point(NamedTuple):
@@ -403,7 +405,7 @@ def _check_obs(policy, obs, batch_size) -> dict:
 
 def _guide_schedule(method, guide_ratio, n_visit) -> np.ndarray:
     if guide_ratio is None:
-        guide_ratio = {"gd": DEFAULTS["gd_guide_ratio"], "ss": DEFAULTS["ss_guide_ratio"]}.get(method, 0.0)
+        guide_ratio = DEFAULT_GUIDE_RATIO.get(method, 0.0)
     g = _float32(guide_ratio, "guide_ratio")
     if g.ndim == 0:
         g = np.full(n_visit, g, np.float32)

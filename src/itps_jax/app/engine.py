@@ -16,12 +16,13 @@ import jax
 import numpy as np
 
 import itps_jax
+from itps_jax.steering import DEFAULT_GUIDE_RATIO
 from itps_jax.app.scenes import InputError, SceneAdapter
 
 __all__ = ["SteerRequest", "Steerer", "PAPER_BETA", "MAX_PROGRAMS"]
 
 #: The paper's guide ratios (§III-A), used when the request leaves β empty.
-PAPER_BETA = {"gd": itps_jax.DEFAULTS["gd_guide_ratio"], "ss": itps_jax.DEFAULTS["ss_guide_ratio"]}
+PAPER_BETA = DEFAULT_GUIDE_RATIO
 #: Compiled programs kept (each B or M is a new shape, so a new program).
 MAX_PROGRAMS = 24
 _MAX_UNCONDITIONAL = 16
