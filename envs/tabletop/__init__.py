@@ -42,7 +42,7 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 del mjx
 
-from envs.tabletop.c_rollout import rollout_actions_c, state_slices  # noqa: E402
+from envs.tabletop.c_rollout import rest_state, rollout_actions_c, state_slices  # noqa: E402
 from envs.tabletop.control import control_step, execute, rollout_actions  # noqa: E402
 from envs.tabletop.grasp import (GRASP_TOL_ANGLE, GRASP_TOL_XY, GRASP_TOL_Z,  # noqa: E402
                                  GraspSpec, apply_grip, graspable, grasp_spec, held_object,
@@ -71,6 +71,7 @@ __all__ = [
     "gripper_body_mjcf",
     "held_object",
     "quat_to_mat",
+    "rest_state",
     "rollout_actions",
     "rollout_actions_c",
     "state_slices",

@@ -9,9 +9,15 @@ for executing a few hundred episodes; MJX stays the engine for GPUs and for batc
 checks. One difference: the constraint solver's warm start is not carried across control steps
 (``mujoco.rollout`` does not return it), which changes results only within solver tolerance.
 
+An episode can be executed in pieces: the result's ``"state"`` is the continuation state of
+every scene after its last action (:func:`rest_state` describes it), and ``start=`` continues
+from one, so executing actions in two calls chained through ``"state"`` gives what one call
+gives (:mod:`envs.tabletop.closed_loop` replans this way).
+
 Example:
     >>> out = rollout_actions_c(model, qpos0, actions, spec=spec)   # actions (B, T, 4)
     >>> out["qpos"].shape                                           # (B, T + 1, nq)
+    >>> more = rollout_actions_c(model, None, actions2, spec=spec, start=out["state"])
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ from mujoco import rollout
 
 from envs.tabletop.grasp import GraspSpec, graspable
 
-__all__ = ["rollout_actions_c", "state_slices"]
+__all__ = ["rest_state", "rollout_actions_c", "state_slices"]
 
 _FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
 _CONTROL = (mujoco.mjtState.mjSTATE_CTRL.value | mujoco.mjtState.mjSTATE_EQ_ACTIVE.value
@@ -66,36 +72,82 @@ def _apply_grip(spec: GraspSpec, qpos: np.ndarray, eq: np.ndarray, userdata: np.
     userdata[:, spec.grip_userdata] = closed
 
 
-def rollout_actions_c(model: mujoco.MjModel, qpos: np.ndarray, actions: np.ndarray, *,
-                      spec: GraspSpec, substeps: int = 10, nthread: int = 2) -> dict:
-    """Tracks a batch of action sequences through C MuJoCo (scenes start at rest, open, empty).
+def rest_state(model: mujoco.MjModel, qpos: np.ndarray) -> dict[str, np.ndarray]:
+    """The continuation state of scenes at ``qpos`` (B, nq): at rest, open, holding nothing.
+
+    A continuation state is what :func:`rollout_actions_c` needs to go on from a mid-episode
+    state, as a dict of numpy float64 arrays with a leading batch axis: ``physics`` (B, nstate)
+    MuJoCo's full physics state (``mjSTATE_FULLPHYSICS``: time, qpos, qvel, actuator state),
+    ``eq_active`` (B, neq) which equalities (the grasp welds) are on, and ``userdata`` (B,
+    nuserdata), where the grasp rule keeps the last grip command. The actuators' targets are
+    not part of it: every action sets them.
+    """
+    qpos = np.asarray(qpos, np.float64)
+    batch = qpos.shape[0]
+    scratch = mujoco.MjData(model)
+    physics = np.empty((batch, mujoco.mj_stateSize(model, _FULL)))
+    for b in range(batch):
+        mujoco.mj_resetData(model, scratch)
+        scratch.qpos[:] = qpos[b]
+        mujoco.mj_getState(model, scratch, physics[b], _FULL)
+    return {"physics": physics, "eq_active": np.tile(model.eq_active0.astype(np.float64), (batch, 1)),
+            "userdata": np.zeros((batch, model.nuserdata))}
+
+
+def _checked_start(model: mujoco.MjModel, start: dict, batch: int) -> dict[str, np.ndarray]:
+    sizes = {"physics": mujoco.mj_stateSize(model, _FULL), "eq_active": model.neq,
+             "userdata": model.nuserdata}
+    missing = sorted(set(sizes) - set(start))
+    if missing:
+        raise ValueError(f"start lacks {missing}; a continuation state has {sorted(sizes)} (see rest_state)")
+    out = {}
+    for k, size in sizes.items():
+        a = np.array(start[k], np.float64)      # a copy: the rollout writes into it
+        if a.shape != (batch, size):
+            raise ValueError(f"start[{k!r}] has shape {a.shape}, expected {(batch, size)}")
+        out[k] = a
+    return out
+
+
+def rollout_actions_c(model: mujoco.MjModel, qpos: np.ndarray | None, actions: np.ndarray, *,
+                      spec: GraspSpec, substeps: int = 10, nthread: int = 2,
+                      start: dict | None = None) -> dict:
+    """Tracks a batch of action sequences through C MuJoCo.
+
+    Scenes start at rest, open and holding nothing at ``qpos``, or, with ``start``, where a
+    previous call left them.
 
     Args:
         model: the scene's C model.
-        qpos: (B, nq) initial configurations; the gripper's actuators start at its position.
+        qpos: (B, nq) initial configurations (the gripper's actuators start at its position),
+            or None with ``start``.
         actions: (B, T, 4) xyz targets and grip.
         spec: the scene's :class:`envs.tabletop.GraspSpec`.
         substeps: physics steps per action.
         nthread: rollout threads.
+        start: optional continuation state (:func:`rest_state`; a previous result's
+            ``"state"``) to go on from instead of ``qpos``.
 
     Returns:
         Dict of numpy arrays like :func:`envs.tabletop.rollout_actions`: ``qpos`` (B, T + 1,
-        nq), ``grip`` (B, T + 1), ``held`` (B, T + 1) int32 (-1: nothing held).
+        nq), ``grip`` (B, T + 1), ``held`` (B, T + 1) int32 (-1: nothing held); and ``state``,
+        the continuation state after the last action.
+
+    Raises:
+        ValueError: both or neither of ``qpos`` and ``start``, or a malformed ``start``.
     """
-    qpos = np.asarray(qpos, np.float64)
+    if (qpos is None) == (start is None):
+        raise ValueError("pass exactly one of qpos (scenes at rest) and start= (a continuation state)")
     actions = np.asarray(actions, np.float64)
     batch, steps = actions.shape[:2]
     sl = state_slices(model)
-    scratch = mujoco.MjData(model)
-    state = np.empty((batch, mujoco.mj_stateSize(model, _FULL)))
-    for b in range(batch):
-        mujoco.mj_resetData(model, scratch)
-        scratch.qpos[:] = qpos[b]
-        mujoco.mj_getState(model, scratch, state[b], _FULL)
+    if start is None:
+        start = rest_state(model, qpos)
+    cont = _checked_start(model, start, batch)
+    state = cont["physics"]
     q_sl = sl[mujoco.mjtState.mjSTATE_QPOS.value]
     # The grasp welds and the grip memory are user inputs of the rollout, not part of its state.
-    eq = np.tile(model.eq_active0.astype(np.float64), (batch, 1))
-    userdata = np.zeros((batch, model.nuserdata))
+    eq, userdata = cont["eq_active"], cont["userdata"]
     welds = np.array(spec.weld_ids)
 
     def record():
@@ -115,4 +167,5 @@ def rollout_actions_c(model: mujoco.MjModel, qpos: np.ndarray, actions: np.ndarr
             state = out[:, -1].copy()
             recs.append(record())
     q, grip, held = (np.stack(x, axis=1) for x in zip(*recs))
-    return {"qpos": q, "grip": grip, "held": held}
+    return {"qpos": q, "grip": grip, "held": held,
+            "state": {"physics": state, "eq_active": eq, "userdata": userdata}}
