@@ -8,7 +8,7 @@ backend, so import ``envs.tabletop`` (or a scene using it) before the first JAX 
 backend is already up, a warning says the flag came too late.
 
 Example:
-    >>> from envs.tabletop import execute, rollout_actions, rollout_actions_c, grasp_spec
+    >>> from envs.tabletop import execute, rollout_actions, rollout_actions_c, closed_loop
 """
 
 import contextlib
@@ -43,6 +43,7 @@ with contextlib.redirect_stdout(io.StringIO()):
 del mjx
 
 from envs.tabletop.c_rollout import rest_state, rollout_actions_c, state_slices  # noqa: E402
+from envs.tabletop.closed_loop import LoopState, closed_loop, loop_start, take_scenes  # noqa: E402
 from envs.tabletop.control import control_step, execute, rollout_actions  # noqa: E402
 from envs.tabletop.grasp import (GRASP_TOL_ANGLE, GRASP_TOL_XY, GRASP_TOL_Z,  # noqa: E402
                                  GraspSpec, apply_grip, graspable, grasp_spec, held_object,
@@ -62,7 +63,9 @@ __all__ = [
     "GraspSpec",
     "KP",
     "KV",
+    "LoopState",
     "apply_grip",
+    "closed_loop",
     "control_step",
     "execute",
     "graspable",
@@ -70,10 +73,12 @@ __all__ = [
     "gripper_actuators_mjcf",
     "gripper_body_mjcf",
     "held_object",
+    "loop_start",
     "quat_to_mat",
     "rest_state",
     "rollout_actions",
     "rollout_actions_c",
     "state_slices",
+    "take_scenes",
     "weld_mjcf",
 ]
