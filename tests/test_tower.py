@@ -1,0 +1,141 @@
+"""Tests for envs/block_stacking/tower.py: tower starts, the strokes' goals, a tiny-policy run
+(well-formed records, strokes ending at the right cube and place point, one compile per
+method whatever β), and the CLI."""
+
+import envs.tabletop  # noqa: F401  (sets the CPU XLA flag before JAX starts)
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import itps_jax
+from benchmarks.runner import tiny_policies
+from envs.block_stacking.planner import MIN_SEPARATION
+from envs.block_stacking.scene import CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS
+from envs.block_stacking.stacking import SCENE
+from envs.block_stacking.tower import (MOVES, PICK_OUTCOMES, main, pick_goal, place_goal,
+                                       run_towers, tower_starts)
+
+_N, _B = 2, 4
+
+
+def _cubes(qpos):
+    return qpos[..., 3:3 + 7 * NUM_BLOCKS].reshape(qpos.shape[:-1] + (NUM_BLOCKS, 7))[..., :3]
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return tiny_policies(SCENE)["dp"]
+
+
+@pytest.fixture(scope="module")
+def run(policy):
+    # A per-step β (one value per visited DDIM step), as a schedule β_{i<I} = 0 is passed.
+    beta = np.linspace(30.0, 0.0, 10)
+    return run_towers(policy, "ss", guide_ratio=beta, n_towers=_N, seed=3, batch_size=_B)
+
+
+def test_tower_starts():
+    qpos, order = tower_starts(5, seed=1)
+    assert qpos.shape == (5, 31) and order.shape == (5, NUM_BLOCKS)
+    np.testing.assert_array_equal(qpos[:, :3], np.tile(GRIPPER_HOME, (5, 1)))
+    pos = _cubes(qpos)
+    np.testing.assert_allclose(pos[..., 2], CUBE_HALF)
+    gaps = np.linalg.norm(pos[:, :, None, :2] - pos[:, None, :, :2], axis=-1) + np.eye(NUM_BLOCKS)
+    assert (gaps >= MIN_SEPARATION - 1e-6).all()
+    assert (np.sort(order, 1) == np.arange(NUM_BLOCKS)).all()
+    assert len({tuple(o) for o in order}) > 1                     # orders differ between towers
+    # Tower i depends on (seed, i) only.
+    q2, o2 = tower_starts(2, seed=1)
+    np.testing.assert_array_equal(q2, qpos[:2])
+    np.testing.assert_array_equal(o2, order[:2])
+
+
+def test_goals_on_hand_made_layout():
+    pos = np.array([[0.1, 0.0, 0.025], [0.0, 0.1, 0.025], [-0.1, 0.0, 0.075], [0.0, -0.1, 0.025]])
+    order = np.array([2, 0, 3, 1])
+    np.testing.assert_array_equal(pick_goal(pos, order, 0), pos[0])
+    np.testing.assert_array_equal(pick_goal(pos, order, 2), pos[1])
+    np.testing.assert_allclose(place_goal(pos, order, 0), pos[2] + [0, 0, 2 * CUBE_HALF])
+    np.testing.assert_allclose(place_goal(pos, order, 1), pos[0] + [0, 0, 2 * CUBE_HALF])
+    # Batched: one layout and order per tower.
+    both = pick_goal(np.stack([pos, pos[::-1]]), np.stack([order, order]), 1)
+    np.testing.assert_array_equal(both, [pos[3], pos[::-1][3]])
+
+
+def test_run_records_are_well_formed(run):
+    per_move = ("pick_l2", "place_l2", "pick_replans", "place_replans", "held_after_pick",
+                "released", "placed_on_top", "standing_after", "pick_outcome")
+    for k in per_move:
+        assert run[k].shape == (_N, MOVES), k
+    for k in ("pick_goal", "place_goal"):
+        assert run[k].shape == (_N, MOVES, 3) and np.isfinite(run[k]).all()
+    assert run["tower_standing"].shape == (_N,)
+    np.testing.assert_array_equal(run["tower_standing"], run["standing_after"][:, -1])
+    assert ((run["held_after_pick"] >= -1) & (run["held_after_pick"] < NUM_BLOCKS)).all()
+    assert ((run["pick_replans"] >= 0) & (run["pick_replans"] <= 2)).all()
+    # A move that held nothing after its pick used every replan looking for a cube.
+    assert (run["pick_replans"][run["held_after_pick"] < 0] == 2).all()
+    want = np.where(run["held_after_pick"] == run["order"][:, 1:], "intended",
+                    np.where(run["held_after_pick"] >= 0, "other", "none"))
+    np.testing.assert_array_equal(run["pick_outcome"], want)
+    assert not (run["placed_on_top"] & ~run["released"]).any()
+    r = run["rates"]
+    for k in ("tower", "placed_on_top", *(f"pick_{o}" for o in PICK_OUTCOMES)):
+        assert 0.0 <= r[k] <= 1.0, k
+    assert abs(sum(r[f"pick_{o}"] for o in PICK_OUTCOMES) - 1.0) < 1e-9
+    assert r["tower"] == run["tower_standing"].mean() and len(r["standing_after_move"]) == MOVES
+    assert np.isfinite(run["pick_l2"]).all() and (run["pick_l2"] > 0).all()
+
+
+def test_strokes_end_at_the_cube_and_the_place_point(run):
+    start = _cubes(run["start_qpos"])
+    order = run["order"]
+    # The first pick aims at the second cube of the order, where it starts.
+    np.testing.assert_array_equal(run["pick_goal"][:, 0], start[np.arange(_N), order[:, 1]])
+    for kind in ("pick", "place"):
+        strokes, goals = run[f"{kind}_stroke"], run[f"{kind}_goal"]
+        for i in range(_N):
+            for m in range(MOVES):
+                s = strokes[i, m][np.isfinite(strokes[i, m]).all(-1)]
+                assert 16 <= len(s) <= 40
+                off = s[-1] - goals[i, m]
+                # The synthetic hand ends ~8 mm off in x, y and up to 2 cm high (trials.draw_stroke).
+                assert np.linalg.norm(off[:2]) < 0.04 and -0.01 < off[2] < 0.035, (kind, i, m, off)
+    # Every place point is one cube height above a cube centre on or above the table.
+    assert (run["place_goal"][..., 2] >= 3 * CUBE_HALF - 0.01).all()
+    # The first stroke starts at the gripper's home.
+    s0 = run["pick_stroke"][:, 0, 0]
+    assert (np.linalg.norm(s0 - np.asarray(GRIPPER_HOME), axis=-1) < 0.05).all()
+
+
+def test_one_compile_per_method_whatever_beta(policy, run):
+    assert run["traces"] == {"steered": 1, "unconditional": 1}
+    again = run_towers(policy, "ss", guide_ratio=5.0, n_towers=_N, seed=4, batch_size=_B)
+    assert again["traces"] == {"steered": 0, "unconditional": 0}
+    assert not np.array_equal(again["order"], run["order"]) or not np.array_equal(
+        again["start_qpos"], run["start_qpos"])
+    with pytest.raises(ValueError, match="guide_ratio"):
+        run_towers(policy, "ss", guide_ratio=np.ones(3), n_towers=1, batch_size=_B)
+
+
+def test_cli_writes_json(policy, tmp_path):
+    path = itps_jax.save_pretrained(policy, tmp_path / "dp")
+    main(["--policy", str(path), "--method", "ss", "--n", str(_N), "--batch", str(_B),
+          "--guide-ratio", "20", "--out", str(tmp_path / "out")])
+    out = json.loads((tmp_path / "out" / "tower_ss.json").read_text())
+    assert out["method"] == "ss" and out["n_towers"] == _N and out["guide_ratio"] == 20.0
+    assert 0.0 <= out["rates"]["tower"] <= 1.0
+    assert len(out["towers"]["order"]) == _N and len(out["towers"]["pick_stroke"][0]) == MOVES
+    assert 16 <= len(out["towers"]["pick_stroke"][0][0]) <= 40      # written without its padding
+    assert out["device"]["platform"] == "cpu" and out["wall_s"] > 0
+    assert not list((tmp_path / "out").glob(".*tmp"))
+
+
+def test_cli_help():
+    res = subprocess.run([sys.executable, "-m", "envs.block_stacking.tower", "--help"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "--policy" in res.stdout and "--method" in res.stdout
