@@ -1,4 +1,5 @@
-"""Tests for envs/block_stacking/tower.py: tower starts, the strokes' goals, a tiny-policy run
+"""Tests for envs/block_stacking/tower.py: tower starts, the strokes' goals, the protocol with a
+scripted sampler (towers stand; a place 3 cm off is scored a failure), a tiny-policy run
 (well-formed records, strokes ending at the right cube and place point, one compile per
 method whatever β), and the CLI."""
 
@@ -13,11 +14,12 @@ import pytest
 
 import itps_jax
 from benchmarks.runner import tiny_policies
-from envs.block_stacking.planner import MIN_SEPARATION
+from envs.block_stacking.planner import MIN_SEPARATION, minimum_jerk
 from envs.block_stacking.scene import CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS
 from envs.block_stacking.stacking import SCENE
+from envs.block_stacking.trials import clear_blocks
 from envs.block_stacking.tower import (MOVES, PICK_OUTCOMES, main, pick_goal, place_goal,
-                                       run_towers, tower_starts)
+                                       run_towers, tower_protocol, tower_starts)
 
 _N, _B = 2, 4
 
@@ -139,3 +141,65 @@ def test_cli_help():
     res = subprocess.run([sys.executable, "-m", "envs.block_stacking.tower", "--help"],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "--policy" in res.stdout and "--method" in res.stdout
+
+
+def _segment(a, b, n, grip):
+    s = np.asarray(minimum_jerk(n))[:, None]
+    return np.concatenate([a + (b - a) * s, np.full((n, 1), grip)], -1)
+
+
+def _scripted_pick(g, cube):
+    """30 steps: 5 cm up (clear of a tower just built), straight to 4 cm over the cube (as a
+    stroke runs), down, close."""
+    up, hover = g + [0, 0, 0.05], cube + [0, 0, 0.04]
+    return np.concatenate([_segment(g, up, 4, 0.0), _segment(up, hover, 14, 0.0),
+                           _segment(hover, cube, 6, 0.0), _segment(cube, cube, 2, 0.0),
+                           _segment(cube, cube, 4, 1.0)])
+
+
+def _scripted_place(g, goal):
+    """30 steps: up clear of the tower, over the place point, down, open, back up."""
+    travel = goal[2] + 0.06
+    up, over, retreat = np.r_[g[:2], travel], np.r_[goal[:2], travel], goal + [0, 0, 0.08]
+    return np.concatenate([_segment(g, up, 5, 1.0), _segment(up, over, 12, 1.0),
+                           _segment(over, goal, 6, 1.0), _segment(goal, goal, 2, 1.0),
+                           _segment(goal, goal, 2, 0.0), _segment(goal, retreat, 3, 0.0)])
+
+
+def _scripted_samples(obs, strokes, key):
+    """A scripted stand-in for a policy: one sample per clear cube, picking it up (open gripper)
+    or putting the held cube on it (closed), so the stroke has to choose which."""
+    out = []
+    for o in np.asarray(obs)[:, -1]:
+        g, closed, cubes = o[:3], o[3] > 0.5, o[4:16].reshape(NUM_BLOCKS, 3)
+        held = np.argmin(np.linalg.norm(cubes - g, axis=-1)) if closed else -1
+        clear = [k for k in np.flatnonzero(clear_blocks(cubes)) if k != held]
+        if closed:
+            samples = [_scripted_place(g, cubes[k] + [0, 0, 2 * CUBE_HALF]) for k in clear]
+        else:
+            samples = [_scripted_pick(g, cubes[k]) for k in clear]
+        out.append(samples + samples[:1] * (NUM_BLOCKS - len(samples)))
+    return np.asarray(out)
+
+
+def test_protocol_with_a_scripted_sampler_builds_the_towers():
+    """With a sampler that has the right move among its samples, closest-to-the-stroke picks it
+    each time and the protocol's goals, execution and scoring give standing towers."""
+    hold = lambda obs, key: np.repeat(np.asarray(obs)[:, -1:, :4], 30, axis=1)  # noqa: E731
+    out = tower_protocol(_scripted_samples, hold, n_action_steps=30, n_towers=3, seed=0)
+    assert (out["pick_outcome"] == "intended").all()
+    assert (out["pick_replans"] == 0).all() and (out["place_replans"] == 0).all()
+    assert out["released"].all() and out["placed_on_top"].all()
+    assert out["standing_after"].all() and out["rates"]["tower"] == 1.0
+    # Missing the place point by a cube width topples nothing into order: scored as a failure.
+    off = lambda obs, strokes, key: _shifted(_scripted_samples(obs, strokes, key), obs)  # noqa: E731
+    bad = tower_protocol(off, hold, n_action_steps=30, n_towers=1, seed=0)
+    assert not bad["placed_on_top"][:, 0].any() and bad["rates"]["tower"] == 0.0
+
+
+def _shifted(samples, obs):
+    """Place samples moved 3 cm sideways from their 6th step on (pick samples unchanged)."""
+    closed = np.asarray(obs)[:, -1, 3] > 0.5
+    out = samples.copy()
+    out[closed, :, 5:, 0] += 0.03
+    return out

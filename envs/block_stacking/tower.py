@@ -56,7 +56,7 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Optional, Sequence, Union
+from typing import Callable, Optional, Sequence, Union
 
 import envs.tabletop  # noqa: F401  (CPU XLA flag before JAX starts a backend)
 
@@ -77,7 +77,7 @@ from itps_jax.checkpoints import atomic_write_bytes
 from itps_jax.steering import DEFAULT_GUIDE_RATIO
 
 __all__ = ["MOVES", "PICK_OUTCOMES", "REPLAN_BUDGET", "SETTLE_STEPS", "pick_goal", "place_goal",
-           "run_towers", "tower_starts"]
+           "run_towers", "tower_protocol", "tower_starts"]
 
 #: Moves of a four-cube tower.
 MOVES = NUM_BLOCKS - 1
@@ -198,11 +198,113 @@ def _padded(strokes: Sequence[np.ndarray]) -> np.ndarray:
     return out
 
 
+def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action_steps: int,
+                   n_obs_steps: int = 2, n_towers: int = 10, seed: int = 0,
+                   replan_budget: int = REPLAN_BUDGET, nthread: Optional[int] = None) -> dict:
+    """The full-tower protocol (module docstring) around any sampler of the block scene's actions.
+
+    :func:`run_towers` passes a policy's compiled steering programs; a scripted sampler tests
+    the protocol itself.
+
+    Args:
+        steered_fn: ``(obs (N, n_obs_steps, 32), strokes, key) -> (N, B, T, 4)`` samples per
+            tower, steered by ``strokes`` (N arrays ``(L_i, 3)``); ``obs`` is the
+            :func:`envs.block_stacking.scene.observation_vector` of the last control steps.
+        unconditional_fn: ``(obs, key) -> (N, T, 4)``, one unconditional sample per tower.
+        n_action_steps: actions executed from each sample (``T >= n_action_steps``).
+        n_obs_steps: control steps the samplers observe.
+        n_towers: towers ``N``.
+        seed: seeds the layouts, the orders, the user's strokes and the samplers' keys.
+        replan_budget: unconditional replans after each steered sample, at most.
+        nthread: C MuJoCo rollout threads (default: the CPU count).
+
+    Returns:
+        The per-tower and per-move records and ``rates`` of :func:`run_towers`.
+    """
+    if n_towers < 1:
+        raise ValueError(f"n_towers must be >= 1, got {n_towers}")
+    if replan_budget < 0:
+        raise ValueError(f"replan_budget must be >= 0, got {replan_budget}")
+    model = make_model()
+    obs_fn = lambda q, g: observation_vector(q, g, np)  # noqa: E731
+    loop = dict(spec=block_grasp_spec(model), obs_fn=obs_fn, nthread=nthread or os.cpu_count() or 1)
+    qpos0, order = tower_starts(n_towers, seed)
+    rngs = [np.random.default_rng([seed, i, 1]) for i in range(n_towers)]
+    state = loop_start(model, qpos0, n_obs_steps)
+    base = jax.random.key(seed)
+    idx = np.arange(n_towers)
+
+    def steered_stage(state, goal, key):
+        strokes = [draw_stroke(rng, state.now["qpos"][i, :3], goal[i]) for i, rng in enumerate(rngs)]
+        obs = obs_fn(state.qpos, state.grip)
+        samples = np.asarray(steered_fn(obs, strokes, key), np.float64)        # (N, B, T, 4)
+        l2 = np.stack([metrics.sample_l2(samples[i], strokes[i]) for i in idx])
+        chosen = metrics.closest_sample(l2)
+        plan = _finite_or_hold(samples[idx, chosen], obs)
+        state, _ = closed_loop(model, state, lambda o, k: plan, num_replans=1,
+                               n_action_steps=n_action_steps, **loop)
+        return state, _padded(strokes), l2[idx, chosen]
+
+    def unconditional(obs, key):
+        return _finite_or_hold(unconditional_fn(obs, key), obs)
+
+    def replans(state, done_fn, key):
+        state, rec = closed_loop(model, state, unconditional, num_replans=replan_budget,
+                                 n_action_steps=n_action_steps, key=key, done_fn=done_fn, **loop)
+        return state, rec["ran"].sum(1)
+
+    rec = {k: [] for k in ("pick_goal", "place_goal", "pick_stroke", "place_stroke", "pick_l2",
+                           "place_l2", "pick_replans", "place_replans", "held_after_pick",
+                           "released", "placed_on_top", "standing_after")}
+
+    def put(**values):
+        for k, v in values.items():
+            rec[k].append(v)
+
+    for m in range(MOVES):
+        k_pick, k_pick_rs, k_place, k_place_rs = (jax.random.fold_in(base, 4 * m + j) for j in range(4))
+        goal = pick_goal(_cubes(state.now["qpos"])[0], order, m)
+        state, stroke, l2 = steered_stage(state, goal, k_pick)
+        state, n_rs = replans(state, lambda now: now["held"] >= 0, k_pick_rs)
+        held = state.now["held"].copy()
+        put(pick_goal=goal, pick_stroke=stroke, pick_l2=l2, pick_replans=n_rs, held_after_pick=held)
+
+        goal = place_goal(_cubes(state.now["qpos"])[0], order, m)
+        state, stroke, l2 = steered_stage(state, goal, k_place)
+        state, n_rs = replans(state, lambda now: now["held"] < 0, k_place_rs)
+        state, _ = closed_loop(model, state, lambda o, k: _hold(o, SETTLE_STEPS), num_replans=1,
+                               n_action_steps=SETTLE_STEPS, **loop)
+        pos, quat = _cubes(state.now["qpos"])
+        released = state.now["held"] < 0
+        placed = np.maximum(held, 0)
+        top = np.asarray(on_top(jnp.asarray(pos[idx, placed]), jnp.asarray(quat[idx, placed]),
+                                jnp.asarray(pos[idx, order[:, m]]), jnp.asarray(quat[idx, order[:, m]])))
+        standing = np.array([bool(tower_standing(jnp.asarray(pos[i]), jnp.asarray(quat[i]),
+                                                 jnp.asarray(order[i, :m + 2]))) for i in idx])
+        put(place_goal=goal, place_stroke=stroke, place_l2=l2, place_replans=n_rs, released=released,
+            placed_on_top=top & released & (held >= 0) & (held != order[:, m]), standing_after=standing)
+
+    out = {k: np.stack(v, axis=1) for k, v in rec.items()}
+    held = out["held_after_pick"]
+    intended = order[:, 1:]
+    out["pick_outcome"] = np.where(held == intended, PICK_OUTCOMES[0],
+                                   np.where(held >= 0, PICK_OUTCOMES[1], PICK_OUTCOMES[2]))
+    out["order"], out["start_qpos"], out["final_qpos"] = order, qpos0, state.now["qpos"].copy()
+    out["tower_standing"] = out["standing_after"][:, -1].copy()
+    out["rates"] = {
+        "tower": float(out["tower_standing"].mean()),
+        **{f"pick_{o}": float((out["pick_outcome"] == o).mean()) for o in PICK_OUTCOMES},
+        "placed_on_top": float(out["placed_on_top"].mean()),
+        "standing_after_move": [float(x) for x in out["standing_after"].mean(0)],
+    }
+    return out
+
+
 def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], None] = None,
                n_towers: int = 10, seed: int = 0, batch_size: int = 32,
                num_inference_steps: Optional[int] = 10, replan_budget: int = REPLAN_BUDGET,
                nthread: Optional[int] = None) -> dict:
-    """Runs the full-tower protocol (module docstring) for ``n_towers`` towers.
+    """Runs the full-tower protocol (module docstring) for ``n_towers`` towers with a policy.
 
     Args:
         policy: a block-stacking :class:`itps_jax.DiffusionPolicy` (or ACT for RS, PR, OP).
@@ -230,95 +332,26 @@ def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], N
         ``standing_after_move`` a list of 3) and ``traces`` (compiles of the steered and the
         unconditional program during this call).
     """
-    if n_towers < 1:
-        raise ValueError(f"n_towers must be >= 1, got {n_towers}")
-    if replan_budget < 0:
-        raise ValueError(f"replan_budget must be >= 0, got {replan_budget}")
     steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None
     steered, uncond = _program(policy, method, batch_size, steps), _program(policy, "rs", 1, steps)
     traces0 = (steered.traces, uncond.traces)
     beta = _guide_ratio(method, guide_ratio, steered.n_visit)
-    n_act = policy.config.n_action_steps
-    model = make_model()
-    spec = block_grasp_spec(model)
-    nthread = nthread or os.cpu_count() or 1
-    obs_fn = lambda q, g: observation_vector(q, g, np)  # noqa: E731
-    loop = dict(spec=spec, obs_fn=obs_fn, nthread=nthread)
-
-    qpos0, order = tower_starts(n_towers, seed)
-    rngs = [np.random.default_rng([seed, i, 1]) for i in range(n_towers)]
-    state = loop_start(model, qpos0, policy.config.n_obs_steps)
     none_inter = itps_jax.prepare_interaction(policy, None)
     none_inter = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_towers,) + a.shape), none_inter)
-    base = jax.random.key(seed)
-    idx = np.arange(n_towers)
 
-    def steered_stage(state, goal, key):
-        strokes = [draw_stroke(rng, state.now["qpos"][i, :3], goal[i]) for i, rng in enumerate(rngs)]
+    def steered_fn(obs, strokes, key):
         inters = [itps_jax.prepare_interaction(policy, itps_jax.Sketch(s)) for s in strokes]
         inter = jax.tree.map(lambda *xs: jnp.stack(xs), *inters)
-        obs = obs_fn(state.qpos, state.grip)
-        samples = np.asarray(steered.fn(policy, inter, _policy_obs(obs, policy),
-                                        _tower_keys(key, n_towers), beta))     # (N, B, T, 4)
-        l2 = np.stack([metrics.sample_l2(samples[i], strokes[i]) for i in idx])
-        chosen = metrics.closest_sample(l2)
-        plan = _finite_or_hold(samples[idx, chosen], obs)
-        state, _ = closed_loop(model, state, lambda o, k: plan, num_replans=1,
-                               n_action_steps=n_act, **loop)
-        return state, _padded(strokes), l2[idx, chosen]
+        return steered.fn(policy, inter, _policy_obs(obs, policy), _tower_keys(key, n_towers), beta)
 
-    def unconditional(obs, key):
+    def unconditional_fn(obs, key):
         out = uncond.fn(policy, none_inter, _policy_obs(obs, policy), _tower_keys(key, n_towers),
                         jnp.float32(0.0))
-        return _finite_or_hold(np.asarray(out)[:, 0], obs)
+        return np.asarray(out)[:, 0]
 
-    def replans(state, done_fn, key):
-        state, rec = closed_loop(model, state, unconditional, num_replans=replan_budget,
-                                 n_action_steps=n_act, key=key, done_fn=done_fn, **loop)
-        return state, rec["ran"].sum(1)
-
-    rec = {k: [] for k in ("pick_goal", "place_goal", "pick_stroke", "place_stroke", "pick_l2",
-                           "place_l2", "pick_replans", "place_replans", "held_after_pick",
-                           "released", "placed_on_top", "standing_after")}
-    for m in range(MOVES):
-        k_pick, k_pick_rs, k_place, k_place_rs = (jax.random.fold_in(base, 4 * m + j) for j in range(4))
-        goal = pick_goal(_cubes(state.now["qpos"])[0], order, m)
-        state, stroke, l2 = steered_stage(state, goal, k_pick)
-        state, n_rs = replans(state, lambda now: now["held"] >= 0, k_pick_rs)
-        held = state.now["held"].copy()
-        rec["pick_goal"].append(goal), rec["pick_stroke"].append(stroke), rec["pick_l2"].append(l2)
-        rec["pick_replans"].append(n_rs), rec["held_after_pick"].append(held)
-
-        goal = place_goal(_cubes(state.now["qpos"])[0], order, m)
-        state, stroke, l2 = steered_stage(state, goal, k_place)
-        state, n_rs = replans(state, lambda now: now["held"] < 0, k_place_rs)
-        state, _ = closed_loop(model, state, lambda o, k: _hold(o, SETTLE_STEPS), num_replans=1,
-                               n_action_steps=SETTLE_STEPS, **loop)
-        pos, quat = _cubes(state.now["qpos"])
-        released = state.now["held"] < 0
-        placed = np.maximum(held, 0)
-        top = np.asarray(on_top(jnp.asarray(pos[idx, placed]), jnp.asarray(quat[idx, placed]),
-                                jnp.asarray(pos[idx, order[:, m]]), jnp.asarray(quat[idx, order[:, m]])))
-        standing = np.array([bool(tower_standing(jnp.asarray(pos[i]), jnp.asarray(quat[i]),
-                                                 jnp.asarray(order[i, :m + 2]))) for i in idx])
-        rec["place_goal"].append(goal), rec["place_stroke"].append(stroke), rec["place_l2"].append(l2)
-        rec["place_replans"].append(n_rs), rec["released"].append(released)
-        rec["placed_on_top"].append(top & released & (held >= 0) & (held != order[:, m]))
-        rec["standing_after"].append(standing)
-
-    out = {k: np.stack(v, axis=1) for k, v in rec.items()}
-    held = out["held_after_pick"]
-    intended = order[:, 1:]
-    out["pick_outcome"] = np.where(held == intended, PICK_OUTCOMES[0],
-                                   np.where(held >= 0, PICK_OUTCOMES[1], PICK_OUTCOMES[2]))
-    out["order"], out["start_qpos"], out["final_qpos"] = order, qpos0, state.now["qpos"].copy()
-    out["tower_standing"] = out["standing_after"][:, -1].copy()
-    out["rates"] = {
-        "tower": float(out["tower_standing"].mean()),
-        **{f"pick_{o}": float((out["pick_outcome"] == o).mean()) for o in PICK_OUTCOMES},
-        "placed_on_top": float(out["placed_on_top"].mean()),
-        "standing_after_move": [float(x) for x in out["standing_after"].mean(0)],
-    }
+    out = tower_protocol(steered_fn, unconditional_fn, n_action_steps=policy.config.n_action_steps,
+                         n_obs_steps=policy.config.n_obs_steps, n_towers=n_towers, seed=seed,
+                         replan_budget=replan_budget, nthread=nthread)
     out["traces"] = {"steered": steered.traces - traces0[0], "unconditional": uncond.traces - traces0[1]}
     return out
 
