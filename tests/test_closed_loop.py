@@ -131,7 +131,8 @@ def test_done_scene_is_not_stepped(scene, towers):
     assert rec["ran"].tolist() == [[True] * 3 + [False] * 3] * 2
     assert len(calls) == 3
     assert (rec["held"][:, 3 * n] >= 0).all()
-    np.testing.assert_array_equal(rec["qpos"][:, 3 * n:], np.repeat(rec["qpos"][:, 3 * n:3 * n + 1], 3 * n + 1, 1))
+    frozen = rec["qpos"][:, 3 * n:]
+    np.testing.assert_array_equal(frozen, np.repeat(frozen[:, :1], frozen.shape[1], 1))
     assert np.isnan(rec["actions"][:, 3 * n:]).all() and np.isnan(rec["plans"][:, 3:]).all()
     # A later stage goes on from the returned state as if never interrupted.
     _, more = closed_loop(model, state, lambda o, k: actions[:, 3 * n:4 * n], spec=spec, obs_fn=_OBS,

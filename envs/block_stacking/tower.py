@@ -72,7 +72,7 @@ from envs.block_stacking.scene import (CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS, bloc
 from envs.block_stacking.stacking import ENV_KEY, SCENE, STATE_KEY
 from envs.block_stacking.success import on_top, tower_standing
 from envs.block_stacking.trials import draw_stroke
-from envs.tabletop import LoopState, closed_loop, loop_start
+from envs.tabletop import closed_loop, loop_start
 from itps_jax.checkpoints import atomic_write_bytes
 from itps_jax.steering import DEFAULT_GUIDE_RATIO
 
@@ -416,8 +416,9 @@ def main(argv=None) -> None:
     path = Path(args.out) / f"tower_{args.method}.json"
     atomic_write_bytes(path, (json.dumps(summary, indent=1) + "\n").encode())
     r = out["rates"]
-    print(f"{args.method}: {r['tower']:.2f} of {args.n} towers stand in order "
-          f"(picks: {r['pick_intended']:.2f} intended, {r['pick_other']:.2f} other, {r['pick_none']:.2f} none; "
+    print(f"{args.method}: {int(out['tower_standing'].sum())} of {args.n} towers stand in order "
+          f"(picks: {r['pick_intended']:.2f} intended, {r['pick_other']:.2f} other, "
+          f"{r['pick_none']:.2f} none; "
           f"placed on top {r['placed_on_top']:.2f}; {wall:.1f} s) -> {path}")
 
 

@@ -99,8 +99,8 @@ def closed_loop(model: mujoco.MjModel, state: LoopState, plan_fn: Callable, *, s
         model: the scene's C model.
         state: where the scenes stand (:func:`loop_start`, or a previous call's).
         plan_fn: host function ``(obs (B, n_obs_steps, ...), key) -> (B, H, 4)`` actions,
-            ``H >= n_action_steps``, the same ``H`` at every call; called with the whole batch at every replanning point
-            (rows of scenes that are done are ignored).
+            ``H >= n_action_steps``, the same ``H`` at every call; called with the whole batch
+            at every replanning point (rows of scenes that are done are ignored).
         spec: the scene's :class:`envs.tabletop.GraspSpec`.
         obs_fn: ``(qpos (..., nq), grip (...)) -> (..., obs_dim)`` numpy, one control step's
             observation (the block scene's ``observation_vector(qpos, grip, np)``).
