@@ -1,5 +1,10 @@
 """Reusable pieces of tabletop scenes: a free-floating gripper, its grasp rule, and execution.
 
+Execution comes in three forms: open loop in MJX (:func:`rollout_actions`) or in C MuJoCo
+(:func:`rollout_actions_c`, which can continue from a mid-episode state), and receding-horizon
+closed loop, compiled whole in MJX (:func:`execute`, a pure planner) or on the host around C
+MuJoCo (:func:`closed_loop`, any planner, e.g. a compiled steering program).
+
 CPU note: a ``lax.scan`` over a vmapped contact-rich ``mjx.step`` hung on a 2-core CPU at batch
 >= 32 under XLA's concurrency-optimised CPU scheduler. Importing this package therefore adds
 ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` (the flag only
