@@ -68,13 +68,14 @@ __all__ = [
     "sample_layout",
     "save_demos",
     "scripted_plan_fn",
+    "tower_protocol",
     "tower_standing",
     "tower_starts",
     "upright",
 ]
 
 _DEMOS = ("check_episodes", "execute_plans", "generate_demos", "load_demos", "save_demos")
-_TOWER = ("pick_goal", "place_goal", "run_towers", "tower_starts")
+_TOWER = ("pick_goal", "place_goal", "run_towers", "tower_protocol", "tower_starts")
 
 
 def __getattr__(name):
