@@ -61,8 +61,12 @@ def _apply_grip(spec: GraspSpec, qpos: np.ndarray, eq: np.ndarray, userdata: np.
     g = spec.gripper_qpos
     gripper = qpos[:, g:g + 3]
     free = np.stack([qpos[:, a:a + 7] for a in spec.object_qpos], axis=1)
-    ok = np.asarray(_graspable_batch(jnp.asarray(gripper), jnp.asarray(free[..., :3]),
-                                     jnp.asarray(free[..., 3:])))
+    # Padded to a power of two: a caller stepping changing subsets of its scenes (a closed loop
+    # whose scenes finish at different times) then compiles the rule for a few batch sizes only.
+    n = len(gripper)
+    pad = (1 << max(n - 1, 0).bit_length()) - n
+    grow = lambda a: jnp.asarray(np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]))  # noqa: E731
+    ok = np.asarray(_graspable_batch(grow(gripper), grow(free[..., :3]), grow(free[..., 3:])))[:n]
     dist = np.where(ok, np.linalg.norm(free[..., :3] - gripper[:, None], axis=-1), np.inf)
     new = ok.any(1, keepdims=True) & (np.arange(len(welds)) == dist.argmin(1)[:, None])
     active = eq[:, welds] > 0.5
