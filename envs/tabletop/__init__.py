@@ -1,5 +1,10 @@
 """Reusable pieces of tabletop scenes: a free-floating gripper, its grasp rule, and execution.
 
+Execution comes in three forms: open loop in MJX (:func:`rollout_actions`) or in C MuJoCo
+(:func:`rollout_actions_c`, which can continue from a mid-episode state), and receding-horizon
+closed loop, compiled whole in MJX (:func:`execute`, a pure planner) or on the host around C
+MuJoCo (:func:`closed_loop`, any planner, e.g. a compiled steering program).
+
 CPU note: a ``lax.scan`` over a vmapped contact-rich ``mjx.step`` hung on a 2-core CPU at batch
 >= 32 under XLA's concurrency-optimised CPU scheduler. Importing this package therefore adds
 ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` (the flag only
@@ -8,7 +13,7 @@ backend, so import ``envs.tabletop`` (or a scene using it) before the first JAX 
 backend is already up, a warning says the flag came too late.
 
 Example:
-    >>> from envs.tabletop import execute, rollout_actions, rollout_actions_c, grasp_spec
+    >>> from envs.tabletop import execute, rollout_actions, rollout_actions_c, closed_loop
 """
 
 import contextlib
@@ -42,7 +47,8 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 del mjx
 
-from envs.tabletop.c_rollout import rollout_actions_c, state_slices  # noqa: E402
+from envs.tabletop.c_rollout import rest_state, rollout_actions_c, state_slices  # noqa: E402
+from envs.tabletop.closed_loop import LoopState, closed_loop, loop_start, take_scenes  # noqa: E402
 from envs.tabletop.control import control_step, execute, rollout_actions  # noqa: E402
 from envs.tabletop.grasp import (GRASP_TOL_ANGLE, GRASP_TOL_XY, GRASP_TOL_Z,  # noqa: E402
                                  GraspSpec, apply_grip, graspable, grasp_spec, held_object,
@@ -62,7 +68,9 @@ __all__ = [
     "GraspSpec",
     "KP",
     "KV",
+    "LoopState",
     "apply_grip",
+    "closed_loop",
     "control_step",
     "execute",
     "graspable",
@@ -70,9 +78,12 @@ __all__ = [
     "gripper_actuators_mjcf",
     "gripper_body_mjcf",
     "held_object",
+    "loop_start",
     "quat_to_mat",
+    "rest_state",
     "rollout_actions",
     "rollout_actions_c",
     "state_slices",
+    "take_scenes",
     "weld_mjcf",
 ]
