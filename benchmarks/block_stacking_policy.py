@@ -1,0 +1,172 @@
+"""What the shipped block-stacking DP does unsteered: how multimodal its samples are and how
+often they work when executed.
+
+From ``--n-states`` scene states of the kind the demonstrations visit (a random layout after 0-3
+scripted moves, gripper empty: :func:`envs.block_stacking.trials.trial_states`, seeded apart from
+the shipped trials), the policy draws ``--batch`` unconditional samples (RS, 10 DDIM steps).
+
+* **Multimodality**: the cube each sample goes for (:func:`envs.block_stacking.metrics.targeted_block`:
+  the cube under its first close command). Per state, how many distinct cubes the samples go
+  for, beside how many cubes are clear (pickable); the share of states whose samples go for at
+  least two cubes; and the share of samples that go for a covered cube (one with another on top)
+  or for none.
+* **Unconditional execution success**: every sample is executed from its state in C MuJoCo (the
+  plan's first ``n_action_steps`` actions, the steering benchmark's CS rule,
+  :func:`envs.block_stacking.metrics.pick_success`): it succeeds if the gripper then holds the
+  cube the sample went for and every other cube stayed where it was, upright. Reported over all
+  samples and for the first sample of each state (one unconditional execution per state).
+
+Usage::
+
+    python -m benchmarks.block_stacking_policy [--dp block_stacking_dp] [--n-states 100]
+        [--out results/block_stacking_policy]
+
+Writes ``policy.json``, ``policy.md`` and ``samples.png`` (3-D: cubes, and samples blue -> red
+over time) to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.plots import pyplot
+from benchmarks.runner import CI_COMPILER_OPTIONS, Program, device_info, load_policies, tiny_policies, write_text
+from benchmarks.stats import wilson_interval
+from envs.block_stacking import metrics
+from envs.block_stacking.stacking import SCENE
+from envs.block_stacking.trials import clear_blocks, synthesize_trials
+
+__all__ = ["STATE_SEED_OFFSET", "coverage", "main"]
+
+#: The report's states are drawn with ``seed + STATE_SEED_OFFSET``, apart from the shipped trials (seed 0).
+STATE_SEED_OFFSET = 1000
+
+
+def coverage(target: np.ndarray, block_pos: np.ndarray) -> dict[str, np.ndarray]:
+    """Per state: distinct cubes the samples go for, clear cubes, and covered/none sample counts.
+
+    Args:
+        target: ``(N, B)`` the cube each sample goes for (-1: none).
+        block_pos: ``(N, K, 3)`` cube centres per state.
+
+    Returns:
+        ``{"distinct": (N,), "clear": (N,), "covered": (N,), "none": (N,)}`` int arrays: distinct
+        cubes among the targets (-1 not counted), clear cubes in the state, samples going for a
+        covered cube, samples going for no cube.
+    """
+    target, block_pos = np.asarray(target), np.asarray(block_pos)
+    clear = np.stack([clear_blocks(p) for p in block_pos])                      # (N, K)
+    distinct = np.array([len(set(t[t >= 0].tolist())) for t in target])
+    hit_clear = np.take_along_axis(clear, np.maximum(target, 0), axis=1)
+    return {"distinct": distinct, "clear": clear.sum(1),
+            "covered": ((target >= 0) & ~hit_clear).sum(1), "none": (target < 0).sum(1)}
+
+
+def _rate(x: np.ndarray) -> dict:
+    x = np.asarray(x, bool).ravel()
+    lo, hi = wilson_interval(int(x.sum()), x.size)
+    return {"rate": float(x.mean()), "ci95": [lo, hi], "n": int(x.size)}
+
+
+def plot_samples(trials, samples: np.ndarray, target: np.ndarray, path: Path, n_show: int = 6) -> None:
+    """Unconditional samples from the first ``n_show`` states, in 3-D."""
+    from envs.block_stacking.draw import draw
+
+    plt = pyplot()
+    n_show = min(n_show, len(trials))
+    fig = plt.figure(figsize=(3.0 * n_show, 3.2))
+    for c in range(n_show):
+        ax = fig.add_subplot(1, n_show, c + 1, projection="3d")
+        t = trials[c]
+        distinct = sorted(set(target[c][target[c] >= 0].tolist()))
+        draw(t.block_pos, t.block_quat, samples[c], ax=ax, title=f"goes for cubes {distinct}")
+    fig.suptitle("Unconditional samples (RS), blue -> red over time")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    """CLI entry point; returns the report written as ``policy.json``."""
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.block_stacking_policy",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=Path("results/block_stacking_policy"))
+    ap.add_argument("--dp", default=SCENE.policies["dp"], help="shipped name or pretrained_model folder")
+    ap.add_argument("--n-states", type=int, default=100)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--steps", type=int, default=10, help="DDIM steps")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # CI: a tiny random policy
+    args = ap.parse_args(argv)
+    if args.n_states < 1 or args.batch < 1:
+        ap.error("--n-states and --batch must be at least 1")
+
+    t_start = time.perf_counter()
+    policy = tiny_policies(SCENE, args.seed)["dp"] if args.tiny else load_policies({"dp": args.dp})["dp"]
+    trials = synthesize_trials(args.n_states, args.seed + STATE_SEED_OFFSET)
+    prog = Program(SCENE, policy, "rs", trials, args.batch, args.steps, args.seed,
+                   compiler_options=CI_COMPILER_OPTIONS if args.tiny else None)
+    samples = prog()["actions"]                                                # (N, B, T, 4)
+    t_sample = time.perf_counter()
+    blocks = np.stack([t.block_pos for t in trials])
+    target = metrics.targeted_block(samples, blocks)                           # (N, B)
+    cov = coverage(target, blocks)
+
+    n, b = target.shape
+    states = np.stack([t.qpos for t in trials]).astype(np.float32)
+    rep_states = np.repeat(states, b, axis=0)
+    rec = SCENE.execute(samples.reshape(n * b, *samples.shape[2:]), rep_states)
+    success = metrics.pick_success(rep_states, rec["qpos"][:, -1], rec["held"][:, -1],
+                                   target.reshape(-1)).reshape(n, b)
+    picked = (rec["held"][:, -1] >= 0).reshape(n, b)
+    t_exec = time.perf_counter()
+
+    results = {
+        "multimodal_share": _rate(cov["distinct"] >= 2),
+        "mean_distinct_cubes": float(cov["distinct"].mean()),
+        "mean_clear_cubes": float(cov["clear"].mean()),
+        "distinct_histogram": {str(k): int((cov["distinct"] == k).sum()) for k in range(5)},
+        "covered_cube_share": float(cov["covered"].sum() / (n * b)),
+        "no_cube_share": float(cov["none"].sum() / (n * b)),
+        "success_all_samples": _rate(success),
+        "success_first_sample": _rate(success[:, 0]),
+        "holds_a_cube": _rate(picked),
+    }
+    info = device_info()
+    ms = results["multimodal_share"]
+    lines = [f"Block-stacking DP, unconditional (RS): {n} states x {b} samples, {args.steps} DDIM steps, "
+             f"{policy.config.n_action_steps} actions executed; device {info['device']}, {info['date'][:10]}.", "",
+             "| Measure | Value | 95% interval |", "|---|---|---|",
+             f"| States whose samples go for >= 2 cubes | {ms['rate']:.3f} | [{ms['ci95'][0]:.3f}, {ms['ci95'][1]:.3f}] |",
+             f"| Distinct cubes per state (mean; clear cubes {results['mean_clear_cubes']:.2f}) | "
+             f"{results['mean_distinct_cubes']:.2f} | - |",
+             f"| Samples going for a covered cube | {results['covered_cube_share']:.3f} | - |",
+             f"| Samples going for no cube | {results['no_cube_share']:.3f} | - |"]
+    for key, label in (("success_all_samples", "Execution succeeds (every sample)"),
+                       ("success_first_sample", "Execution succeeds (first sample per state)"),
+                       ("holds_a_cube", "Gripper holds a cube afterwards (every sample)")):
+        r = results[key]
+        lines.append(f"| {label} | {r['rate']:.3f} | [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}] |")
+    hist = ", ".join(f"{k}: {v}" for k, v in results["distinct_histogram"].items())
+    lines += ["", f"States by distinct cubes their samples go for: {hist}."]
+    table = "\n".join(lines) + "\n"
+    report = {**info, "policy": "tiny" if args.tiny else str(args.dp), "n_states": n, "batch": b,
+              "num_inference_steps": args.steps, "seed": args.seed, "state_seed": args.seed + STATE_SEED_OFFSET,
+              "results": results,
+              "timing": {"sample_s": round(t_sample - t_start, 3), "execute_s": round(t_exec - t_sample, 3)},
+              "wall_s": round(time.perf_counter() - t_start, 3)}
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_text(args.out / "policy.md", table)
+    write_text(args.out / "policy.json", json.dumps(report, indent=2) + "\n")
+    plot_samples(trials, samples, target, args.out / "samples.png")
+    print(table)
+    return report
+
+
+if __name__ == "__main__":
+    main()

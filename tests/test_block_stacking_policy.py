@@ -1,0 +1,42 @@
+"""The block-stacking policy report (`benchmarks.block_stacking_policy`): coverage counts on
+hand-made targets, and the pipeline on a tiny random policy."""
+
+import json
+
+import numpy as np
+
+from benchmarks import block_stacking_policy as bp
+from envs.block_stacking.scene import CUBE_HALF
+
+
+def _layout():
+    # Cubes 0 and 1 on the table, 2 on top of 1, 3 on the table: clear cubes are 0, 2, 3.
+    h = 2 * CUBE_HALF
+    return np.array([[0.1, 0.0, CUBE_HALF], [-0.1, 0.0, CUBE_HALF], [-0.1, 0.0, CUBE_HALF + h],
+                     [0.0, 0.1, CUBE_HALF]])
+
+
+def test_coverage_counts_distinct_clear_covered_and_none():
+    blocks = np.stack([_layout(), _layout()])
+    target = np.array([[0, 0, 2, -1, 1], [3, 3, 3, 3, 3]])
+    cov = bp.coverage(target, blocks)
+    np.testing.assert_array_equal(cov["distinct"], [3, 1])
+    np.testing.assert_array_equal(cov["clear"], [3, 3])
+    np.testing.assert_array_equal(cov["covered"], [1, 0])   # cube 1 is under cube 2
+    np.testing.assert_array_equal(cov["none"], [1, 0])
+
+
+def test_report_end_to_end_tiny(tmp_path):
+    out = tmp_path / "pol"
+    report = bp.main(["--tiny", "--n-states", "3", "--batch", "4", "--out", str(out)])
+    r = report["results"]
+    assert report["n_states"] == 3 and report["batch"] == 4
+    assert sum(r["distinct_histogram"].values()) == 3
+    for key in ("multimodal_share", "success_all_samples", "success_first_sample", "holds_a_cube"):
+        lo, hi = r[key]["ci95"]
+        assert 0.0 <= lo <= r[key]["rate"] <= hi <= 1.0
+    assert r["success_all_samples"]["n"] == 12 and r["success_first_sample"]["n"] == 3
+    assert 0.0 <= r["covered_cube_share"] + r["no_cube_share"] <= 1.0
+    assert json.loads((out / "policy.json").read_text())["results"] == r
+    assert "Execution succeeds" in (out / "policy.md").read_text()
+    assert (out / "samples.png").read_bytes()[:4] == b"\x89PNG"
