@@ -15,15 +15,68 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
+import math
 from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-__all__ = ["Scene", "SCENES", "load_scene"]
+__all__ = ["Scene", "SCENES", "Variant", "load_scene"]
 
 #: Scenes that ship with the project, by name (the folder under ``envs/``).
 SCENES = ("maze2d", "block_stacking")
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """A named steering setting a scene benchmarks beside its plain methods: a base method and
+    its guide ratio β, optionally switched off for the last share of the visited denoising steps.
+
+    The paper's β_{i≤I} = 0 (§IV-B) with N = 100, I = 50 keeps β on for i = N..51 (the high-noise
+    first half) and off for i = 50..1; ``late_off_share = 0.5`` says the same for any N: the last
+    ``floor(0.5 · S)`` of the S visited steps have β = 0 (with 10 DDIM steps, the last 5).
+
+    Attributes:
+      method: the steering method it runs (``"gd"`` or ``"ss"``: the methods that read β).
+      guide_ratio: β while guidance is on.
+      late_off_share: share in [0, 1) of the visited steps, counted from the last, with β = 0.
+
+    Example:
+        >>> Variant("gd", 100.0, late_off_share=0.5).guide_ratios(4).tolist()
+        [100.0, 100.0, 0.0, 0.0]
+    """
+
+    method: str
+    guide_ratio: float
+    late_off_share: float = 0.0
+
+    def __post_init__(self):
+        if self.method not in ("gd", "ss"):
+            raise ValueError(f"a variant steers with a method that reads β ('gd' or 'ss'), got {self.method!r}")
+        if not math.isfinite(self.guide_ratio) or self.guide_ratio < 0:
+            raise ValueError(f"guide_ratio must be finite and >= 0, got {self.guide_ratio!r}")
+        if not 0.0 <= self.late_off_share < 1.0:
+            raise ValueError(f"late_off_share must lie in [0, 1), got {self.late_off_share!r}")
+
+    def n_off(self, n_visit: int) -> int:
+        """How many of ``n_visit`` visited steps, counted from the last, run with β = 0."""
+        return math.floor(self.late_off_share * n_visit)
+
+    def guide_ratios(self, n_visit: int) -> np.ndarray:
+        """The per-visited-step β ``(n_visit,)`` float32, in the order the sampler visits them
+        (highest noise first), as ``itps_jax.steer``'s ``guide_ratio`` takes it."""
+        if n_visit < 1:
+            raise ValueError(f"need at least one visited step, got {n_visit}")
+        g = np.full(n_visit, self.guide_ratio, np.float32)
+        g[n_visit - self.n_off(n_visit):] = 0.0
+        return g
+
+    def describe(self, n_visit: int) -> str:
+        """One phrase for a table caption, e.g. ``"GD β=100 for the first 5 of 10 steps, 0 after"``."""
+        off = self.n_off(n_visit)
+        head = f"{self.method.upper()} β={self.guide_ratio:g}"
+        return f"{head} for the first {n_visit - off} of {n_visit} steps, 0 after" if off else head
 
 
 @runtime_checkable
@@ -38,7 +91,19 @@ class Scene(Protocol):
       input_dims: ``{input key: size}`` of what a policy observes (the maze: both keys 2; block
         stacking: gripper xyz + grip 4, the cubes' poses 28); :meth:`observation` fills them.
       policies: ``{role: shipped policy name}`` (roles are table rows, e.g. ``"dp"``, ``"act"``).
-      methods: ``{role: methods}`` the benchmark runs for each role.
+      methods: ``{role: methods}`` the benchmark runs for each role: names of
+        ``itps_jax.METHODS`` or of ``variants``.
+      guide_ratio: ``{method: β}``, the scene's default β for the methods that read it (GD, SS).
+      variants: ``{name: Variant}``, the scene's named settings beside the plain methods (e.g.
+        block stacking's GD with β off for the later half of the steps); may be empty.
+      proportion_metrics: ``{metric key: per-trial key}`` for the summary metrics that are a
+        fraction of trials: the metric's per-trial indicator (N,) bool in :meth:`evaluate`'s
+        per-trial arrays. These get Wilson score intervals; a metric averaged within a trial
+        first (a share of colliding samples) is not one. May be empty.
+      paired_findings: ``((method, baseline, metric), ...)``: the paper's findings compared on
+        the same trials; ``metric`` is ``"collision"`` or a key of ``proportion_metrics``.
+      quick: ``{"trials": int, "sweep_trials": int, "beta_grid": (β, ...)}``, what ``--quick``
+        runs (the β grid gets the scene's default β added).
       paper: the paper's reported numbers, ``{role: {method: {metric: value}}}``.
       metric_rows: ``((key, label), ...)`` the results table shows, in order.
       units: one phrase for the table caption, e.g. ``"L2 in maze units / 9"``.
@@ -53,6 +118,11 @@ class Scene(Protocol):
     input_dims: Mapping[str, int]
     policies: Mapping[str, str]
     methods: Mapping[str, Sequence[str]]
+    guide_ratio: Mapping[str, float]
+    variants: Mapping[str, Variant]
+    proportion_metrics: Mapping[str, str]
+    paired_findings: Sequence[tuple[str, str, str]]
+    quick: Mapping[str, Any]
     paper: Mapping[str, Mapping[str, Mapping[str, float]]]
     metric_rows: Sequence[tuple[str, str]]
     units: str

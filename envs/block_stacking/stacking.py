@@ -35,6 +35,7 @@ from envs.block_stacking import metrics
 from envs.block_stacking.collision import plan_collision
 from envs.block_stacking.scene import NUM_BLOCKS, block_grasp_spec, make_model, observation_vector, put_model
 from envs.block_stacking.trials import DEFAULT_PATH, Trial, load_trials, synthesize_trials
+from envs.scene import Variant
 from envs.tabletop import rollout_actions_c
 
 __all__ = ["BlockStacking", "SCENE", "STATE_KEY", "ENV_KEY"]
@@ -61,7 +62,24 @@ class BlockStacking:
     #: :func:`benchmarks.runner.tiny_policies`.)
     input_dims = {STATE_KEY: 4, ENV_KEY: 7 * NUM_BLOCKS}
     policies = {"dp": "block_stacking_dp"}
-    methods = {"dp": ("rs", "pr", "bi", "gd", "ss")}
+    methods = {"dp": ("rs", "pr", "bi", "gd", "gd_late0", "gd_beta100", "ss")}
+    #: GD at the paper's β = 25 (§IV-B: "GD with β_{i≤N} = 25"); SS, not in the paper's table,
+    #: at the library's default 60.
+    guide_ratio = {"gd": 25.0, "ss": 60.0}
+    #: The table's two GD columns. ``gd_late0`` is "β_{i<50} = 0": on for the first half of the
+    #: visited steps (i = N..51 of the paper's N = 100; 5 of our 10 DDIM steps), off after. The
+    #: paper does not state that variant's β while on; we take 100, the other column's, so that
+    #: ``gd_late0`` vs ``gd_beta100`` differ in the schedule alone.
+    variants = {"gd_late0": Variant("gd", 100.0, late_off_share=0.5), "gd_beta100": Variant("gd", 100.0)}
+    #: The per-trial yes/no outcomes behind each fraction-of-trials metric (evaluate's arrays).
+    proportion_metrics = {"ta": "aligned", "cs": "success", "as": "as", "af": "af", "ms": "ms", "mf": "mf"}
+    #: The paper's findings: switching GD off late keeps aligned success (and SS is compared to
+    #: it); aggressive GD aligns better than PR but succeeds less.
+    paired_findings = (("gd_late0", "gd_beta100", "as"), ("gd_late0", "gd_beta100", "cs"),
+                       ("ss", "gd_late0", "as"), ("gd_beta100", "pr", "ta"), ("gd_beta100", "pr", "cs"),
+                       ("gd", "pr", "ta"), ("ss", "gd", "collision"))
+    #: ``--quick``: as the maze's.
+    quick = {"trials": 20, "sweep_trials": 5, "beta_grid": (0.0, 150.0)}
     #: The paper's Table "Block Stacking Results" (fractions). Its text says GD ran at β = 25 for
     #: every step, its table shows GD with β_{i<50} = 0 and with β = 100; the table is kept.
     paper = {"dp": {"pr": _paper(0.33, 1.00, 0.33, 0.00, 0.67, 0.00),

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import itps_jax
+from itps_jax.steering import DEFAULT_GUIDE_RATIO
 from envs.maze2d import metrics
 from envs.maze2d.collision import grid_rule
 from envs.maze2d.scene import MAZE2D_LARGE, put_model
@@ -38,6 +39,16 @@ class Maze2D:
     input_dims = {"observation.state": 2, "observation.environment_state": 2}
     policies = {"act": "maze2d_act", "dp": "maze2d_dp"}
     methods = {"act": ("rs", "pr", "op"), "dp": itps_jax.METHODS}
+    #: GD and SS at the library's defaults (the paper's maze settings, §III-A).
+    guide_ratio = DEFAULT_GUIDE_RATIO
+    variants = {}
+    #: None: the L2 metrics are distances and a trial's collision is its share of colliding
+    #: samples, not a yes/no per trial.
+    proportion_metrics = {}
+    #: "SS collides no more than GD and BI"; PR ranks RS's own samples.
+    paired_findings = (("ss", "bi", "collision"), ("ss", "gd", "collision"), ("pr", "rs", "collision"))
+    #: ``--quick``: 20 trials, a three-point β sweep (0, the default, 150) on 5 of them.
+    quick = {"trials": 20, "sweep_trials": 5, "beta_grid": (0.0, 150.0)}
     #: The paper's Table "Maze2D Results": Min L2, Avg L2 (maze units / 9) and collision rate.
     paper = {
         role: {m: dict(zip(("min_l2", "avg_l2", "collision"), v)) for m, v in rows.items()}
