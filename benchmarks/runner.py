@@ -140,7 +140,10 @@ def trial_inputs(scene, policy, trials: Sequence, method: str):
 class Program:
     """One policy x method: a compiled steering program vmapped over a fixed trial set.
 
-    β is a traced argument, so every β (and a re-run) reuses the compiled program. Per-trial keys
+    β is a traced argument, always one value per visited denoising step (``(S,)`` float32; a
+    scalar is repeated), so a scalar β, a schedule such as β off for the later steps
+    (:class:`envs.scene.Variant`) and a re-run all reuse the one executable compiled per chunk
+    size. Per-trial keys
     are ``split(key(seed), N)`` whatever the method, so RS and PR see the same draws (as the
     reference, which seeds every inference alike) and a β sweep changes only β.
 
@@ -157,6 +160,7 @@ class Program:
       compiler_options: XLA options for ``Lowered.compile`` (``--tiny`` lowers the backend
         optimisation level to save CI time; benchmarks use the defaults).
       mesh, n_devices: the ``"trials"`` mesh and its size.
+      n_visit: S, the denoising steps the method visits (1 for ACT), the length of β.
     """
 
     def __init__(self, scene, policy, method: str, trials: Sequence, batch_size: int = 32,
@@ -172,6 +176,7 @@ class Program:
         steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None  # ACT: one pass
         run = itps_jax.build_steer(policy, method, batch_size=batch_size, num_inference_steps=steps,
                                    obs_fn=scene.op_obs_fn(policy) if method == "op" else None)
+        self.n_visit = len(run.timesteps)
 
         def one(pol, inter, obs, key, beta):
             out = run(pol, inter, obs, key, beta)
@@ -188,11 +193,26 @@ class Program:
         self.keys = jax.random.split(jax.random.key(seed), self.n)
         self.executables, self.compile_s = {}, {}
 
+    def guide_ratios(self, beta) -> np.ndarray:
+        """β as the program takes it: ``(S,)`` float32 from a scalar (repeated) or an ``(S,)`` schedule.
+
+        Raises:
+          ValueError: for a schedule of another length than the visited steps.
+        """
+        g = np.asarray(beta, np.float32)
+        if g.ndim == 0:
+            return np.full(self.n_visit, g, np.float32)
+        if g.shape != (self.n_visit,):
+            raise ValueError(f"β must be a scalar or one value per visited denoising step ({self.n_visit} "
+                             f"for {self.method}), got shape {g.shape}")
+        return g
+
     def args(self, idx, beta):
-        """The compiled call's arguments for trials ``idx`` at guide ratio ``beta``, placed."""
+        """The compiled call's arguments for trials ``idx`` at guide ratio ``beta`` (a scalar or
+        ``(S,)``), placed."""
         put = lambda t: jax.device_put(jax.tree.map(lambda a: a[idx], t), self._by_trial)  # noqa: E731
         return (self.policy, put(self.inter), put(self.obs), put(self.keys),
-                jax.device_put(jnp.float32(beta), self._repl))
+                jax.device_put(jnp.asarray(self.guide_ratios(beta)), self._repl))
 
     def padded(self, size: int) -> int:
         """``size`` rounded up to a multiple of the device count (the trials per call)."""
@@ -208,9 +228,10 @@ class Program:
             self.compile_s[size] = time.perf_counter() - t0
         return self.executables[size]
 
-    def __call__(self, beta: float = 0.0, n: Optional[int] = None, chunk: Optional[int] = None,
+    def __call__(self, beta=0.0, n: Optional[int] = None, chunk: Optional[int] = None,
                  desc: Optional[str] = None, leave: bool = True) -> dict:
-        """Runs the first ``n`` trials (default all); returns numpy ``(n, B, T, D)`` arrays.
+        """Runs the first ``n`` trials (default all) at ``beta``, a scalar or one β per visited step
+        (:meth:`guide_ratios`); returns numpy ``(n, B, T, D)`` arrays.
 
         The chunk size is rounded up to a multiple of the device count, and a last partial chunk
         is padded by repeating its final trial, so one compiled shape serves every call; the

@@ -2,13 +2,18 @@
 trials, scored by the scene's metrics, beside the paper's numbers, with a β sweep.
 
 Each role's policy (``scene.policies``) x method (``scene.methods``) samples a batch of 32 per
-trial with 10 DDIM steps, GD and SS at the library's default β (``itps_jax.DEFAULTS``); all
-trials of a method run in one compiled program (:class:`benchmarks.runner.Program`), split into
-``--chunk`` trials per call. ``python -m benchmarks.<scene>_sweep`` is a thin entry per scene.
+trial with 10 DDIM steps, GD and SS at the scene's β (``scene.guide_ratio``); a method name may
+be one of the scene's variants (``scene.variants``: a base method with its own β or β schedule,
+:class:`envs.scene.Variant`), which runs its base method's compiled program. All trials of a
+method run in one compiled program (:class:`benchmarks.runner.Program`), split into ``--chunk``
+trials per call. Fractions of trials (``scene.proportion_metrics``) get 95% Wilson intervals and
+the scene's ``paired_findings`` paired differences on the same trials.
+``python -m benchmarks.<scene>`` is a thin entry per scene.
 
-Which run is the default depends on the device JAX sees: on a CPU the quick run (20 trials, a
-three-point β sweep on 5 of them: minutes on 2 cores), elsewhere the full one (every trial, the
-whole β grid). ``--full`` / ``--quick`` choose explicitly; the choice is printed.
+Which run is the default depends on the device JAX sees: on a CPU the quick run (the scene's
+``quick`` settings, e.g. 20 trials and a three-point β sweep on 5 of them: minutes on 2 cores),
+elsewhere the full one (every trial, the whole β grid). ``--full`` / ``--quick`` choose
+explicitly; the choice is printed.
 """
 
 from __future__ import annotations
@@ -29,22 +34,41 @@ from itps_jax.steering import DEFAULT_GUIDE_RATIO
 from benchmarks import plots
 from benchmarks.runner import (CI_COMPILER_OPTIONS, Program, default_chunk, device_info, load_policies,
                                tiny_policies, write_text)
-from benchmarks.stats import paired_difference
+from benchmarks.stats import paired_difference, wilson_interval
 from envs.scene import load_scene
 
 __all__ = [
-    "DEFAULT_BETA", "BETA_GRID", "QUICK_BETA_GRID", "PAIRED_FINDINGS", "QUICK_TRIALS", "QUICK_SWEEP_TRIALS",
-    "collision_by_group", "group_table", "paired_findings", "paired_table", "markdown_table", "run_mode",
-    "build_parser", "main",
+    "DEFAULT_BETA", "BETA_GRID", "resolve_method", "proportion_intervals", "collision_by_group", "group_table",
+    "paired_findings", "paired_table", "markdown_table", "run_mode", "build_parser", "main",
 ]
 
-#: The guide ratios the sweep runs GD and SS at: the library's defaults (the paper's, §III-A).
+#: The library's default guide ratios (the paper's maze settings, §III-A); a scene runs its own
+#: (``scene.guide_ratio``), which for the maze are these.
 DEFAULT_BETA = DEFAULT_GUIDE_RATIO
+#: The full β sweep (plus the scene's default β); ``--quick`` runs ``scene.quick["beta_grid"]``.
 BETA_GRID = (0.0, 5.0, 10.0, 20.0, 40.0, 60.0, 100.0, 150.0)
-QUICK_BETA_GRID = (0.0, 150.0)  # plus the default β, reused from the main run
-QUICK_TRIALS, QUICK_SWEEP_TRIALS = 20, 5
-#: The paper's collision findings as (method, baseline) pairs: "SS collides no more than GD and BI".
-PAIRED_FINDINGS = (("ss", "bi"), ("ss", "gd"), ("pr", "rs"))
+
+
+def resolve_method(scene, name: str, n_visit: int) -> tuple[str, object]:
+    """``(base method, β)`` that method name ``name`` of ``scene`` runs with ``n_visit`` visited steps.
+
+    A variant gives its base method and its per-visited-step β (``(n_visit,)``); a plain method
+    runs at the scene's β (``scene.guide_ratio``, 0 for the methods that do not read it).
+    """
+    variant = scene.variants.get(name)
+    if variant is not None:
+        return variant.method, variant.guide_ratios(n_visit)
+    return name, float(scene.guide_ratio.get(name, 0.0))
+
+
+def proportion_intervals(per_trial: dict, proportion_metrics: dict) -> dict:
+    """95% Wilson intervals ``{metric: [lo, hi]}`` of each fraction-of-trials metric, from its
+    per-trial yes/no array (``proportion_metrics``: metric -> per-trial key)."""
+    out = {}
+    for metric, key in proportion_metrics.items():
+        x = np.asarray(per_trial[key], bool)
+        out[metric] = [float(v) for v in wilson_interval(int(x.sum()), int(x.size))]
+    return out
 
 
 def collision_by_group(per: dict, groups: dict) -> dict:
@@ -69,27 +93,43 @@ def group_table(by_group: dict, groups: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def paired_findings(per: dict, role: str = "dp") -> dict:
-    """:func:`benchmarks.stats.paired_difference` of collision for each pair in
-    :data:`PAIRED_FINDINGS` that ``role`` ran."""
-    runs = per.get(role, {})
-    return {f"{m}-{b}": paired_difference(runs[m]["collision"], runs[b]["collision"])
-            for m, b in PAIRED_FINDINGS if m in runs and b in runs}
+def paired_findings(per: dict, pairs, proportion_metrics: Optional[dict] = None, role: str = "dp") -> dict:
+    """:func:`benchmarks.stats.paired_difference` ``{metric: {"method-baseline": result}}`` for each
+    ``(method, baseline, metric)`` of ``pairs`` (a scene's ``paired_findings``) that ``role`` ran.
+
+    Collision compares the per-trial collision rates; a fraction-of-trials metric its per-trial
+    yes/no array (``proportion_metrics``: metric -> per-trial key).
+    """
+    keys = dict(proportion_metrics or {})
+    runs, out = per.get(role, {}), {}
+    for m, b, metric in pairs:
+        if m in runs and b in runs:
+            k = keys.get(metric, metric)
+            a_, b_ = (np.asarray(runs[x][k], np.float64) for x in (m, b))
+            out.setdefault(metric, {})[f"{m}-{b}"] = paired_difference(a_, b_)
+    return out
 
 
-def paired_table(paired: dict) -> str:
-    """Markdown for :func:`paired_findings` (percentage points)."""
-    lines = ["Collision differences on the same trials (DP; percentage points, 95% paired bootstrap "
-             "over trials):", "", "| Pair | Difference | 95% interval |", "|---|---|---|"]
-    for k, r in paired.items():
-        lo, hi = r["ci95"]
-        lines.append(f"| {k.upper().replace('-', ' − ')} | {100 * r['mean']:+.2f} | "
-                     f"[{100 * lo:+.2f}, {100 * hi:+.2f}] |")
-    return "\n".join(lines) + "\n"
+def paired_table(paired: dict, labels: Optional[dict] = None) -> str:
+    """Markdown for :func:`paired_findings` (percentage points), one table per metric;
+    ``labels`` names the metrics (default: the key capitalised)."""
+    blocks = []
+    for metric, rows in paired.items():
+        name = (labels or {}).get(metric, metric).rstrip(" ↓↑")
+        name = name[:1].upper() + name[1:]
+        lines = [f"{name} differences on the same trials (DP; percentage points, 95% paired bootstrap "
+                 "over trials):", "", "| Pair | Difference | 95% interval |", "|---|---|---|"]
+        for k, r in rows.items():
+            lo, hi = r["ci95"]
+            lines.append(f"| {k.upper().replace('-', ' − ')} | {100 * r['mean']:+.2f} | "
+                         f"[{100 * lo:+.2f}, {100 * hi:+.2f}] |")
+        blocks.append("\n".join(lines) + "\n")
+    return "\n".join(blocks)
 
 
 def markdown_table(scene, results: dict, caption: str = "") -> str:
-    """Rows: each role x metric of ``scene.metric_rows``; columns: methods; cells ``ours (paper)``."""
+    """Rows: each role x metric of ``scene.metric_rows``; columns: methods (variants included);
+    cells ``ours (paper)``, or ``ours [95% interval] (paper)`` where the result holds a ``ci95``."""
     methods = list(dict.fromkeys(m for ms in scene.methods.values() for m in ms))
     lines = ["| Policy | Metric | " + " | ".join(m.upper() for m in methods) + " |",
              "|---|---|" + "---|" * len(methods)]
@@ -101,35 +141,41 @@ def markdown_table(scene, results: dict, caption: str = "") -> str:
             for m in methods:
                 r, p = results[role].get(m), scene.paper.get(role, {}).get(m)
                 ours = f"{r[key]:.3f}" if r else "-"
+                if r and key in r.get("ci95", {}):
+                    lo, hi = r["ci95"][key]
+                    ours += f" [{lo:.2f}, {hi:.2f}]"
                 cells.append(f"{ours} ({p[key]:.2f})" if p and key in p else ours)
             lines.append(f"| {role.upper()} | {label} | " + " | ".join(cells) + " |")
     return (caption + "\n\n" if caption else "") + "\n".join(lines) + "\n"
 
 
-def run_mode(args: argparse.Namespace, platform: str) -> tuple[bool, str]:
+def run_mode(args: argparse.Namespace, platform: str, quick_trials: int = 20) -> tuple[bool, str]:
     """``(quick, why)``: ``--quick``/``--full`` as given, else quick on a CPU and full elsewhere."""
     if args.quick and args.full:
         raise SystemExit("--quick and --full exclude each other")
     if args.quick or args.full:
         return bool(args.quick), "as asked"
     if platform == "cpu":
-        return True, "the default on a CPU; --full runs every trial and the whole β grid, about half an hour on 2 cores"
-    return False, f"the default on a {platform.upper()}; --quick runs 20 trials"
+        return True, "the default on a CPU; --full runs every trial and the whole β grid"
+    return False, f"the default on a {platform.upper()}; --quick runs {quick_trials} trials"
 
 
-def build_parser(scene, prog: Optional[str] = None) -> argparse.ArgumentParser:
+def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None) -> argparse.ArgumentParser:
+    """The sweep's options for ``scene``; ``out`` is ``--out``'s default (``results/<scene>_sweep``)."""
     ap = argparse.ArgumentParser(prog=prog or f"python -m benchmarks.sweep {scene.name}",
                                  description=f"{scene.name}: steering sweep, every policy x method, beside the paper.")
     mode = ap.add_argument_group("run size (default: --quick on a CPU, --full elsewhere)")
+    q = scene.quick
     mode.add_argument("--quick", action="store_true",
-                      help=f"{QUICK_TRIALS} trials, 3-point β sweep on {QUICK_SWEEP_TRIALS} trials")
+                      help=f"{q['trials']} trials, {len(q['beta_grid']) + 1}-point β sweep on {q['sweep_trials']} trials")
     mode.add_argument("--full", action="store_true", help="every trial, the whole β grid")
-    ap.add_argument("--out", type=Path, default=Path(f"results/{scene.name}_sweep"))
+    ap.add_argument("--out", type=Path, default=Path(out or f"results/{scene.name}_sweep"))
     for role, name in scene.policies.items():
         ap.add_argument(f"--{role}", default=name, help="shipped name or pretrained_model folder ('none' skips)")
     ap.add_argument("--trials", type=Path, default=None, help="trial file (default: the scene's shipped trials)")
-    ap.add_argument("--n-trials", type=int, default=None, help="first N trials (default: all; quick: 20)")
-    ap.add_argument("--sweep-trials", type=int, default=None, help="trials in the β sweep (default: all; quick: 5)")
+    ap.add_argument("--n-trials", type=int, default=None, help=f"first N trials (default: all; quick: {q['trials']})")
+    ap.add_argument("--sweep-trials", type=int, default=None,
+                    help=f"trials in the β sweep (default: all; quick: {q['sweep_trials']})")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--steps", type=int, default=10, help="DDIM steps")
     ap.add_argument("--chunk", type=int, default=None,
@@ -145,55 +191,63 @@ def build_parser(scene, prog: Optional[str] = None) -> argparse.ArgumentParser:
     return ap
 
 
-def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[str] = None) -> dict:
+def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[str] = None,
+         out: Optional[Path] = None) -> dict:
     """The sweep on scene ``scene_name``; returns the report it also writes to ``results.json``.
 
-    ``prog`` names the command in ``--help`` (a scene's entry module passes its own).
+    ``prog`` names the command in ``--help`` and ``out`` is ``--out``'s default (a scene's entry
+    module passes its own). A scene with one role also gets ``"methods"``, that role's results.
     """
     scene = load_scene(scene_name)
-    args = build_parser(scene, prog).parse_args(argv)
+    args = build_parser(scene, prog, out).parse_args(argv)
     t_start = time.perf_counter()
     info = device_info()
-    quick, why = run_mode(args, info["platform"])
+    quick, why = run_mode(args, info["platform"], scene.quick["trials"])
     args.out.mkdir(parents=True, exist_ok=True)
     policies = (tiny_policies(scene, args.seed) if args.tiny
                 else load_policies({role: getattr(args, role) for role in scene.policies}))
     if "dp" in policies:
         policies["dp"] = dataclasses.replace(policies["dp"], compute_dtype=args.dtype, unet_impl=args.unet_impl)
     trials = scene.load_trials(args.trials)
-    n = args.n_trials or (QUICK_TRIALS if quick else len(trials))
+    n = args.n_trials or (scene.quick["trials"] if quick else len(trials))
     trials = trials[:n]
-    n_sweep = min(args.sweep_trials or (QUICK_SWEEP_TRIALS if quick else n), n)
+    n_sweep = min(args.sweep_trials or (scene.quick["sweep_trials"] if quick else n), n)
     chunk = default_chunk(args.chunk, info["platform"])
     print(f"{'quick' if quick else 'full'} run: {why}.\ndevice: {info['device']} ({info['platform']}) "
           f"x {info['n_devices']} (trials sharded); {len(trials)} trials x batch {args.batch}")
 
-    results, per, samples, timing, programs = {}, {}, {}, {}, {}
+    results, per, samples, timing, programs, betas = {}, {}, {}, {}, {}, {}
     for role, policy in policies.items():
-        results[role], per[role], samples[role], timing[role] = {}, {}, {}, {}
+        results[role], per[role], samples[role], timing[role], betas[role] = {}, {}, {}, {}, {}
         for m in scene.methods[role]:
-            prog = Program(scene, policy, m, trials, args.batch, args.steps, args.seed, chunk,
-                           compiler_options=CI_COMPILER_OPTIONS if args.tiny else None)
-            programs[role, m] = prog
+            base = scene.variants[m].method if m in scene.variants else m
+            if (role, base) not in programs:  # a variant reuses its base method's executable
+                programs[role, base] = Program(scene, policy, base, trials, args.batch, args.steps, args.seed, chunk,
+                                               compiler_options=CI_COMPILER_OPTIONS if args.tiny else None)
+            prog = programs[role, base]
+            _, beta = resolve_method(scene, m, prog.n_visit)
+            betas[role][m] = np.asarray(beta).tolist()
             t0 = time.perf_counter()
             prog.compiled(min(prog.chunk, n))
             t1 = time.perf_counter()
-            out = prog(DEFAULT_BETA.get(m, 0.0), desc=f"{role}/{m}")
+            out = prog(beta, desc=f"{role}/{m}")
             t2 = time.perf_counter()
-            summary, per[role][m] = scene.evaluate(m, out, trials, args.seed)
+            summary, per[role][m] = scene.evaluate(base, out, trials, args.seed)
             summary["non_finite"] = float(1.0 - np.mean(np.isfinite(out["actions"]).all(axis=(-2, -1))))
+            if scene.proportion_metrics:
+                summary["ci95"] = proportion_intervals(per[role][m], scene.proportion_metrics)
             results[role][m] = summary
             timing[role][m] = {"compile_s": round(t1 - t0, 3), "run_s": round(t2 - t1, 3)}
-            samples[role][m] = out["policy_actions"] if m == "op" else out["actions"]
+            samples[role][m] = out["policy_actions"] if base == "op" else out["actions"]
 
     sweep, sweep_timing = {}, {}
     if "dp" in policies and not args.no_sweep:
-        grid = sorted(set(QUICK_BETA_GRID if quick else BETA_GRID))
-        for m in ("gd", "ss"):
+        grid = sorted(set(scene.quick["beta_grid"] if quick else BETA_GRID))
+        for m in (x for x in ("gd", "ss") if x in scene.methods["dp"]):
             rows, t0 = [], time.perf_counter()
-            betas = sorted(set(grid) | {DEFAULT_BETA[m]})
-            for beta in tqdm(betas, desc=f"dp/{m} β sweep ({n_sweep} trials)", unit="β"):
-                if beta == DEFAULT_BETA[m]:  # the main run's trials already hold this point
+            default = scene.guide_ratio[m]
+            for beta in tqdm(sorted(set(grid) | {default}), desc=f"dp/{m} β sweep ({n_sweep} trials)", unit="β"):
+                if beta == default:  # the main run's trials already hold this point
                     sub = {k: v[:n_sweep] for k, v in per["dp"][m].items()}
                     summary = scene.summarize(sub)
                 else:
@@ -202,15 +256,21 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
                 rows.append({"beta": beta, **{k: v for k, v in summary.items() if not isinstance(v, dict)}})
             sweep[m], sweep_timing[m] = rows, round(time.perf_counter() - t0, 3)
 
-    caption = (f"{scene.name} steering: ours (paper). {len(trials)} trials x {args.batch} samples, "
-               f"{args.steps} DDIM steps, GD β={DEFAULT_BETA['gd']:g}, SS β={DEFAULT_BETA['ss']:g} M=4; "
+    run_methods = {m for ms in (scene.methods[r] for r in policies) for m in ms}
+    steering = [f"{m.upper()} β={b:g}" + (f" M={itps_jax.DEFAULTS['ss_mcmc_steps']}" if m == "ss" else "")
+                for m, b in scene.guide_ratio.items() if m in run_methods]
+    steering += [f"{name.upper()} = {v.describe(programs['dp', v.method].n_visit)}"
+                 for name, v in scene.variants.items() if name in run_methods and ("dp", v.method) in programs]
+    cells = "ours [95% Wilson interval over trials] (paper)" if scene.proportion_metrics else "ours (paper)"
+    caption = (f"{scene.name} steering: {cells}. {len(trials)} trials x {args.batch} samples, "
+               f"{args.steps} DDIM steps, {', '.join(steering)}; "
                f"{scene.units}; DP U-Net {args.unet_impl}/{args.dtype}; device {info['device']}.")
     groups = scene.trial_groups(trials)
     by_group = collision_by_group(per, groups)
-    paired = paired_findings(per)
+    paired = paired_findings(per, scene.paired_findings, scene.proportion_metrics)
     table = markdown_table(scene, results, caption) + "\n" + group_table(by_group, groups)
     if paired:
-        table += "\n" + paired_table(paired)
+        table += "\n" + paired_table(paired, dict(scene.metric_rows))
     plots.plot_tradeoff(results, scene.paper, scene.metric_rows, scene.units, args.out / "tradeoff.png")
     plots.plot_qualitative(scene, samples, trials, per, args.out / "qualitative.png")
     if sweep:
@@ -220,7 +280,9 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
         **info,
         "scene": scene.name,
         "settings": {"trials": str(args.trials or scene.default_trials), "n_trials": len(trials),
-                     "batch_size": args.batch, "num_inference_steps": args.steps, "beta": DEFAULT_BETA,
+                     "batch_size": args.batch, "num_inference_steps": args.steps, "beta": dict(scene.guide_ratio),
+                     "variants": {k: dataclasses.asdict(v) for k, v in scene.variants.items()},
+                     "guide_ratios": betas,
                      "ss_mcmc_steps": itps_jax.DEFAULTS["ss_mcmc_steps"], "op_steps": itps_jax.DEFAULTS["op_steps"],
                      "seed": args.seed, "chunk": min(chunk or len(trials), len(trials)), "quick": quick,
                      "tiny": args.tiny, "sweep_trials": n_sweep, "dp_compute_dtype": args.dtype,
@@ -232,16 +294,19 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
         "beta_sweep": sweep, "timing": timing, "beta_sweep_s": sweep_timing, "wall_s": round(wall, 3),
         "trial_groups": {g: int(mask.sum()) for g, mask in groups.items()},
         "collision_by_group": by_group,
-        "paired_collision": paired,
+        "paired": paired,
+        # The collision slice again under the key earlier result files use.
+        "paired_collision": paired.get("collision", {}),
         "per_trial_collision": {p: {m: [round(float(x), 6) for x in r["collision"]] for m, r in d.items()}
                                 for p, d in per.items()},
     }
+    if len(scene.methods) == 1 and next(iter(scene.methods)) in results:
+        report["methods"] = results[next(iter(scene.methods))]
     write_text(args.out / "table.md", table)
     write_text(args.out / "results.json", json.dumps(report, indent=2) + "\n")
     print(table)
     print(f"wall {wall:.1f} s; wrote {args.out}/table.md, results.json and PNGs")
     return report
-
 
 
 if __name__ == "__main__":
