@@ -22,6 +22,8 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
+from itps_jax import METHODS
+
 __all__ = ["Scene", "SCENES", "Variant", "load_scene"]
 
 #: Scenes that ship with the project, by name (the folder under ``envs/``).
@@ -174,7 +176,8 @@ def load_scene(name: str) -> Scene:
     """The ``SCENE`` of ``envs/<name>/``, checked against the contract.
 
     Raises:
-      ValueError: for a name that is not a shipped scene.
+      ValueError: for a name that is not a shipped scene, or a scene whose ``methods`` name
+        something that is neither a steering method nor one of its ``variants``.
       TypeError: if the package's ``SCENE`` lacks part of the contract.
     """
     if name not in SCENES:
@@ -183,6 +186,11 @@ def load_scene(name: str) -> Scene:
     if not isinstance(scene, Scene):
         missing = [a for a in _members() if not hasattr(scene, a)]
         raise TypeError(f"envs.{name}.SCENE does not satisfy the Scene contract; it lacks {missing}")
+    unknown = sorted({m for ms in scene.methods.values() for m in ms} - set(METHODS) - set(scene.variants))
+    clash = sorted(set(scene.variants) & set(METHODS))
+    if unknown or clash:
+        raise ValueError(f"envs.{name}.SCENE: method names {unknown} are neither steering methods nor variants"
+                         if unknown else f"envs.{name}.SCENE: variants {clash} shadow steering methods")
     return scene
 
 

@@ -1,0 +1,156 @@
+"""The sweep's method variants and β schedules, Program's β (scalar or per visited step) against
+``itps_jax.steer``, Wilson intervals, and the block-stacking entry end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+
+import itps_jax
+from benchmarks import runner
+from benchmarks.stats import wilson_interval
+from benchmarks.sweep import paired_findings, proportion_intervals, resolve_method
+from envs.scene import Variant, load_scene
+
+
+# --- variants -> β per visited step ----------------------------------------------------------
+
+@pytest.mark.parametrize("variant, n, want", [
+    (Variant("gd", 100.0, late_off_share=0.5), 10, [100.0] * 5 + [0.0] * 5),
+    (Variant("gd", 100.0, late_off_share=0.5), 100, [100.0] * 50 + [0.0] * 50),  # the paper's N = 100, I = 50
+    (Variant("gd", 100.0, late_off_share=0.5), 5, [100.0] * 3 + [0.0] * 2),      # floor(2.5) steps off
+    (Variant("gd", 100.0), 10, [100.0] * 10),
+    (Variant("ss", 7.5, late_off_share=0.3), 4, [7.5, 7.5, 7.5, 0.0]),
+])
+def test_variant_guide_ratios(variant, n, want):
+    g = variant.guide_ratios(n)
+    assert g.dtype == np.float32 and g.tolist() == want
+
+
+@pytest.mark.parametrize("kwargs", [dict(method="pr", guide_ratio=1.0), dict(method="gd", guide_ratio=-1.0),
+                                    dict(method="gd", guide_ratio=1.0, late_off_share=1.0),
+                                    dict(method="gd", guide_ratio=float("nan"))])
+def test_variant_rejects_what_cannot_run(kwargs):
+    with pytest.raises(ValueError):
+        Variant(**kwargs)
+
+
+def test_scenes_resolve_their_methods():
+    bs, maze = load_scene("block_stacking"), load_scene("maze2d")
+    assert bs.methods["dp"] == ("rs", "pr", "bi", "gd", "gd_late0", "gd_beta100", "ss")
+    assert resolve_method(bs, "gd", 10) == ("gd", 25.0)
+    assert resolve_method(bs, "ss", 10) == ("ss", 60.0)
+    assert resolve_method(bs, "rs", 10) == ("rs", 0.0)
+    base, beta = resolve_method(bs, "gd_late0", 10)
+    assert base == "gd" and beta.tolist() == [100.0] * 5 + [0.0] * 5
+    base, beta = resolve_method(bs, "gd_beta100", 10)
+    assert base == "gd" and beta.tolist() == [100.0] * 10
+    assert "first 5 of 10 steps" in bs.variants["gd_late0"].describe(10)
+    # The maze runs the library's defaults and no variants, as before variants existed.
+    assert dict(maze.guide_ratio) == dict(itps_jax.DEFAULT_GUIDE_RATIO) and maze.variants == {}
+    assert maze.proportion_metrics == {}
+    # Every paper column of block stacking is a method it runs.
+    assert set(bs.paper["dp"]) <= set(bs.methods["dp"])
+
+
+def test_load_scene_refuses_an_unknown_method_name(monkeypatch):
+    scene = load_scene("block_stacking")
+    monkeypatch.setattr(type(scene), "methods", {"dp": ("rs", "gd_typo")})
+    with pytest.raises(ValueError, match="gd_typo"):
+        load_scene("block_stacking")
+
+
+# --- Program's β against steer ---------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def gd_program(dp_policy):
+    scene = load_scene("maze2d")
+    trials = scene.load_trials()[:2]
+    prog = runner.Program(scene, dp_policy, "gd", trials, batch_size=2, num_inference_steps=4, seed=3,
+                          compiler_options=runner.CI_COMPILER_OPTIONS)
+    return scene, trials, prog
+
+
+def _steer(scene, policy, trial, key, beta):
+    return itps_jax.steer(policy, scene.interaction(trial, "gd", policy), "gd", obs=scene.observation(trial, policy),
+                          key=key, batch_size=2, guide_ratio=beta, num_inference_steps=4).actions
+
+
+@pytest.mark.parametrize("beta", [20.0, [80.0, 80.0, 0.0, 0.0]])
+def test_program_matches_steer_at_a_scalar_or_per_step_beta(gd_program, dp_policy, beta):
+    scene, trials, prog = gd_program
+    out = prog(beta)["actions"]
+    for i, t in enumerate(trials):
+        np.testing.assert_allclose(out[i], _steer(scene, dp_policy, t, prog.keys[i], beta), rtol=1e-5, atol=1e-5)
+    # One executable serves scalars and schedules alike.
+    assert len(prog.executables) == 1
+
+
+def test_program_beta_schedule_changes_the_samples_and_checks_its_length(gd_program):
+    _, _, prog = gd_program
+    assert prog.n_visit == 4
+    full, late0 = prog(80.0)["actions"], prog([80.0, 80.0, 0.0, 0.0])["actions"]
+    assert not np.allclose(full, late0)  # β off for the later steps is not β throughout
+    np.testing.assert_array_equal(prog(np.full(4, 80.0))["actions"], full)
+    with pytest.raises(ValueError, match="visited denoising step"):
+        prog([1.0, 2.0, 3.0])
+
+
+# --- intervals and paired findings -----------------------------------------------------------
+
+def test_wilson_interval_hand_computed():
+    # z = 2, 2 of 4: centre (0.5 + 4/8) / (1 + 4/4) = 0.5; half 2 sqrt(1/16 + 4/64) / 2 = sqrt(2)/4.
+    lo, hi = wilson_interval(2, 4, z=2.0)
+    assert lo == pytest.approx(0.5 - math.sqrt(2) / 4) and hi == pytest.approx(0.5 + math.sqrt(2) / 4)
+    # z = 2, 0 of 4: centre 0.5 / 2 = 0.25, half 2 sqrt(4/64) / 2 = 0.25.
+    assert wilson_interval(0, 4, z=2.0) == pytest.approx((0.0, 0.5))
+    assert wilson_interval(4, 4, z=2.0) == pytest.approx((0.5, 1.0))
+    # z = 1.96: 8 of 10 (p 0.8) is [0.4902, 0.9433]; 83 of 100 [0.7445, 0.8911].
+    assert wilson_interval(8, 10) == pytest.approx((0.4902, 0.9433), abs=1e-4)
+    assert wilson_interval(83, 100) == pytest.approx((0.7445, 0.8911), abs=1e-4)
+    assert wilson_interval(0, 3)[0] == 0.0 and wilson_interval(3, 3)[1] == 1.0
+    with pytest.raises(ValueError):
+        wilson_interval(5, 4)
+
+
+def test_intervals_and_paired_findings_from_per_trial_indicators():
+    per = {"dp": {"a": {"aligned": np.array([1, 1, 1, 0], bool), "collision": np.array([0.5, 0.0, 0.0, 0.0])},
+                  "b": {"aligned": np.array([0, 1, 0, 0], bool), "collision": np.array([0.0, 0.0, 0.0, 0.0])}}}
+    ci = proportion_intervals(per["dp"]["a"], {"ta": "aligned"})
+    assert ci == {"ta": list(wilson_interval(3, 4))}
+    paired = paired_findings(per, (("a", "b", "ta"), ("a", "b", "collision"), ("a", "zz", "ta")), {"ta": "aligned"})
+    assert set(paired) == {"ta", "collision"} and set(paired["ta"]) == {"a-b"}  # "zz" did not run
+    assert paired["ta"]["a-b"]["mean"] == pytest.approx(0.5)
+    assert paired["collision"]["a-b"]["mean"] == pytest.approx(0.125)
+
+
+# --- the entry point ---------------------------------------------------------------------------
+
+def test_block_stacking_entry_runs_every_variant_with_intervals(tmp_path):
+    from benchmarks import block_stacking
+
+    scene = load_scene("block_stacking")
+    report = block_stacking.main(["--tiny", "--quick", "--n-trials", "2", "--sweep-trials", "1", "--batch", "4",
+                                  "--steps", "2", "--out", str(tmp_path)])
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["device"] and saved["date"] and saved["methods"] == saved["results"]["dp"]
+    assert list(saved["methods"]) == list(scene.methods["dp"])
+    for m, r in saved["methods"].items():
+        assert {"ta", "cs", "as", "af", "ms", "mf", "collision"} <= set(r)
+        assert r["as"] + r["af"] + r["ms"] + r["mf"] == pytest.approx(1.0)
+        assert set(r["ci95"]) == set(scene.proportion_metrics)
+        for k, (lo, hi) in r["ci95"].items():
+            assert 0.0 <= lo <= r[k] <= hi <= 1.0 and hi - lo > 0
+    assert saved["settings"]["guide_ratios"]["dp"]["gd_late0"] == [100.0, 0.0]
+    assert {row["beta"] for row in saved["beta_sweep"]["gd"]} == {0.0, 25.0, 150.0}
+    assert set(saved["paired"]) == {"as", "cs", "ta", "collision"}
+    table = (tmp_path / "table.md").read_text()
+    assert "| Policy | Metric | RS | PR | BI | GD | GD_LATE0 | GD_BETA100 | SS |" in table
+    r = saved["methods"]["gd_late0"]
+    assert f"{r['ta']:.3f} [{r['ci95']['ta'][0]:.2f}, {r['ci95']['ta'][1]:.2f}] (0.83)" in table
+    assert "GD_LATE0 = GD β=100 for the first 1 of 2 steps, 0 after" in table
+    assert report["methods"].keys() == saved["methods"].keys()
