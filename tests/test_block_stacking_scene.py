@@ -324,7 +324,8 @@ def test_tiny_sweep_runs_end_to_end(tmp_path):
 
     report = sweep.main("block_stacking", ["--tiny", "--n-trials", "2", "--batch", "4", "--steps", "2",
                                            "--no-sweep", "--out", str(tmp_path)])
-    for m in ("rs", "pr", "bi", "gd", "ss"):
+    assert list(report["results"]["dp"]) == list(load_scene("block_stacking").methods["dp"])  # variants too
+    for m in ("rs", "pr", "bi", "gd", "gd_late0", "gd_beta100", "ss"):
         r = report["results"]["dp"][m]
         assert r["as"] + r["af"] + r["ms"] + r["mf"] == pytest.approx(1.0)
         assert 0.0 <= r["collision"] <= 1.0

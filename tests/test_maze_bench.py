@@ -229,8 +229,13 @@ def test_paired_difference():
     assert 0.0 <= r["ci95"][0] <= 0.075 <= r["ci95"][1] <= 0.2
     # Identical per-trial rates: no difference and a zero-width interval.
     assert paired_difference(a, a) == {"mean": 0.0, "ci95": [0.0, 0.0], "n_trials": 4}
+    from envs.scene import load_scene
+
     per = {"dp": {m: {"collision": a if m == "ss" else b} for m in ("ss", "bi", "rs")}}
-    assert set(paired_findings(per)) == {"ss-bi"}  # GD and PR did not run
-    assert "| SS − BI | +7.50 |" in paired_table(paired_findings(per))
+    pairs = load_scene("maze2d").paired_findings
+    assert set(paired_findings(per, pairs)) == {"collision"}
+    assert set(paired_findings(per, pairs)["collision"]) == {"ss-bi"}  # GD and PR did not run
+    table = paired_table(paired_findings(per, pairs), {"collision": "Collision ↓"})
+    assert table.startswith("Collision differences on the same trials") and "| SS − BI | +7.50 |" in table
     with pytest.raises(ValueError, match="equal-length"):
         paired_difference(a, b[:3])

@@ -15,6 +15,7 @@ from benchmarks import runner
 from benchmarks.stats import wilson_interval
 from benchmarks.sweep import paired_findings, proportion_intervals, resolve_method
 from envs.scene import Variant, load_scene
+from itps_jax.steering import DEFAULT_GUIDE_RATIO
 
 
 # --- variants -> β per visited step ----------------------------------------------------------
@@ -51,7 +52,7 @@ def test_scenes_resolve_their_methods():
     assert base == "gd" and beta.tolist() == [100.0] * 10
     assert "first 5 of 10 steps" in bs.variants["gd_late0"].describe(10)
     # The maze runs the library's defaults and no variants, as before variants existed.
-    assert dict(maze.guide_ratio) == dict(itps_jax.DEFAULT_GUIDE_RATIO) and maze.variants == {}
+    assert dict(maze.guide_ratio) == dict(DEFAULT_GUIDE_RATIO) and maze.variants == {}
     assert maze.proportion_metrics == {}
     # Every paper column of block stacking is a method it runs.
     assert set(bs.paper["dp"]) <= set(bs.methods["dp"])
@@ -84,6 +85,7 @@ def _steer(scene, policy, trial, key, beta):
 def test_program_matches_steer_at_a_scalar_or_per_step_beta(gd_program, dp_policy, beta):
     scene, trials, prog = gd_program
     out = prog(beta)["actions"]
+    # Same keys and β: the same samples, to the rounding that vmap and -O0 change (~1e-5 here).
     for i, t in enumerate(trials):
         np.testing.assert_allclose(out[i], _steer(scene, dp_policy, t, prog.keys[i], beta), rtol=1e-5, atol=1e-5)
     # One executable serves scalars and schedules alike.
