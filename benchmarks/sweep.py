@@ -8,7 +8,7 @@ be one of the scene's variants (``scene.variants``: a base method with its own �
 method run in one compiled program (:class:`benchmarks.runner.Program`), split into ``--chunk``
 trials per call. Fractions of trials (``scene.proportion_metrics``) get 95% Wilson intervals and
 the scene's ``paired_findings`` paired differences on the same trials.
-``python -m benchmarks.<scene>`` is a thin entry per scene.
+Each scene has a thin entry (``python -m benchmarks.maze_sweep``, ``python -m benchmarks.block_stacking``).
 
 Which run is the default depends on the device JAX sees: on a CPU the quick run (the scene's
 ``quick`` settings, e.g. 20 trials and a three-point β sweep on 5 of them: minutes on 2 cores),
@@ -167,7 +167,8 @@ def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None) 
     mode = ap.add_argument_group("run size (default: --quick on a CPU, --full elsewhere)")
     q = scene.quick
     mode.add_argument("--quick", action="store_true",
-                      help=f"{q['trials']} trials, {len(q['beta_grid']) + 1}-point β sweep on {q['sweep_trials']} trials")
+                      help=f"{q['trials']} trials; β sweep at {', '.join(f'{b:g}' for b in q['beta_grid'])} "
+                           f"and the default, on {q['sweep_trials']} trials")
     mode.add_argument("--full", action="store_true", help="every trial, the whole β grid")
     ap.add_argument("--out", type=Path, default=Path(out or f"results/{scene.name}_sweep"))
     for role, name in scene.policies.items():

@@ -75,10 +75,10 @@ class Variant:
         return g
 
     def describe(self, n_visit: int) -> str:
-        """One phrase for a table caption, e.g. ``"GD β=100 for the first 5 of 10 steps, 0 after"``."""
+        """One phrase for a table caption, e.g. ``"GD β=100 for the first 5 of 10 steps then 0"``."""
         off = self.n_off(n_visit)
         head = f"{self.method.upper()} β={self.guide_ratio:g}"
-        return f"{head} for the first {n_visit - off} of {n_visit} steps, 0 after" if off else head
+        return f"{head} for the first {n_visit - off} of {n_visit} steps then 0" if off else head
 
 
 @runtime_checkable

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import math
 
-import jax
 import numpy as np
 import pytest
 
@@ -154,5 +153,5 @@ def test_block_stacking_entry_runs_every_variant_with_intervals(tmp_path):
     assert "| Policy | Metric | RS | PR | BI | GD | GD_LATE0 | GD_BETA100 | SS |" in table
     r = saved["methods"]["gd_late0"]
     assert f"{r['ta']:.3f} [{r['ci95']['ta'][0]:.2f}, {r['ci95']['ta'][1]:.2f}] (0.83)" in table
-    assert "GD_LATE0 = GD β=100 for the first 1 of 2 steps, 0 after" in table
+    assert "GD_LATE0 = GD β=100 for the first 1 of 2 steps then 0" in table
     assert report["methods"].keys() == saved["methods"].keys()
