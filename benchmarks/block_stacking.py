@@ -12,7 +12,11 @@ and scored as TA/CS/AS/AF/MS/MF with 95% Wilson intervals, beside the collision 
 Usage::
 
     python -m benchmarks.block_stacking [--quick | --full] [--out results/block_stacking]
-        [--dp block_stacking_dp] [--trials path]
+        [--dp block_stacking_dp] [--trials path] [--towers N]
+
+Then the full-tower run (:mod:`envs.block_stacking.tower`): every method builds ``--towers``
+four-cube towers (10 quick, 50 full) in a random chosen order, one steered pick and place per
+move, executed in C MuJoCo; the rate of towers that stand in order, with its interval.
 
 On a CPU the default is ``--quick`` (20 trials, a three-point β sweep on 5 of them); elsewhere
 ``--full``. Writes ``table.md``, ``results.json`` (with ``"methods"``: the DP's results by
@@ -22,24 +26,91 @@ method, beside ``"device"`` and ``"date"``), ``tradeoff.png``, ``qualitative.png
 
 from __future__ import annotations
 
+import argparse
+import time
 from pathlib import Path
 
-from benchmarks import sweep
+import numpy as np
 
-__all__ = ["DEFAULT_OUT", "main"]
+from benchmarks import sweep
+from benchmarks.stats import wilson_interval
+from envs.block_stacking.stacking import SCENE
+from envs.block_stacking.tower import run_towers
+
+__all__ = ["DEFAULT_OUT", "TOWERS_FULL", "TOWERS_QUICK", "main", "tower_table", "towers"]
 
 DEFAULT_OUT = Path("results/block_stacking")
+#: Full-tower runs per method: ``--quick`` and ``--full`` (``--towers`` overrides).
+TOWERS_QUICK, TOWERS_FULL = 10, 50
+
+
+def _add_arguments(ap: argparse.ArgumentParser) -> None:
+    g = ap.add_argument_group("full-tower run (envs.block_stacking.tower)")
+    g.add_argument("--towers", type=int, default=None,
+                   help=f"towers per method (default: {TOWERS_QUICK} quick, {TOWERS_FULL} full; 0 skips)")
+
+
+def towers(methods, policy, guide_ratios: dict, n_towers: int, seed: int = 0, batch_size: int = 32,
+           num_inference_steps: int = 10) -> dict:
+    """The full-tower run of each method name (a variant runs its base method at its β).
+
+    Args:
+        methods: method names of the scene (``SCENE.methods["dp"]``).
+        policy: the block-stacking DP.
+        guide_ratios: ``{name: β}`` as the sweep resolved them (scalar or one per visited step).
+        n_towers: towers per method (the same layouts, orders and strokes for every method).
+
+    Returns:
+        ``{name: {"tower": rate, "ci95": [lo, hi], "n": towers, ...the run's other rates...,
+        "wall_s": s}}``.
+    """
+    out = {}
+    for m in methods:
+        base = SCENE.variants[m].method if m in SCENE.variants else m
+        t0 = time.perf_counter()
+        run = run_towers(policy, base, guide_ratios[m], n_towers=n_towers, seed=seed, batch_size=batch_size,
+                         num_inference_steps=num_inference_steps)
+        standing = np.asarray(run["tower_standing"], bool)
+        rates = dict(run["rates"])
+        rates["ci95"] = list(wilson_interval(int(standing.sum()), standing.size))
+        rates["n"] = int(standing.size)
+        rates["wall_s"] = round(time.perf_counter() - t0, 3)
+        out[m] = rates
+        print(f"towers {m}: {int(standing.sum())} of {standing.size} stand in the chosen order")
+    return out
+
+
+def tower_table(results: dict) -> str:
+    """Markdown of :func:`towers`: tower success with its interval, and how the moves went."""
+    lines = ["Full-tower runs: four cubes stacked in a random chosen order by three steered moves "
+             "(protocol: envs/block_stacking/tower.py); rates over towers [95% Wilson] and over moves.", "",
+             "| Method | Tower stands | Pick: intended | Pick: other | Pick: none | Placed on top | "
+             "Standing after moves 1 / 2 / 3 |", "|---|---|---|---|---|---|---|"]
+    for m, r in results.items():
+        lo, hi = r["ci95"]
+        after = " / ".join(f"{x:.2f}" for x in r["standing_after_move"])
+        lines.append(f"| {m.upper()} | {r['tower']:.2f} [{lo:.2f}, {hi:.2f}] ({r['n']}) | {r['pick_intended']:.2f} | "
+                     f"{r['pick_other']:.2f} | {r['pick_none']:.2f} | {r['placed_on_top']:.2f} | {after} |")
+    return "\n".join(lines) + "\n"
+
+
+def _tower_run(args, report, policies, quick):
+    n = args.towers if args.towers is not None else (TOWERS_QUICK if quick else TOWERS_FULL)
+    if n <= 0 or "dp" not in policies:
+        return {}, ""
+    res = towers(SCENE.methods["dp"], policies["dp"], report["settings"]["guide_ratios"]["dp"], n,
+                 seed=args.seed, batch_size=args.batch, num_inference_steps=args.steps)
+    return {"towers": res}, tower_table(res)
 
 
 def main(argv=None) -> dict:
-    """``python -m benchmarks.block_stacking``: :func:`benchmarks.sweep.main` on block stacking.
+    """``python -m benchmarks.block_stacking``: :func:`benchmarks.sweep.main` on block stacking,
+    then the full-tower run of every method.
 
-    Returns the sweep's report (also in ``--out``/``results.json``).
+    Returns the report (also in ``--out``/``results.json``).
     """
-    report = sweep.main("block_stacking", argv, prog="python -m benchmarks.block_stacking", out=DEFAULT_OUT)
-    # Hook: a block-stacking-only run (the full four-cube tower) goes here, adding its results to
-    # ``report`` and rewriting results.json atomically (benchmarks.runner.write_text).
-    return report
+    return sweep.main("block_stacking", argv, prog="python -m benchmarks.block_stacking", out=DEFAULT_OUT,
+                      add_arguments=_add_arguments, extra_run=_tower_run)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -193,14 +193,22 @@ def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None) 
 
 
 def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[str] = None,
-         out: Optional[Path] = None) -> dict:
+         out: Optional[Path] = None, add_arguments: Optional[Callable] = None,
+         extra_run: Optional[Callable] = None) -> dict:
     """The sweep on scene ``scene_name``; returns the report it also writes to ``results.json``.
 
     ``prog`` names the command in ``--help`` and ``out`` is ``--out``'s default (a scene's entry
     module passes its own). A scene with one role also gets ``"methods"``, that role's results.
+
+    A scene's entry adds a run of its own through two hooks: ``add_arguments(parser)`` adds its
+    options, and ``extra_run(args, report, policies, quick) -> (entries, markdown)`` runs after
+    the sweep; its entries join the report and its markdown the table before either is written.
     """
     scene = load_scene(scene_name)
-    args = build_parser(scene, prog, out).parse_args(argv)
+    parser = build_parser(scene, prog, out)
+    if add_arguments is not None:
+        add_arguments(parser)
+    args = parser.parse_args(argv)
     t_start = time.perf_counter()
     info = device_info()
     quick, why = run_mode(args, info["platform"], scene.quick["trials"])
@@ -303,6 +311,11 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     }
     if len(scene.methods) == 1 and next(iter(scene.methods)) in results:
         report["methods"] = results[next(iter(scene.methods))]
+    if extra_run is not None:
+        entries, markdown = extra_run(args, report, policies, quick)
+        report.update(entries)
+        table += "\n" + markdown
+        report["wall_s"] = round(time.perf_counter() - t_start, 3)
     write_text(args.out / "table.md", table)
     write_text(args.out / "results.json", json.dumps(report, indent=2) + "\n")
     print(table)

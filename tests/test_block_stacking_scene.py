@@ -41,7 +41,7 @@ def test_shipped_trials_pick_a_clear_cube_with_a_3d_stroke(trials):
     for t in trials:
         assert t.qpos.shape == (31,) and t.sketch.ndim == 2 and t.sketch.shape[1] == 3
         assert clear_blocks(t.block_pos)[t.intended_block]
-        assert t.choice == "uniform_clear" and t.placement is None
+        assert t.choice == "missed_by_samples" and t.placement is None
         np.testing.assert_allclose(t.target, t.block_pos[t.intended_block])
         # The stroke runs from near the gripper to near the cube (the user's imprecision is cm).
         assert np.linalg.norm(t.sketch[0] - t.gripper_pos) < 0.06
@@ -54,7 +54,11 @@ def test_shipped_trials_pick_a_clear_cube_with_a_3d_stroke(trials):
 
 
 def test_trials_reproduce_from_the_seed_and_round_trip(tmp_path, trials):
-    again = synthesize_trials(5, seed=0)
+    # The shipped trials' user watched the shipped DP's 32 unconditional samples (seed 0).
+    import itps_jax
+
+    watch = load_scene("block_stacking").samples_fn(itps_jax.load_pretrained("block_stacking_dp"), 32, 0)
+    again = synthesize_trials(5, seed=0, samples_fn=watch)
     for a, b in zip(again, trials[:5]):
         np.testing.assert_allclose(a.sketch, b.sketch, atol=1e-6)
         assert a.intended_block == b.intended_block
@@ -151,6 +155,27 @@ def test_closest_sample_and_alignment():
     assert l2[1] < l2[0] and not np.isfinite(l2[2])
     assert metrics.closest_sample(l2[None]).tolist() == [1]
     assert metrics.aligned(np.array([2, 1, -1]), np.array([2, 2, -1])).tolist() == [True, False, False]
+
+
+def test_a_stroke_spans_the_reach_and_leaves_the_grasp_and_lift_free():
+    from envs.block_stacking.planner import MOVE_SEGMENTS
+
+    # The reach to the grasp pose and the reach to the release pose are the same length.
+    assert metrics.SKETCH_STEPS == sum(n for _, n, _ in MOVE_SEGMENTS[0:3]) == sum(n for _, n, _ in MOVE_SEGMENTS[5:8])
+    assert metrics.stroke_steps(30) == metrics.SKETCH_STEPS and metrics.stroke_steps(15) == 15
+    k = metrics.SKETCH_STEPS
+    reach = np.linspace([0.0, 0.0, 0.2], [0.1, 0.0, 0.03], k)
+    sketch = reach                                  # already k points: resampling keeps it
+    plan = np.concatenate([reach, np.repeat(reach[-1:], 8, 0) + [0.0, 0.0, 0.1]])    # then a lift
+    samples = np.concatenate([plan, np.zeros((len(plan), 1))], -1)[None]
+    l2_lift = metrics.sample_l2(samples, sketch)[0]
+    assert l2_lift == pytest.approx(0.0, abs=1e-12)
+    # Whatever follows the reach does not count; the reach itself does.
+    other = samples.copy()
+    other[0, k:, :3] += 0.5
+    assert metrics.sample_l2(other, sketch)[0] == pytest.approx(l2_lift)
+    other[0, :k, 1] += 0.05
+    assert metrics.sample_l2(other, sketch)[0] == pytest.approx(0.05)
 
 
 def _qpos(blocks, quats=None):

@@ -40,6 +40,26 @@ def test_cost_is_env_unit_l2_to_resampled_sketch(dp_policy):
     np.testing.assert_allclose(out.cost, want, rtol=1e-5)
 
 
+def test_a_sketch_over_its_steps_leaves_the_rest_free(dp_policy):
+    # Sketch(points, steps=k): the first k executed steps follow the sketch resampled to k points;
+    # the plan's targets are the same steps shifted by the observation history (offset 1 here).
+    z = it.prepare_interaction(dp_policy, it.Sketch(SKETCH, steps=20))
+    span = it.objectives.resample_sketch(SKETCH, 20)
+    np.testing.assert_array_equal(np.asarray(z.action_mask), np.arange(63) < 20)
+    np.testing.assert_array_equal(np.asarray(z.action_target)[:20], span)
+    np.testing.assert_array_equal(np.asarray(z.plan_mask), (np.arange(64) >= 1) & (np.arange(64) < 21))
+    np.testing.assert_array_equal(np.asarray(z.plan_target)[1:21], span)
+    out = it.steer(dp_policy, it.Sketch(SKETCH, steps=20), "rs", obs=OBS, key=jax.random.key(2), batch_size=2)
+    want = np.linalg.norm(np.asarray(out.actions)[:, :20] - span, axis=-1).mean(-1)
+    np.testing.assert_allclose(out.cost, want, rtol=1e-5)
+    # The default spans the whole plan, as the published code.
+    full = it.prepare_interaction(dp_policy, it.Sketch(SKETCH))
+    assert np.asarray(full.plan_mask).all() and np.asarray(full.action_mask).all()
+    for bad in (0, 64):
+        with pytest.raises(ValueError, match="Sketch.steps"):
+            it.prepare_interaction(dp_policy, it.Sketch(SKETCH, steps=bad))
+
+
 def test_pr_ranks_rs_batch(dp_policy):
     # Same key, same draws: PR is RS sorted by cost.
     rs = it.steer(dp_policy, it.Sketch(SKETCH), "rs", obs=OBS, key=jax.random.key(3), batch_size=2)

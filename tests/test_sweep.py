@@ -136,7 +136,7 @@ def test_block_stacking_entry_runs_every_variant_with_intervals(tmp_path):
 
     scene = load_scene("block_stacking")
     report = block_stacking.main(["--tiny", "--quick", "--n-trials", "2", "--sweep-trials", "1", "--batch", "4",
-                                  "--steps", "2", "--out", str(tmp_path)])
+                                  "--steps", "2", "--towers", "1", "--out", str(tmp_path)])
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["device"] and saved["date"] and saved["methods"] == saved["results"]["dp"]
     assert list(saved["methods"]) == list(scene.methods["dp"])
@@ -155,3 +155,10 @@ def test_block_stacking_entry_runs_every_variant_with_intervals(tmp_path):
     assert f"{r['ta']:.3f} [{r['ci95']['ta'][0]:.2f}, {r['ci95']['ta'][1]:.2f}] (0.83)" in table
     assert "GD_LATE0 = GD β=100 for the first 1 of 2 steps then 0" in table
     assert report["methods"].keys() == saved["methods"].keys()
+    # The full-tower run: every method (a variant at its own β), one tower each, in the table.
+    assert list(saved["towers"]) == list(scene.methods["dp"])
+    for m, r in saved["towers"].items():
+        lo, hi = r["ci95"]
+        assert r["n"] == 1 and 0.0 <= lo <= r["tower"] <= hi <= 1.0
+        assert r["pick_intended"] + r["pick_other"] + r["pick_none"] == pytest.approx(1.0)
+    assert "Full-tower runs" in table and "| GD_LATE0 |" in table.split("Full-tower runs")[1]

@@ -1,8 +1,8 @@
 """Block-stacking metrics as the paper defines them (§IV-B, Table "Block Stacking Results").
 
 A trial is one interaction: the user sketches toward an intended cube, the method returns a
-batch of samples, and the sample closest to the sketch (least L2,
-:func:`itps_jax.objectives.mean_l2` on the xyz) is the one executed.
+batch of samples, and the sample closest to the sketch (least L2 over the steps the stroke
+spans, :func:`sample_l2`: the reach to the grasp, :data:`SKETCH_STEPS`) is the one executed.
 
 * **TA** (task alignment): the executed sample goes for the intended cube (AS + AF).
 * **CS** (constraint satisfaction): executing it succeeds, whatever cube it went for (AS + MS).
@@ -30,11 +30,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from itps_jax.objectives import mean_l2, resample_sketch
+from envs.block_stacking.planner import MOVE_SEGMENTS
+from itps_jax.objectives import mean_l2, sketch_targets
 
 __all__ = [
     "DISTURB_TOL",
     "OUTCOMES",
+    "SKETCH_STEPS",
     "TARGET_RADIUS",
     "UPRIGHT_COS",
     "aligned",
@@ -44,6 +46,7 @@ __all__ = [
     "outcomes",
     "pick_success",
     "sample_l2",
+    "stroke_steps",
     "targeted_block",
 ]
 
@@ -55,18 +58,34 @@ DISTURB_TOL = 0.015
 UPRIGHT_COS = float(np.cos(np.deg2rad(15.0)))
 #: The four outcome keys, in the paper's order.
 OUTCOMES = ("as", "af", "ms", "mf")
+#: Executed steps a user's stroke spans: a demonstrated move's reach from rest to the grasp
+#: pose (transfer above the cube, descend, settle), which is as long as its reach from the lift
+#: to the release pose (transfer, lower, settle). What follows (close and lift, or open and
+#: retreat) is left to the policy, as the stroke ends at the cube.
+SKETCH_STEPS = sum(n for _, n, _ in MOVE_SEGMENTS[0:3])
+
+
+def stroke_steps(n_action_steps: int) -> int:
+    """Executed steps a stroke spans (:data:`SKETCH_STEPS`, at most the plan's ``n_action_steps``):
+    the ``steps`` of the scene's :class:`itps_jax.Sketch` and of :func:`sample_l2`."""
+    return min(SKETCH_STEPS, int(n_action_steps))
 
 
 def sample_l2(samples: np.ndarray, sketch: np.ndarray) -> np.ndarray:
-    """Mean L2 (m) of each sample's xyz to the sketch resampled to its length: ``(..., B)``.
+    """Mean L2 (m) of each sample's xyz to the stroke over the steps it spans: ``(..., B)``.
+
+    The stroke, resampled to :func:`stroke_steps` points, is compared with the first that many
+    actions (:func:`itps_jax.objectives.sketch_targets`), as ``itps_jax.steer`` ranks samples
+    for the scene's Sketch.
 
     Args:
         samples: ``(..., B, T, D >= 3)`` actions; only ``[..., :3]`` is compared.
         sketch: ``(L, 3)`` points.
     """
     samples = np.asarray(samples, np.float64)[..., :3]
-    target = resample_sketch(np.asarray(sketch, np.float64), samples.shape[-2])
-    return np.asarray(mean_l2(samples, target, xp=np))
+    t_len = samples.shape[-2]
+    target, mask = sketch_targets(np.asarray(sketch, np.float64), t_len, stroke_steps(t_len))
+    return np.asarray(mean_l2(samples, target, mask, xp=np))
 
 
 def closest_sample(l2: np.ndarray) -> np.ndarray:

@@ -178,8 +178,10 @@ class BlockStacking:
         return synthesize_trials(n, seed, samples_fn)
 
     def interaction(self, trial: Trial, method: str, policy):
-        """The trial's 3-D Sketch (OP corrects with its first points, as the library does)."""
-        return itps_jax.Sketch(np.asarray(trial.sketch, np.float32))
+        """The trial's 3-D Sketch over the reach to the grasp (:func:`envs.block_stacking.metrics.stroke_steps`
+        executed steps; OP corrects with its first points, as the library does)."""
+        return itps_jax.Sketch(np.asarray(trial.sketch, np.float32),
+                               steps=metrics.stroke_steps(policy.config.n_action_steps))
 
     def observation(self, trial: Trial, policy) -> dict:
         """The trial's state, held for n_obs_steps (the scene is at rest)."""

@@ -340,7 +340,8 @@ def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], N
     none_inter = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_towers,) + a.shape), none_inter)
 
     def steered_fn(obs, strokes, key):
-        inters = [itps_jax.prepare_interaction(policy, itps_jax.Sketch(s)) for s in strokes]
+        span = metrics.stroke_steps(policy.config.n_action_steps)
+        inters = [itps_jax.prepare_interaction(policy, itps_jax.Sketch(s, steps=span)) for s in strokes]
         inter = jax.tree.map(lambda *xs: jnp.stack(xs), *inters)
         return steered.fn(policy, inter, _policy_obs(obs, policy), _tower_keys(key, n_towers), beta)
 

@@ -26,6 +26,7 @@ __all__ = [
     "correction",
     "combine",
     "resample_sketch",
+    "sketch_targets",
     "apply_correction",
     "safe_norm",
 ]
@@ -143,6 +144,44 @@ def resample_sketch(path, length: int) -> np.ndarray:
     path = np.asarray(path)
     idx = np.linspace(0, path.shape[0] - 1, length).astype(np.int64)
     return path[idx]
+
+
+def sketch_targets(path, length: int, steps=None, offset: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step targets and mask of a sketch over a window of ``length`` steps.
+
+    ``steps=None`` (the published rule): the sketch spans the whole window, resampled to
+    ``length`` (:func:`resample_sketch`), every step counting; ``offset`` is ignored. Otherwise it
+    spans ``steps`` executed steps: resampled to ``steps``, it fills window steps ``offset`` to
+    ``offset + steps`` (clipped to the window), and only those count -- a stroke to a grasp
+    constrains the reach and leaves what follows the grasp free. A DP's plan window has the
+    executed steps from ``n_obs_steps - 1`` on (``offset``), the executed actions from 0.
+
+    Args:
+      path: ``(L, D)`` sketch points.
+      length: steps of the window (the horizon for a plan, T for executed actions).
+      steps: executed steps the sketch spans (≥ 1), or None.
+      offset: the window step of the first executed step.
+
+    Returns:
+      ``(target (length, D), mask (length,) bool)``; unmasked targets are zeros.
+
+    Example:
+      >>> t, m = sketch_targets(np.arange(3.0)[:, None], 4, steps=2, offset=1)
+      >>> t[:, 0].tolist(), m.tolist()
+      ([0.0, 0.0, 2.0, 0.0], [False, True, True, False])
+    """
+    path = np.asarray(path)
+    if steps is None:
+        return resample_sketch(path, length), np.ones(length, bool)
+    steps = int(steps)
+    if steps < 1:
+        raise ValueError(f"a sketch spans at least one step, got steps={steps}")
+    span = resample_sketch(path, steps)
+    target = np.zeros((length,) + path.shape[1:], path.dtype)
+    mask = np.zeros(length, bool)
+    n = max(0, min(steps, length - offset))
+    target[offset:offset + n], mask[offset:offset + n] = span[:n], True
+    return target, mask
 
 
 def apply_correction(tau: jax.Array, states: jax.Array, k) -> jax.Array:

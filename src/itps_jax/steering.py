@@ -53,9 +53,16 @@ class Point(NamedTuple):
 
 
 class Sketch(NamedTuple):
-    """A sketched path, ``(L, D)`` in env units, any L ≥ 1 (ξ_sketch, Eq. 2)."""
+    """A sketched path, ``(L, D)`` in env units, any L ≥ 1 (ξ_sketch, Eq. 2).
+
+    ``steps``: how many executed steps, from the first, the path spans (at most the policy's
+    n_action_steps); the steps after it are left free
+    (:func:`itps_jax.objectives.sketch_targets`): a stroke to a grasp spans the reach only.
+    Default None: the path spans the whole plan (the paper's rule).
+    """
 
     points: np.ndarray
+    steps: Optional[int] = None
 
 
 class Nudge(NamedTuple):
@@ -173,8 +180,10 @@ def prepare_interaction(policy, z, op_steps: int = DEFAULTS["op_steps"]) -> Inte
         corr[0], k = p, 1
     elif isinstance(z, Sketch):
         s = padded(_finite_array(z.points, "Sketch", 2, dim))
-        plan_t, act_t = obj.resample_sketch(s, horizon), obj.resample_sketch(s, t_len)
-        plan_m[:], act_m[:] = True, True
+        if z.steps is not None and not 1 <= int(z.steps) <= t_len:
+            raise ValueError(f"Sketch.steps must be in [1, n_action_steps={t_len}], got {z.steps}.")
+        plan_t, plan_m = obj.sketch_targets(s, horizon, z.steps, offset)
+        act_t, act_m = obj.sketch_targets(s, t_len, z.steps)
         k = min(op_steps, s.shape[0], t_len)
         corr[:k] = s[:k]
     elif isinstance(z, Nudge):
