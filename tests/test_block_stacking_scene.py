@@ -207,22 +207,47 @@ def test_collision_rate_is_the_mean_share_of_colliding_samples():
 
 class _Cfg:
     n_obs_steps = 2
+    n_action_steps = 30
     input_keys = ("observation.state", "observation.environment_state")
+    input_shapes = {"observation.state": (4,), "observation.environment_state": (12,)}
 
 
 class _Pol:
     config = _Cfg()
 
 
+class _Cfg28(_Cfg):
+    input_shapes = {"observation.state": (4,), "observation.environment_state": (28,)}
+
+
+class _Pol28:
+    config = _Cfg28()
+
+
 def test_observation_layout_matches_the_demonstrations(scene, trials):
     t = trials[0]
     obs = scene.observation(t, _Pol())
-    assert obs["observation.state"].shape == (2, 4) and obs["observation.environment_state"].shape == (2, 28)
+    assert obs["observation.state"].shape == (2, 4) and obs["observation.environment_state"].shape == (2, 12)
     np.testing.assert_allclose(obs["observation.state"][0, :3], t.gripper_pos)
-    np.testing.assert_allclose(obs["observation.environment_state"][0, :12], t.block_pos.reshape(-1))
-    np.testing.assert_allclose(obs["observation.environment_state"][0, 12:], t.block_quat.reshape(-1))
+    np.testing.assert_allclose(obs["observation.environment_state"][0], t.block_pos.reshape(-1))
+    # A policy trained on centres and quaternions (the first shipped DP) gets both.
+    obs28 = scene.observation(t, _Pol28())["observation.environment_state"]
+    np.testing.assert_allclose(obs28[0, :12], t.block_pos.reshape(-1))
+    np.testing.assert_allclose(obs28[0, 12:], t.block_quat.reshape(-1))
     z = scene.interaction(t, "gd", _Pol())
-    assert np.asarray(z.points).shape == t.sketch.shape
+    assert np.asarray(z.points).shape == t.sketch.shape and z.steps == metrics.SKETCH_STEPS
+
+
+def test_policy_inputs_take_the_centres_or_the_whole_pose():
+    from envs.block_stacking.scene import policy_inputs
+
+    flat = np.arange(2 * 32, dtype=np.float32).reshape(2, 32)
+    for env_dim in (12, 28):
+        got = policy_inputs(flat, env_dim)
+        np.testing.assert_array_equal(got["observation.state"], flat[:, :4])
+        np.testing.assert_array_equal(got["observation.environment_state"], flat[:, 4:4 + env_dim])
+    with pytest.raises(ValueError, match="not 16"):
+        policy_inputs(flat, 16)
 
 
 def test_op_observation_moves_the_gripper_and_keeps_the_trials_cubes(scene, trials):
@@ -322,17 +347,31 @@ def test_tiny_policies_fit_the_scene(scene):
     pols = tiny_policies(scene)
     assert set(pols) == {"dp"}
     cfg = pols["dp"].config
-    assert dict(cfg.input_shapes) == {"observation.state": (4,), "observation.environment_state": (28,)}
+    assert dict(cfg.input_shapes) == {"observation.state": (4,), "observation.environment_state": (12,)}
     assert cfg.action_dim == 4
     maze = tiny_policies(load_scene("maze2d"))
     assert set(maze) == {"act", "dp"} and maze["dp"].config.input_shapes["observation.environment_state"] == (2,)
 
 
-def test_sweep_names_the_missing_shipped_policy(tmp_path):
+def test_sweep_names_a_missing_policy(tmp_path):
     from benchmarks import sweep
 
-    with pytest.raises(FileNotFoundError, match="block_stacking_dp"):
-        sweep.main("block_stacking", ["--out", str(tmp_path / "out"), "--no-sweep"])
+    with pytest.raises(FileNotFoundError, match="no_such_policy"):
+        sweep.main("block_stacking", ["--out", str(tmp_path / "out"), "--no-sweep", "--dp", "no_such_policy"])
+
+
+def test_the_shipped_dp_loads_by_name_and_fits_the_scene(scene):
+    import itps_jax
+
+    policy = itps_jax.load_pretrained(scene.policies["dp"])
+    cfg = policy.config
+    assert cfg.action_dim == scene.action_dim and dict(cfg.input_shapes)["observation.state"] == (4,)
+    assert policy.horizon == 32 and cfg.n_action_steps == 30
+    # Its weights are float16 on disk and small: all shipped weights together stay under 20 MB.
+    from pathlib import Path
+
+    weights = Path(itps_jax.__file__).parent / "weights"
+    assert sum(f.stat().st_size for f in weights.rglob("*") if f.is_file()) < 20e6
 
 
 def test_the_user_can_watch_a_policys_unconditional_samples(scene):

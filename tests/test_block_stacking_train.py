@@ -22,9 +22,11 @@ def test_training_arrays_split_the_saved_layout():
     raw = load_demos(DEMOS)
     arrays = training_arrays(raw)
     assert arrays["observation.state"].shape == (len(raw["observations"]), 4)
-    assert arrays["observation.environment_state"].shape == (len(raw["observations"]), 28)
+    assert arrays["observation.environment_state"].shape == (len(raw["observations"]), 12)
     np.testing.assert_array_equal(arrays["observation.state"], raw["observations"][:, :4])
-    np.testing.assert_array_equal(arrays["observation.environment_state"], raw["observations"][:, 4:])
+    np.testing.assert_array_equal(arrays["observation.environment_state"], raw["observations"][:, 4:16])
+    whole = training_arrays(raw, env_dim=28)["observation.environment_state"]
+    np.testing.assert_array_equal(whole, raw["observations"][:, 4:])
     np.testing.assert_array_equal(arrays["action"], raw["actions"])
     np.testing.assert_array_equal(arrays["episode_ends"], raw["episode_ends"])
     with pytest.raises(KeyError, match="actions"):
@@ -48,7 +50,7 @@ def test_cli_trains_and_exports_a_block_stacking_dp(trained):
     assert len(losses) == 3 and np.isfinite(losses).all()
     policy = itps_jax.load_pretrained(trained / "pretrained_model")
     cfg = policy.config
-    assert dict(cfg.input_shapes) == {"observation.state": (4,), "observation.environment_state": (28,)}
+    assert dict(cfg.input_shapes) == {"observation.state": (4,), "observation.environment_state": (12,)}
     assert cfg.action_dim == 4 and cfg.horizon == 16 and cfg.n_obs_steps == 2
 
 

@@ -49,8 +49,8 @@ from tqdm import tqdm
 
 from envs.block_stacking.planner import MOVE_STEPS, plan_episodes
 from envs.storage import load_npz, save_npz
-from envs.block_stacking.scene import (NUM_BLOCKS, OBS_DIM, SUBSTEPS, block_grasp_spec,
-                                       make_model, observation_vector, put_model, reset_data)
+from envs.block_stacking.scene import (CUBE_CENTRE_DIMS, NUM_BLOCKS, OBS_DIM, SUBSTEPS, block_grasp_spec,
+                                       make_model, observation_vector, policy_inputs, put_model, reset_data)
 from envs.block_stacking.success import upright
 from envs.tabletop import rollout_actions, rollout_actions_c
 
@@ -166,20 +166,22 @@ def load_demos(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return load_npz(path)
 
 
-def training_arrays(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+def training_arrays(data: dict[str, np.ndarray], env_dim: int = CUBE_CENTRE_DIMS) -> dict[str, np.ndarray]:
     """The trainer's dataset (:mod:`itps_jax.train.data`) from saved block-stacking demonstrations.
 
     The robot state is the gripper (xyz and its last grip command), the environment state the
-    cubes as recorded (centres, then quaternions), the action the commanded xyz target and grip:
-    the policy predicts where the gripper is sent, as the planner sends it.
+    cubes (:func:`envs.block_stacking.scene.policy_inputs`: their centres by default), the action
+    the commanded xyz target and grip: the policy predicts where the gripper is sent, as the
+    planner sends it.
 
     Args:
         data: :func:`generate_demos` / :func:`load_demos` output; ``observations`` (N, 32),
             ``actions`` (N, 4) and ``episode_ends`` are read.
+        env_dim: 12 (the cubes' centres) or 28 (centres, then quaternions: the first shipped DP's).
 
     Returns:
-        ``observation.state`` (N, 4), ``observation.environment_state`` (N, 28) and ``action``
-        (N, 4) float32, ``episode_ends`` (E,) int64.
+        ``observation.state`` (N, 4), ``observation.environment_state`` (N, env_dim) and
+        ``action`` (N, 4) float32, ``episode_ends`` (E,) int64.
 
     Raises:
         KeyError: a needed array is missing. ValueError: shapes that are not the saved layout's.
@@ -187,7 +189,7 @@ def training_arrays(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     Example:
         >>> arrays = training_arrays(load_demos("envs/block_stacking/data/demos_small.npz"))
         >>> arrays["observation.environment_state"].shape[1]
-        28
+        12
     """
     for key in ("observations", "actions", "episode_ends"):
         if key not in data:
@@ -196,8 +198,8 @@ def training_arrays(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     act = np.asarray(data["actions"], np.float32)
     if obs.ndim != 2 or obs.shape[1] != OBS_DIM or act.shape != (len(obs), 4):
         raise ValueError(f"observations must be (N, {OBS_DIM}) and actions (N, 4), got {obs.shape} and {act.shape}.")
-    return {"observation.state": obs[:, 0:4], "observation.environment_state": obs[:, 4:OBS_DIM],
-            "action": act, "episode_ends": np.asarray(data["episode_ends"], np.int64)}
+    return {**policy_inputs(obs, env_dim), "action": act,
+            "episode_ends": np.asarray(data["episode_ends"], np.int64)}
 
 
 def main(argv: list[str] | None = None) -> None:

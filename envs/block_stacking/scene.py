@@ -49,6 +49,9 @@ __all__ = [
     "CUBE_HALF",
     "NUM_BLOCKS",
     "OBS_DIM",
+    "CUBE_CENTRE_DIMS",
+    "ENV_KEY",
+    "STATE_KEY",
     "SUBSTEPS",
     "TIMESTEP",
     "WORKSPACE",
@@ -58,6 +61,7 @@ __all__ = [
     "block_stacking_mjcf",
     "flat_observation",
     "observation_vector",
+    "policy_inputs",
     "gripper_geom_ids",
     "make_model",
     "observation",
@@ -77,6 +81,11 @@ TIMESTEP = 0.01
 SUBSTEPS = 10
 ACTION_DIM = 4
 OBS_DIM = 3 + 1 + 7 * NUM_BLOCKS
+#: Policy input keys: the gripper (xyz, grip) and the cubes (:func:`policy_inputs`).
+STATE_KEY = "observation.state"
+ENV_KEY = "observation.environment_state"
+#: What a policy observes of the cubes by default: their centres.
+CUBE_CENTRE_DIMS = 3 * NUM_BLOCKS
 #: Gripper start: above the workspace centre, open.
 GRIPPER_HOME = (0.0, 0.0, 0.25)
 
@@ -186,6 +195,24 @@ def observation_vector(qpos, grip, xp=jnp):
     lead = qpos.shape[:-1]
     return xp.concatenate([qpos[..., 0:3], xp.asarray(grip, qpos.dtype)[..., None],
                            free[..., 0:3].reshape(lead + (-1,)), free[..., 3:7].reshape(lead + (-1,))], axis=-1)
+
+
+def policy_inputs(obs, env_dim: int = CUBE_CENTRE_DIMS) -> dict:
+    """A policy's inputs from the :func:`observation_vector` layout ``(..., 32)``: the one rule.
+
+    ``observation.state`` is the gripper xyz and grip (4); ``observation.environment_state``
+    the cubes' centres (``env_dim = 12``, what policies are trained on) or the centres and then
+    the quaternions (``28``, what the first shipped DP observed). The cubes stay upright in the
+    demonstrations, so their quaternions hold only contact jitter (a few thousandths), which
+    min-max normalisation would blow up to full-scale inputs.
+
+    Raises:
+      ValueError: for an ``env_dim`` other than 12 or 28.
+    """
+    if env_dim not in (CUBE_CENTRE_DIMS, 7 * NUM_BLOCKS):
+        raise ValueError(f"a block-stacking policy observes the cubes' centres ({CUBE_CENTRE_DIMS}) or their "
+                         f"centres and quaternions ({7 * NUM_BLOCKS}), not {env_dim} values")
+    return {STATE_KEY: obs[..., 0:4], ENV_KEY: obs[..., 4:4 + env_dim]}
 
 
 def flat_observation(dx: mjx.Data) -> jax.Array:

@@ -6,8 +6,8 @@ pick-and-place policy steered by 3-D sketches toward the cube the user wants pic
 * Action (4,): the gripper's xyz target (m) and grip (> 0.5 closes). Interactions are 3-D
   (``interaction_dim = 3``): a Sketch or Point constrains the xyz and leaves the grip free.
 * Observation: ``observation.state`` (4,) gripper xyz and grip; ``observation.environment_state``
-  (28,) the four cubes' centres (12) then quaternions (16), as the demonstrations record them
-  (:func:`envs.block_stacking.flat_observation` minus its first four entries).
+  the four cubes' centres (12), or centres then quaternions (28) for a policy trained on those
+  (:func:`envs.block_stacking.scene.policy_inputs`).
 * Trials and the synthetic user: :mod:`envs.block_stacking.trials`; metrics:
   :mod:`envs.block_stacking.metrics`. A method's executed sample (the one closest to the sketch)
   is run through C MuJoCo (:func:`envs.tabletop.rollout_actions_c`) from the trial's state, so CS
@@ -33,15 +33,14 @@ import numpy as np
 import itps_jax
 from envs.block_stacking import metrics
 from envs.block_stacking.collision import plan_collision
-from envs.block_stacking.scene import NUM_BLOCKS, block_grasp_spec, make_model, observation_vector, put_model
+from envs.block_stacking.scene import (CUBE_CENTRE_DIMS, ENV_KEY, STATE_KEY, block_grasp_spec, make_model,
+                                       observation_vector, policy_inputs, put_model)
 from envs.block_stacking.trials import DEFAULT_PATH, Trial, load_trials, synthesize_trials
 from envs.scene import Variant
 from envs.tabletop import rollout_actions_c
 
 __all__ = ["BlockStacking", "SCENE", "STATE_KEY", "ENV_KEY"]
 
-STATE_KEY = "observation.state"
-ENV_KEY = "observation.environment_state"
 #: Plans per compiled collision call (a fixed shape, so no batch size recompiles).
 _COLLISION_CHUNK = 256
 
@@ -56,11 +55,10 @@ class BlockStacking:
     name = "block_stacking"
     action_dim = 4
     interaction_dim = 3
-    #: ``{input key: dim}``: gripper xyz and grip; cube centres (4 x 3) then quaternions (4 x 4).
-    #: (The contract names both an ``observation`` description and an ``observation`` method; the
-    #: method wins in a class, so the sizes live here, read by
-    #: :func:`benchmarks.runner.tiny_policies`.)
-    input_dims = {STATE_KEY: 4, ENV_KEY: 7 * NUM_BLOCKS}
+    #: ``{input key: dim}`` a policy is trained on: gripper xyz and grip; the cube centres (4 x 3)
+    #: (:func:`envs.block_stacking.scene.policy_inputs`, which also serves a policy that observes
+    #: the quaternions too, as the first shipped DP does; :meth:`observation` follows the policy).
+    input_dims = {STATE_KEY: 4, ENV_KEY: CUBE_CENTRE_DIMS}
     policies = {"dp": "block_stacking_dp"}
     methods = {"dp": ("rs", "pr", "bi", "gd", "gd_late0", "gd_beta100", "ss")}
     #: GD at the paper's β = 25 (§IV-B: "GD with β_{i≤N} = 25"); SS, not in the paper's table,
@@ -185,7 +183,7 @@ class BlockStacking:
 
     def observation(self, trial: Trial, policy) -> dict:
         """The trial's state, held for n_obs_steps (the scene is at rest)."""
-        now = _observation_now(trial)
+        now = _observation_now(trial, _env_dim(policy))
         return {k: np.repeat(now[k][None], policy.config.n_obs_steps, axis=0) for k in policy.config.input_keys}
 
     def op_obs_fn(self, policy, trial: Optional[Trial] = None):
@@ -200,7 +198,8 @@ class BlockStacking:
           ValueError (when called): neither ``obs`` nor ``trial`` gives the cubes.
         """
         keys = tuple(policy.config.input_keys)
-        fixed = None if trial is None else {k: jnp.asarray(v) for k, v in _observation_now(trial).items()}
+        fixed = (None if trial is None
+                 else {k: jnp.asarray(v) for k, v in _observation_now(trial, _env_dim(policy)).items()})
 
         def obs_fn(states, obs=None):
             n = states.shape[0]
@@ -272,10 +271,13 @@ class BlockStacking:
                 ax.plot(*p[:, :3].T, color="0.7", lw=0.5)
 
 
-def _observation_now(trial: Trial) -> dict:
+def _env_dim(policy) -> int:
+    return int(policy.config.input_shapes[ENV_KEY][0])
+
+
+def _observation_now(trial: Trial, env_dim: int) -> dict:
     """One observation step of a trial's state, ``{key: (dim,)}`` float32."""
-    flat = observation_vector(np.asarray(trial.qpos, np.float32), np.float32(trial.grip), np)
-    return {STATE_KEY: flat[:4], ENV_KEY: flat[4:]}
+    return policy_inputs(observation_vector(np.asarray(trial.qpos, np.float32), np.float32(trial.grip), np), env_dim)
 
 
 SCENE = BlockStacking()

@@ -67,9 +67,9 @@ import numpy as np
 import itps_jax
 from envs.block_stacking import metrics
 from envs.block_stacking.planner import sample_layout
-from envs.block_stacking.scene import (CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS, block_grasp_spec,
-                                       make_model, observation_vector)
-from envs.block_stacking.stacking import ENV_KEY, SCENE, STATE_KEY
+from envs.block_stacking.scene import (CUBE_HALF, ENV_KEY, GRIPPER_HOME, NUM_BLOCKS, block_grasp_spec,
+                                       make_model, observation_vector, policy_inputs)
+from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.success import on_top, tower_standing
 from envs.block_stacking.trials import draw_stroke
 from envs.tabletop import closed_loop, loop_start
@@ -171,7 +171,8 @@ def _policy_obs(obs: np.ndarray, policy) -> dict:
     obs = np.asarray(obs, np.float32)
     if obs.shape[1] != policy.config.n_obs_steps:
         raise ValueError(f"history of {obs.shape[1]} steps, the policy observes {policy.config.n_obs_steps}")
-    return {STATE_KEY: jnp.asarray(obs[..., :4]), ENV_KEY: jnp.asarray(obs[..., 4:])}
+    inputs = policy_inputs(obs, int(policy.config.input_shapes[ENV_KEY][0]))
+    return {k: jnp.asarray(v) for k, v in inputs.items()}
 
 
 def _hold(obs: np.ndarray, length: int) -> np.ndarray:
