@@ -63,3 +63,42 @@ def test_exported_policy_steers_with_a_3d_sketch(trained):
                          num_inference_steps=3)
     actions = np.asarray(out.actions)
     assert actions.shape == (4, 8, 4) and np.isfinite(actions).all()
+
+
+def test_folding_the_quaternion_inputs_keeps_the_policy_for_upright_cubes():
+    """scripts/fold_block_stacking_inputs.py: a DP observing centres and quaternions (28) becomes
+    one observing centres (12) that acts the same when the cubes are upright."""
+    import importlib.util
+    import types
+
+    import jax
+
+    from benchmarks.runner import tiny_policies
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "fold_block_stacking_inputs.py"
+    spec = importlib.util.spec_from_file_location("fold_block_stacking_inputs", path)
+    fold_mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fold_mod)
+    scene = load_scene("block_stacking")
+    wide = types.SimpleNamespace(**{k: getattr(scene, k) for k in ("action_dim", "bounds", "policies")},
+                                 input_dims={"observation.state": 4, "observation.environment_state": 28})
+    old = tiny_policies(wide, seed=3)["dp"]
+    new = fold_mod.fold(old)
+    assert dict(new.config.input_shapes)["observation.environment_state"] == (12,)
+    rng = np.random.default_rng(0)
+    centres = rng.uniform(-0.15, 0.15, (2, 12)).astype(np.float32)
+    upright = np.tile(np.tile([1.0, 0.0, 0.0, 0.0], 4), (2, 1)).astype(np.float32)
+    state = rng.uniform(-0.1, 0.2, (2, 4)).astype(np.float32)
+    kw = dict(method="rs", key=jax.random.key(0), batch_size=3, num_inference_steps=4)
+    a = itps_jax.steer(old, None, obs={"observation.state": state,
+                                       "observation.environment_state": np.concatenate([centres, upright], -1)}, **kw)
+    b = itps_jax.steer(new, None, obs={"observation.state": state, "observation.environment_state": centres}, **kw)
+    np.testing.assert_allclose(np.asarray(b.actions), np.asarray(a.actions), atol=1e-5)
+    # Tilted cubes are what the folded policy no longer sees: the original's outputs change.
+    tilted = upright.copy()
+    tilted[:, 1] = 0.5
+    c = itps_jax.steer(old, None, obs={"observation.state": state,
+                                       "observation.environment_state": np.concatenate([centres, tilted], -1)}, **kw)
+    assert np.abs(np.asarray(c.actions) - np.asarray(a.actions)).max() > 1e-4
+    with pytest.raises(ValueError, match="centres and quaternions"):
+        fold_mod.fold(new)
