@@ -8,7 +8,9 @@
 #    control steps (default 4096: 1.02 M control steps, 10.2 M physics steps), failures dropped.
 # 2. Trains a DP (U-Net down dims 32,64,128, step embedding 64, horizon 32, 2 observation steps,
 #    30 action steps: a plan from a move's start reaches the grasp at step 24; 1.22 M parameters,
-#    2.45 MB in float16) for TRAIN_SECONDS of wall clock (python -m itps_jax.train --max-seconds).
+#    2.45 MB in float16) for TRAIN_SECONDS of wall clock (python -m itps_jax.train --max-seconds),
+#    observing the gripper and the cubes' centres (envs.block_stacking.scene.policy_inputs; the
+#    shipped DP, trained before that rule, also observes their quaternions).
 # 3. Exports it to OUT/block_stacking_dp (config.json + model.safetensors, float16), copies the
 #    loss log to OUT/loss.jsonl and checks the weights' size.
 #
