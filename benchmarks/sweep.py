@@ -319,7 +319,7 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     write_text(args.out / "table.md", table)
     write_text(args.out / "results.json", json.dumps(report, indent=2) + "\n")
     print(table)
-    print(f"wall {wall:.1f} s; wrote {args.out}/table.md, results.json and PNGs")
+    print(f"wall {report['wall_s']:.1f} s; wrote {args.out}/table.md, results.json and PNGs")
     return report
 
 
