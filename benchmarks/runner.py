@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 import itps_jax
 from itps_jax.checkpoints import atomic_write_bytes
+from itps_jax.steering import guide_schedule
 
 __all__ = [
     "CPU_CHUNK", "CI_COMPILER_OPTIONS", "Program", "default_chunk", "device_info", "load_policies",
@@ -199,13 +200,7 @@ class Program:
         Raises:
           ValueError: for a schedule of another length than the visited steps.
         """
-        g = np.asarray(beta, np.float32)
-        if g.ndim == 0:
-            return np.full(self.n_visit, g, np.float32)
-        if g.shape != (self.n_visit,):
-            raise ValueError(f"β must be a scalar or one value per visited denoising step ({self.n_visit} "
-                             f"for {self.method}), got shape {g.shape}")
-        return g
+        return guide_schedule(self.method, beta, self.n_visit)
 
     def args(self, idx, beta):
         """The compiled call's arguments for trials ``idx`` at guide ratio ``beta`` (a scalar or

@@ -29,7 +29,7 @@ from itps_jax.samplers import diffusion as dsamp
 
 __all__ = [
     "Point", "Sketch", "Nudge", "SteerOutput", "SteerInfo", "METHODS", "DEFAULTS", "DEFAULT_GUIDE_RATIO", "steer", "build_steer",
-    "prepare_interaction", "Interaction", "held_obs_fn",
+    "prepare_interaction", "Interaction", "held_obs_fn", "guide_schedule",
 ]
 
 METHODS = ("rs", "pr", "op", "bi", "gd", "ss")
@@ -412,7 +412,15 @@ def _check_obs(policy, obs, batch_size) -> dict:
     return out
 
 
-def _guide_schedule(method, guide_ratio, n_visit) -> np.ndarray:
+def guide_schedule(method: str, guide_ratio, n_visit: int) -> np.ndarray:
+    """β as a steering program takes it: ``(n_visit,)`` float32, one value per visited step.
+
+    ``None`` is the method's default (:data:`DEFAULT_GUIDE_RATIO`, 0 for methods that do not
+    guide); a scalar is repeated; a schedule must have one finite value per visited step.
+
+    Raises:
+      ValueError: a schedule of another length, or a non-finite value. TypeError: not numbers.
+    """
     if guide_ratio is None:
         guide_ratio = DEFAULT_GUIDE_RATIO.get(method, 0.0)
     g = _float32(guide_ratio, "guide_ratio")
@@ -537,7 +545,7 @@ def steer(
         raise ValueError(f"bi_noise_std must be a finite number >= 0, got {bi_noise_std!r}.")
     inter = prepare_interaction(policy, z, op_steps)
     obs_arr = _check_obs(policy, obs, b)
-    g = _guide_schedule(method, guide_ratio, len(timesteps))
+    g = guide_schedule(method, guide_ratio, len(timesteps))
     noise_arr = _check_noise(policy, noise, b, m, len(timesteps))
     if key is None:
         if noise_arr is None:
