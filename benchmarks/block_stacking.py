@@ -66,9 +66,9 @@ def towers(methods, policy, guide_ratios: dict, n_towers: int, seed: int = 0, ba
     """
     out = {}
     for m in methods:
-        base = SCENE.variants[m].method if m in SCENE.variants else m
         t0 = time.perf_counter()
-        run = run_towers(policy, base, guide_ratios[m], n_towers=n_towers, seed=seed, batch_size=batch_size,
+        run = run_towers(policy, sweep.base_method(SCENE, m), guide_ratios[m], n_towers=n_towers, seed=seed,
+                         batch_size=batch_size,
                          num_inference_steps=num_inference_steps)
         standing = np.asarray(run["tower_standing"], bool)
         rates = dict(run["rates"])

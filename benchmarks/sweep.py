@@ -38,8 +38,8 @@ from benchmarks.stats import paired_difference, wilson_interval
 from envs.scene import load_scene
 
 __all__ = [
-    "DEFAULT_BETA", "BETA_GRID", "resolve_method", "proportion_intervals", "collision_by_group", "group_table",
-    "paired_findings", "paired_table", "markdown_table", "run_mode", "build_parser", "main",
+    "DEFAULT_BETA", "BETA_GRID", "base_method", "resolve_method", "proportion_intervals", "collision_by_group",
+    "group_table", "paired_findings", "paired_table", "markdown_table", "run_mode", "build_parser", "main",
 ]
 
 #: The library's default guide ratios (the paper's maze settings, §III-A); a scene runs its own
@@ -47,6 +47,12 @@ __all__ = [
 DEFAULT_BETA = DEFAULT_GUIDE_RATIO
 #: The full β sweep (plus the scene's default β); ``--quick`` runs ``scene.quick["beta_grid"]``.
 BETA_GRID = (0.0, 5.0, 10.0, 20.0, 40.0, 60.0, 100.0, 150.0)
+
+
+def base_method(scene, name: str) -> str:
+    """The steering method that method name ``name`` of ``scene`` runs (a variant's base method)."""
+    variant = scene.variants.get(name)
+    return name if variant is None else variant.method
 
 
 def resolve_method(scene, name: str, n_visit: int) -> tuple[str, object]:
@@ -229,7 +235,7 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     for role, policy in policies.items():
         results[role], per[role], samples[role], timing[role], betas[role] = {}, {}, {}, {}, {}
         for m in scene.methods[role]:
-            base = scene.variants[m].method if m in scene.variants else m
+            base = base_method(scene, m)
             if (role, base) not in programs:  # a variant reuses its base method's executable
                 programs[role, base] = Program(scene, policy, base, trials, args.batch, args.steps, args.seed, chunk,
                                                compiler_options=CI_COMPILER_OPTIONS if args.tiny else None)

@@ -61,6 +61,7 @@ __all__ = [
     "block_stacking_mjcf",
     "flat_observation",
     "observation_vector",
+    "policy_env_dim",
     "policy_inputs",
     "gripper_geom_ids",
     "make_model",
@@ -213,6 +214,12 @@ def policy_inputs(obs, env_dim: int = CUBE_CENTRE_DIMS) -> dict:
         raise ValueError(f"a block-stacking policy observes the cubes' centres ({CUBE_CENTRE_DIMS}) or their "
                          f"centres and quaternions ({7 * NUM_BLOCKS}), not {env_dim} values")
     return {STATE_KEY: obs[..., 0:4], ENV_KEY: obs[..., 4:4 + env_dim]}
+
+
+def policy_env_dim(policy) -> int:
+    """How many values of the cubes ``policy`` observes (its config's environment-state size):
+    the ``env_dim`` of :func:`policy_inputs` for that policy."""
+    return int(policy.config.input_shapes[ENV_KEY][0])
 
 
 def flat_observation(dx: mjx.Data) -> jax.Array:

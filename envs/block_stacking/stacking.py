@@ -34,7 +34,7 @@ import itps_jax
 from envs.block_stacking import metrics
 from envs.block_stacking.collision import plan_collision
 from envs.block_stacking.scene import (CUBE_CENTRE_DIMS, ENV_KEY, STATE_KEY, block_grasp_spec, make_model,
-                                       observation_vector, policy_inputs, put_model)
+                                       observation_vector, policy_env_dim, policy_inputs, put_model)
 from envs.block_stacking.trials import DEFAULT_PATH, Trial, load_trials, synthesize_trials
 from envs.scene import Variant
 from envs.tabletop import rollout_actions_c
@@ -183,7 +183,7 @@ class BlockStacking:
 
     def observation(self, trial: Trial, policy) -> dict:
         """The trial's state, held for n_obs_steps (the scene is at rest)."""
-        now = _observation_now(trial, _env_dim(policy))
+        now = _observation_now(trial, policy_env_dim(policy))
         return {k: np.repeat(now[k][None], policy.config.n_obs_steps, axis=0) for k in policy.config.input_keys}
 
     def op_obs_fn(self, policy, trial: Optional[Trial] = None):
@@ -199,7 +199,7 @@ class BlockStacking:
         """
         keys = tuple(policy.config.input_keys)
         fixed = (None if trial is None
-                 else {k: jnp.asarray(v) for k, v in _observation_now(trial, _env_dim(policy)).items()})
+                 else {k: jnp.asarray(v) for k, v in _observation_now(trial, policy_env_dim(policy)).items()})
 
         def obs_fn(states, obs=None):
             n = states.shape[0]
@@ -269,10 +269,6 @@ class BlockStacking:
         if (~ok).any():
             for p in samples[~ok]:
                 ax.plot(*p[:, :3].T, color="0.7", lw=0.5)
-
-
-def _env_dim(policy) -> int:
-    return int(policy.config.input_shapes[ENV_KEY][0])
 
 
 def _observation_now(trial: Trial, env_dim: int) -> dict:

@@ -67,14 +67,14 @@ import numpy as np
 import itps_jax
 from envs.block_stacking import metrics
 from envs.block_stacking.planner import sample_layout
-from envs.block_stacking.scene import (CUBE_HALF, ENV_KEY, GRIPPER_HOME, NUM_BLOCKS, block_grasp_spec,
-                                       make_model, observation_vector, policy_inputs)
+from envs.block_stacking.scene import (CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS, block_grasp_spec, make_model,
+                                       observation_vector, policy_env_dim, policy_inputs)
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.success import on_top, tower_standing
 from envs.block_stacking.trials import draw_stroke
 from envs.tabletop import closed_loop, loop_start
 from itps_jax.checkpoints import atomic_write_bytes
-from itps_jax.steering import DEFAULT_GUIDE_RATIO
+from itps_jax.steering import guide_schedule
 
 __all__ = ["MOVES", "PICK_OUTCOMES", "REPLAN_BUDGET", "SETTLE_STEPS", "pick_goal", "place_goal",
            "run_towers", "tower_protocol", "tower_starts"]
@@ -155,23 +155,12 @@ def _program(policy, method: str, batch_size: int, steps: Optional[int]) -> _Pro
     return _PROGRAMS[key]
 
 
-def _guide_ratio(method: str, guide_ratio, n_visit: int) -> jnp.ndarray:
-    g = DEFAULT_GUIDE_RATIO.get(method, 0.0) if guide_ratio is None else guide_ratio
-    g = np.asarray(g, np.float32)
-    if g.ndim == 0:
-        g = np.full(n_visit, g, np.float32)
-    if g.shape != (n_visit,) or not np.isfinite(g).all():
-        raise ValueError(f"guide_ratio must be a finite scalar or one value per visited denoising step "
-                         f"({n_visit}), got shape {g.shape}")
-    return jnp.asarray(g)
-
-
 def _policy_obs(obs: np.ndarray, policy) -> dict:
     """The policy's inputs from the loop's observation history ``(N, n_obs, 32)``."""
     obs = np.asarray(obs, np.float32)
     if obs.shape[1] != policy.config.n_obs_steps:
         raise ValueError(f"history of {obs.shape[1]} steps, the policy observes {policy.config.n_obs_steps}")
-    inputs = policy_inputs(obs, int(policy.config.input_shapes[ENV_KEY][0]))
+    inputs = policy_inputs(obs, policy_env_dim(policy))
     return {k: jnp.asarray(v) for k, v in inputs.items()}
 
 
@@ -280,8 +269,8 @@ def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action
         placed = np.maximum(held, 0)
         top = np.asarray(on_top(jnp.asarray(pos[idx, placed]), jnp.asarray(quat[idx, placed]),
                                 jnp.asarray(pos[idx, order[:, m]]), jnp.asarray(quat[idx, order[:, m]])))
-        standing = np.array([bool(tower_standing(jnp.asarray(pos[i]), jnp.asarray(quat[i]),
-                                                 jnp.asarray(order[i, :m + 2]))) for i in idx])
+        standing = np.asarray(jax.vmap(tower_standing)(jnp.asarray(pos), jnp.asarray(quat),
+                                                       jnp.asarray(order[:, :m + 2])), bool)
         put(place_goal=goal, place_stroke=stroke, place_l2=l2, place_replans=n_rs, released=released,
             placed_on_top=top & released & (held >= 0) & (held != order[:, m]), standing_after=standing)
 
@@ -336,7 +325,7 @@ def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], N
     steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None
     steered, uncond = _program(policy, method, batch_size, steps), _program(policy, "rs", 1, steps)
     traces0 = (steered.traces, uncond.traces)
-    beta = _guide_ratio(method, guide_ratio, steered.n_visit)
+    beta = jnp.asarray(guide_schedule(method, guide_ratio, steered.n_visit))
     none_inter = itps_jax.prepare_interaction(policy, None)
     none_inter = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_towers,) + a.shape), none_inter)
 
