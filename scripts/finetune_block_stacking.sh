@@ -30,13 +30,9 @@ ENGINE=${ENGINE:-mjx}
 EXTRA=${EXTRA:-}
 
 mkdir -p "$OUT"
-start=$(date +%s)
-stamp() { echo "[$(( $(date +%s) - start )) s] $*"; }
-stamp "device: $(python -c 'import jax; d = jax.devices()[0]; print(d.device_kind, d.platform)')"
-
-stamp "1/3 demonstrations: $EPISODES episodes x 4 moves (seed 0, as the first run)"
-timeout 240 python -m envs.block_stacking.demos --episodes "$EPISODES" --moves 4 --batch "$GEN_BATCH" \
-  --seed 0 --engine "$ENGINE" --out "$OUT/demos.npz"
+# shellcheck source=scripts/block_stacking_common.sh
+source scripts/block_stacking_common.sh
+make_demos "$OUT" 0          # seed 0, as the first run
 
 stamp "2/3 fine-tuning from $INIT: $STEPS steps x $BATCH, lr $LR cosine to 0, at most $TRAIN_SECONDS s"
 # shellcheck disable=SC2086  # EXTRA holds extra flags, split on purpose

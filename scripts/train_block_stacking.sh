@@ -46,14 +46,9 @@ MAX_BYTES=${MAX_BYTES:-2500000}
 EXTRA=${EXTRA:-}
 
 mkdir -p "$OUT"
-start=$(date +%s)
-stamp() { echo "[$(( $(date +%s) - start )) s] $*"; }
-
-stamp "device: $(python -c 'import jax; d = jax.devices()[0]; print(d.device_kind, d.platform)')"
-
-stamp "1/3 demonstrations: $EPISODES episodes x 4 moves, batch $GEN_BATCH, engine $ENGINE"
-timeout 240 python -m envs.block_stacking.demos --episodes "$EPISODES" --moves 4 --batch "$GEN_BATCH" \
-  --seed "$SEED" --engine "$ENGINE" --out "$OUT/demos.npz"
+# shellcheck source=scripts/block_stacking_common.sh
+source scripts/block_stacking_common.sh
+make_demos "$OUT" "$SEED"
 
 stamp "2/3 training: DP $DOWN_DIMS, horizon $HORIZON, for at most $TRAIN_SECONDS s / $STEPS steps"
 # shellcheck disable=SC2086  # EXTRA holds extra flags, split on purpose
