@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 import itps_jax
-from envs.block_stacking.demos import load_demos, training_arrays
+from envs.block_stacking.demos import DECISION_WEIGHT, decision_frames, load_demos, training_arrays
+from envs.block_stacking.planner import MOVE_SEGMENTS, MOVE_STEPS
 from envs.scene import load_scene
 from itps_jax.train import main
 
@@ -29,10 +30,45 @@ def test_training_arrays_split_the_saved_layout():
     np.testing.assert_array_equal(whole, raw["observations"][:, 4:])
     np.testing.assert_array_equal(arrays["action"], raw["actions"])
     np.testing.assert_array_equal(arrays["episode_ends"], raw["episode_ends"])
+    assert "sample_weight" not in training_arrays(raw, decision_weight=1)
     with pytest.raises(KeyError, match="actions"):
         training_arrays({k: v for k, v in raw.items() if k != "actions"})
+    with pytest.raises(ValueError, match="decision_weight"):
+        training_arrays(raw, decision_weight=0)
     with pytest.raises(ValueError, match="observations"):
         training_arrays({**raw, "observations": raw["observations"][:, :30]})
+
+
+def test_decision_frames_are_where_the_motion_does_not_tell():
+    """Decision frames: from a release until 3 steps into the next transfer to a cube, and from a
+    grasp until 3 steps into the transfer to the destination; weighted in the training arrays."""
+    raw = load_demos(DEMOS)
+    ends = raw["episode_ends"]
+    mask = decision_frames(ends)
+    first = mask[:ends[0]]
+    assert first.size % MOVE_STEPS == 0 and first.sum() == 24 * (first.size // MOVE_STEPS)
+    begin = {name: sum(n for _, n, _ in MOVE_SEGMENTS[:i]) for i, (name, _, _) in enumerate(MOVE_SEGMENTS)}
+    assert first[0:3].all() and not first[3]                                  # from rest, 3 steps
+    assert first[begin["close"]:begin["to_target"] + 3].all() and not first[begin["to_target"] + 3]
+    assert not first[begin["descend"]:begin["close"]].any()                   # above the cube: it shows
+    assert first[begin["open"]:MOVE_STEPS].all() and not first[begin["open"] - 1]
+    # Every episode starts with a decision (the episodes are whole moves).
+    starts = np.concatenate([[0], ends[:-1]])
+    assert mask[starts].all()
+    # The physics confirms the rule: when the last marked window of a transfer is observed, the
+    # gripper has covered at most an eighth of the transfer's horizontal distance.
+    obs = raw["observations"]
+    for seg in ("to_source", "to_target"):
+        t0 = starts[:, None] + MOVE_STEPS * np.arange(len(raw["src"][0]))[None] + begin[seg]
+        t0 = t0.ravel()
+        seen = np.linalg.norm(obs[t0 + 3, :2] - obs[t0, :2], axis=1)
+        whole = np.linalg.norm(obs[t0 + 13, :2] - obs[t0, :2], axis=1)
+        long = whole > 0.02
+        assert long.sum() > 50 and (seen[long] / whole[long]).max() < 1 / 8
+    weights = training_arrays(raw)["sample_weight"]
+    np.testing.assert_array_equal(weights, np.where(mask, DECISION_WEIGHT, 1))
+    with pytest.raises(ValueError, match="whole moves"):
+        decision_frames(np.array([MOVE_STEPS + 1]))
 
 
 @pytest.fixture(scope="module")

@@ -38,8 +38,11 @@ from itps_jax.train import (
     save_checkpoint,
     state_from_tree,
     train,
+    sample_weights,
+    weighted_starts,
     window_starts,
 )
+from itps_jax.train.data import data_hash
 from walks import random_walks  # tests/walks.py
 
 BATCH = 16
@@ -145,6 +148,42 @@ def test_window_starts_never_cross_episode_ends():
     assert np.all(win[:, :, 1] == win[:, :1, 1])  # one episode per window
     assert np.all(np.diff(win[:, :, 0], axis=1) == 1)  # consecutive frames
     assert set(win[:, 0, 0].astype(int)) <= set(expected)
+
+
+def test_sample_weights_draw_windows_in_proportion():
+    """``sample_weight``: a window is drawn as often as its weight says, weight 0 never."""
+    ends = np.array([12, 30])
+    length = 4
+    starts = window_starts(ends, length)
+    weights = np.zeros(30, np.int64)
+    weights[starts] = 1
+    weights[[0, 20]] = 5          # two heavy starts
+    weights[[3, 15]] = 0          # two starts never drawn
+    weights[10] = 7               # frame 10 starts no whole window: its weight cannot matter
+    data = {"observation.state": np.zeros((30, 1)), "action": np.zeros((30, 1)), "episode_ends": ends,
+            "sample_weight": weights}
+    table = weighted_starts(starts, sample_weights(data))
+    assert sorted(set(table.tolist())) == sorted(set(starts.tolist()) - {3, 15})
+    assert (table == 0).sum() == 5 and (table == 20).sum() == 5 and (table == 1).sum() == 1
+    frames = np.arange(30, dtype=np.float32)[:, None]
+    sample = jax.jit(gather_windows, static_argnums=(3, 4))
+    first = np.asarray(sample(frames, table, jax.random.key(1), 20000, length))[:, 0, 0].astype(int)
+    freq = np.bincount(first, minlength=30) / first.size
+    expected = np.bincount(table, minlength=30) / table.size
+    np.testing.assert_allclose(freq, expected, atol=0.01)
+    assert freq[3] == 0 and freq[15] == 0
+    assert weighted_starts(starts, None) is starts and sample_weights({k: v for k, v in data.items()
+                                                                       if k != "sample_weight"}) is None
+    # The resume check sees the weights; without any, the hash is the one it always was.
+    frames_only = {"observation.state": data["observation.state"].astype(np.float32)}
+    assert data_hash(frames_only, ends, weights) != data_hash(frames_only, ends)
+    assert data_hash(frames_only, ends, None) == data_hash(frames_only, ends)
+    for bad, match in ((weights.astype(float), "integers"), (weights[:-1], r"\(N=30,\)"),
+                       (-weights, "non-negative"), (np.zeros(30, np.int64), "positive")):
+        with pytest.raises(ValueError, match=match):
+            sample_weights({**data, "sample_weight": bad})
+    with pytest.raises(ValueError, match="nothing to train on"):
+        weighted_starts(starts, np.where(np.isin(np.arange(30), starts), 0, 1))
 
 
 def test_stats_follow_normalisation_modes(demos):

@@ -47,18 +47,21 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from envs.block_stacking.planner import MOVE_STEPS, plan_episodes
+from envs.block_stacking.planner import MOVE_STEPS, decision_phases, plan_episodes
 from envs.storage import load_npz, save_npz
 from envs.block_stacking.scene import (CUBE_CENTRE_DIMS, NUM_BLOCKS, OBS_DIM, SUBSTEPS, block_grasp_spec,
                                        make_model, observation_vector, policy_inputs, put_model, reset_data)
 from envs.block_stacking.success import upright
 from envs.tabletop import rollout_actions, rollout_actions_c
 
-__all__ = ["CHECK_TOL", "check_episodes", "execute_plans", "generate_demos", "load_demos",
+__all__ = ["CHECK_TOL", "DECISION_WEIGHT", "check_episodes", "decision_frames", "execute_plans", "generate_demos", "load_demos",
            "save_demos", "training_arrays"]
 
 #: Largest distance (m) of a cube from its planned centre after a move.
 CHECK_TOL = 0.015
+#: How many times a training window that starts at a decision frame (:func:`decision_frames`)
+#: is counted, against once for any other.
+DECISION_WEIGHT = 3
 
 
 @functools.lru_cache(maxsize=1)
@@ -166,7 +169,27 @@ def load_demos(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return load_npz(path)
 
 
-def training_arrays(data: dict[str, np.ndarray], env_dim: int = CUBE_CENTRE_DIMS) -> dict[str, np.ndarray]:
+def decision_frames(episode_ends: np.ndarray) -> np.ndarray:
+    """``(N,)`` bool: the frames at which the demonstrator has chosen its next cube or spot but
+    its motion does not show it yet (:func:`envs.block_stacking.planner.decision_phases`).
+
+    These are the frames a policy can only get right by reading the cubes: elsewhere the
+    gripper's own recent motion tells where it is going. They are 24 of a move's 62 steps.
+
+    Raises:
+      ValueError: an episode that is not a whole number of moves.
+    """
+    ends = np.asarray(episode_ends, np.int64)
+    lengths = np.diff(np.concatenate([[0], ends]))
+    if np.any(lengths % MOVE_STEPS):
+        raise ValueError(f"block-stacking episodes are whole moves of {MOVE_STEPS} steps; got lengths "
+                         f"{sorted(set(lengths.tolist()))[:5]}")
+    phase = np.concatenate([np.arange(n) % MOVE_STEPS for n in lengths])
+    return decision_phases()[phase]
+
+
+def training_arrays(data: dict[str, np.ndarray], env_dim: int = CUBE_CENTRE_DIMS,
+                    decision_weight: int = DECISION_WEIGHT) -> dict[str, np.ndarray]:
     """The trainer's dataset (:mod:`itps_jax.train.data`) from saved block-stacking demonstrations.
 
     The robot state is the gripper (xyz and its last grip command), the environment state the
@@ -174,17 +197,27 @@ def training_arrays(data: dict[str, np.ndarray], env_dim: int = CUBE_CENTRE_DIMS
     the commanded xyz target and grip: the policy predicts where the gripper is sent, as the
     planner sends it.
 
+    Windows that start at a decision frame (:func:`decision_frames`) are drawn
+    ``decision_weight`` times as often as the others (the dataset's ``sample_weight``). Drawn
+    uniformly, a policy learns to continue its own motion, which most frames reward, and
+    barely learns to choose a cube from rest: the first shipped DP, trained so, went for no cube
+    from 90% of its demonstrations' starting states.
+
     Args:
         data: :func:`generate_demos` / :func:`load_demos` output; ``observations`` (N, 32),
             ``actions`` (N, 4) and ``episode_ends`` are read.
         env_dim: 12 (the cubes' centres) or 28 (centres, then quaternions: the first shipped DP's).
+        decision_weight: a positive integer; 1 draws every window equally (no ``sample_weight``).
 
     Returns:
         ``observation.state`` (N, 4), ``observation.environment_state`` (N, env_dim) and
-        ``action`` (N, 4) float32, ``episode_ends`` (E,) int64.
+        ``action`` (N, 4) float32, ``episode_ends`` (E,) int64, and ``sample_weight`` (N,)
+        int64 unless ``decision_weight`` is 1.
 
     Raises:
-        KeyError: a needed array is missing. ValueError: shapes that are not the saved layout's.
+        KeyError: a needed array is missing. ValueError: shapes that are not the saved layout's,
+            episodes that are not whole moves, or a ``decision_weight`` that is not a positive
+            integer.
 
     Example:
         >>> arrays = training_arrays(load_demos("envs/block_stacking/data/demos_small.npz"))
@@ -198,8 +231,13 @@ def training_arrays(data: dict[str, np.ndarray], env_dim: int = CUBE_CENTRE_DIMS
     act = np.asarray(data["actions"], np.float32)
     if obs.ndim != 2 or obs.shape[1] != OBS_DIM or act.shape != (len(obs), 4):
         raise ValueError(f"observations must be (N, {OBS_DIM}) and actions (N, 4), got {obs.shape} and {act.shape}.")
-    return {**policy_inputs(obs, env_dim), "action": act,
-            "episode_ends": np.asarray(data["episode_ends"], np.int64)}
+    if int(decision_weight) != decision_weight or decision_weight < 1:
+        raise ValueError(f"decision_weight must be a positive integer, got {decision_weight!r}.")
+    ends = np.asarray(data["episode_ends"], np.int64)
+    out = {**policy_inputs(obs, env_dim), "action": act, "episode_ends": ends}
+    if decision_weight > 1:
+        out["sample_weight"] = np.where(decision_frames(ends), int(decision_weight), 1).astype(np.int64)
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:

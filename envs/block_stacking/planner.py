@@ -32,6 +32,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs.block_stacking.scene import CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS, WORKSPACE
 
@@ -40,6 +41,7 @@ __all__ = [
     "MOVE_SEGMENTS",
     "MOVE_STEPS",
     "TRAVEL_CLEARANCE",
+    "decision_phases",
     "minimum_jerk",
     "plan_episodes",
     "sample_layout",
@@ -63,6 +65,29 @@ _EDGE = CUBE_HALF
 _CANDIDATES = 32
 #: Random offset (m, per axis) of a cube put on another, so towers are not perfectly straight.
 _STACK_JITTER = 0.003
+
+
+#: Control steps into a transfer after which its direction has told where it goes.
+DECISION_LEAD = 3
+
+
+def decision_phases() -> np.ndarray:
+    """``(MOVE_STEPS,)`` bool: the steps of a move at which the planner has chosen where to go
+    next but its motion does not yet show it.
+
+    The cube to pick is chosen when the previous cube is released: from ``open`` through the
+    vertical ``retreat`` and the first :data:`DECISION_LEAD` steps of ``to_source`` (or from
+    rest, at an episode's start). Where to put it is chosen at the grasp: from ``close`` through
+    the vertical ``lift`` and the first :data:`DECISION_LEAD` steps of ``to_target``. Anywhere
+    else, where the gripper is and how it moves already say where it is going.
+    """
+    starts = np.cumsum([0] + [n for _, n, _ in MOVE_SEGMENTS])
+    at = {name: (int(starts[i]), int(starts[i + 1])) for i, (name, _, _) in enumerate(MOVE_SEGMENTS)}
+    mask = np.zeros(MOVE_STEPS, bool)
+    for first, last, transfer in (("open", "retreat", "to_source"), ("close", "lift", "to_target")):
+        mask[at[first][0]:at[last][1]] = True
+        mask[at[transfer][0]:at[transfer][0] + DECISION_LEAD] = True
+    return mask
 
 
 def minimum_jerk(n: int) -> jax.Array:

@@ -29,8 +29,8 @@ Example:
 from itps_jax.train.checkpoint import export_pretrained, load_checkpoint, save_checkpoint, write_atomic
 from itps_jax.train.cli import build_parser, check_compile_cache, config_from_args, load_training_data, main
 from itps_jax.train.config import TrainConfig, act_config, dp_config
-from itps_jax.train.data import (check_demos, compute_stats, fit_to_data, gather_windows, load_demos,
-                                 window_lengths, window_starts)
+from itps_jax.train.data import (check_demos, compute_stats, fit_to_data, gather_windows, load_demos, sample_weights,
+                                 weighted_starts, window_lengths, window_starts)
 from itps_jax.train.loop import train
 from itps_jax.train.losses import act_loss, dp_loss, init_variables
 from itps_jax.train.optim import ema_decay, lr_at, make_optimizer
@@ -50,6 +50,8 @@ __all__ = [
     "check_demos",
     "window_lengths",
     "window_starts",
+    "sample_weights",
+    "weighted_starts",
     "gather_windows",
     "compute_stats",
     "lr_at",

@@ -5,7 +5,11 @@ A dataset is a mapping of arrays with one row per frame:
 * ``observation.state`` (N, d_s): what the robot senses of itself;
 * ``observation.environment_state`` (N, d_e), optional: what it senses of the scene;
 * ``action`` (N, d_a): what the policy outputs for that frame;
-* ``episode_ends`` (E,): cumulative frame counts, the last one N.
+* ``episode_ends`` (E,): cumulative frame counts, the last one N;
+* ``sample_weight`` (N,), optional: non-negative integers, how many times the window that starts
+  at each frame is counted when batches are drawn (:func:`weighted_starts`). Without it every
+  window is equally likely. A scene uses it to draw the rare frames where the demonstrator
+  decides (and its own motion does not yet tell) more often than their share of the data.
 
 A scene converts its own demonstration layout into this one (the maze with
 :func:`envs.maze2d.demos.training_arrays`); the policy's input and output shapes follow from it
@@ -40,12 +44,16 @@ __all__ = [
     "fit_to_data",
     "window_lengths",
     "window_starts",
+    "sample_weights",
+    "weighted_starts",
     "gather_windows",
     "compute_stats",
     "data_hash",
 ]
 
 EPISODE_ENDS = "episode_ends"
+#: The optional per-frame window weights (see the module docstring).
+SAMPLE_WEIGHT = "sample_weight"
 #: The per-frame keys a dataset may hold, in a fixed order (the state and the action are required).
 FRAME_KEYS = (STATE_KEY, ENV_STATE_KEY, ACTION_KEY)
 _REQUIRED = (STATE_KEY, ACTION_KEY, EPISODE_ENDS)
@@ -131,6 +139,44 @@ def window_starts(episode_ends: np.ndarray, length: int) -> np.ndarray:
     return np.concatenate(parts).astype(np.int32) if parts else np.zeros((0,), np.int32)
 
 
+def sample_weights(data: Mapping[str, np.ndarray]) -> np.ndarray | None:
+    """The dataset's ``sample_weight`` as an ``(N,)`` int64 array, or None when it has none.
+
+    Raises:
+      ValueError: a weight array that is not ``(N,)`` non-negative integers, or all zero.
+    """
+    if SAMPLE_WEIGHT not in data:
+        return None
+    w = np.asarray(data[SAMPLE_WEIGHT])
+    n = len(np.asarray(data[STATE_KEY]))
+    if w.shape != (n,) or not np.issubdtype(w.dtype, np.integer):
+        raise ValueError(f"{SAMPLE_WEIGHT} must be (N={n},) integers, got {w.dtype} {w.shape}.")
+    if np.any(w < 0) or not np.any(w > 0):
+        raise ValueError(f"{SAMPLE_WEIGHT} must be non-negative with at least one positive weight.")
+    return w.astype(np.int64)
+
+
+def weighted_starts(starts: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+    """``starts`` with each start repeated ``weights[start]`` times (unchanged for None).
+
+    A uniform draw over the result (:func:`gather_windows`) then picks each window with
+    probability proportional to its weight, exactly.
+
+    Raises:
+      ValueError: every valid start has weight 0.
+
+    Example:
+      >>> weighted_starts(np.array([0, 1, 2]), np.array([1, 0, 3, 5])).tolist()
+      [0, 2, 2, 2]
+    """
+    if weights is None:
+        return starts
+    out = np.repeat(starts, weights[starts]).astype(np.int32)
+    if out.size == 0:
+        raise ValueError(f"every window start has {SAMPLE_WEIGHT} 0; nothing to train on.")
+    return out
+
+
 def gather_windows(frames, starts: jax.Array, key: jax.Array, batch: int, length: int):
     """Draws ``batch`` valid starts uniformly (with replacement) and gathers their windows.
 
@@ -171,11 +217,15 @@ def compute_stats(data: Mapping[str, np.ndarray], config: PolicyConfig) -> dict[
     return stats
 
 
-def data_hash(frames: Mapping[str, np.ndarray], ends: np.ndarray) -> str:
-    """SHA-256 over the named float32 frames and the episode ends (a resume checks it)."""
+def data_hash(frames: Mapping[str, np.ndarray], ends: np.ndarray, weights: np.ndarray | None = None) -> str:
+    """SHA-256 over the named float32 frames, the episode ends and any sample weights (a resume
+    checks it)."""
     h = hashlib.sha256()
     for key in sorted(frames):
         h.update(key.encode())
         h.update(np.ascontiguousarray(frames[key], np.float32).tobytes())
     h.update(np.ascontiguousarray(ends, np.int64).tobytes())
+    if weights is not None:
+        h.update(SAMPLE_WEIGHT.encode())
+        h.update(np.ascontiguousarray(weights, np.int64).tobytes())
     return h.hexdigest()

@@ -32,7 +32,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from itps_jax.checkpoints import load_pretrained
 from itps_jax.train.checkpoint import CKPT_META, export_pretrained, load_checkpoint, read_index, save_checkpoint
 from itps_jax.train.config import TrainConfig, compiler_options
-from itps_jax.train.data import check_demos, compute_stats, data_hash, gather_windows, window_lengths, window_starts
+from itps_jax.train.data import (check_demos, compute_stats, data_hash, gather_windows, sample_weights, weighted_starts,
+                                 window_lengths, window_starts)
 from itps_jax.train.losses import Policy, loss_fn, make_policy
 from itps_jax.train.optim import ema_decay, lr_at, make_optimizer
 from itps_jax.train.run_folder import CKPT_DIR, EXPORT_DIR, LOG_NAME, plot_losses, prepare_out, truncate_log
@@ -102,10 +103,12 @@ def _device_dataset(cfg: TrainConfig, data: Mapping[str, np.ndarray], sharding, 
     starts = window_starts(ends, length)
     if starts.size == 0:
         raise ValueError(f"No episode is at least {length} frames long; nothing to train on.")
+    weights = sample_weights(data)
+    starts = weighted_starts(starts, weights)
     if stats is None:
         stats = compute_stats(frames, cfg.policy)
     dataset = place({"frames": frames, "starts": starts, "stats": stats}, sharding)
-    return dataset, stats, data_hash(frames, ends)
+    return dataset, stats, data_hash(frames, ends, weights)
 
 
 @functools.lru_cache(maxsize=16)
