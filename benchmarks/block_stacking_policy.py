@@ -9,7 +9,8 @@ the shipped trials), the policy draws ``--batch`` unconditional samples (RS, 10 
   the cube under its first close command). Per state, how many distinct cubes the samples go
   for, beside how many cubes are clear (pickable); the share of states whose samples go for at
   least two cubes; and the share of samples that go for a covered cube (one with another on top)
-  or for none.
+  or for none, overall and split by where the gripper starts: at home (an episode's first pick,
+  where only the cubes can tell it where to go) or above the cube it just put down.
 * **Unconditional execution success**: every sample is executed from its state in C MuJoCo (the
   plan's first ``n_action_steps`` actions, the steering benchmark's CS rule,
   :func:`envs.block_stacking.metrics.pick_success`): it succeeds if the gripper then holds the
@@ -38,6 +39,7 @@ from benchmarks.plots import pyplot
 from benchmarks.runner import CI_COMPILER_OPTIONS, Program, device_info, load_policies, tiny_policies, write_text
 from benchmarks.stats import wilson_interval
 from envs.block_stacking import metrics
+from envs.block_stacking.scene import GRIPPER_HOME
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.trials import clear_blocks, synthesize_trials
 
@@ -71,6 +73,15 @@ def _rate(x: np.ndarray) -> dict:
     x = np.asarray(x, bool).ravel()
     lo, hi = wilson_interval(int(x.sum()), x.size)
     return {"rate": float(x.mean()), "ci95": [lo, hi], "n": int(x.size)}
+
+
+def _share(counts: np.ndarray, batch: int):
+    """Share of ``batch``-sample states' samples counted, or None for no states."""
+    return float(counts.sum() / (counts.size * batch)) if counts.size else None
+
+
+def _fmt(x) -> str:
+    return "-" if x is None else f"{x:.3f}"
 
 
 def plot_samples(trials, samples: np.ndarray, target: np.ndarray, path: Path, n_show: int = 6) -> None:
@@ -124,6 +135,7 @@ def main(argv=None) -> dict:
     success = metrics.pick_success(rep_states, rec["qpos"][:, -1], rec["held"][:, -1],
                                    target.reshape(-1)).reshape(n, b)
     picked = (rec["held"][:, -1] >= 0).reshape(n, b)
+    home = np.all(np.abs(states[:, :3] - np.asarray(GRIPPER_HOME, np.float32)) < 1e-6, axis=1)   # (N,)
     t_exec = time.perf_counter()
 
     results = {
@@ -133,6 +145,9 @@ def main(argv=None) -> dict:
         "distinct_histogram": {str(k): int((cov["distinct"] == k).sum()) for k in range(5)},
         "covered_cube_share": float(cov["covered"].sum() / (n * b)),
         "no_cube_share": float(cov["none"].sum() / (n * b)),
+        "no_cube_share_from_home": _share(cov["none"][home], b),
+        "no_cube_share_after_a_move": _share(cov["none"][~home], b),
+        "states_from_home": int(home.sum()),
         "success_all_samples": _rate(success),
         "success_first_sample": _rate(success[:, 0]),
         "holds_a_cube": _rate(picked),
@@ -146,7 +161,10 @@ def main(argv=None) -> dict:
              f"| Distinct cubes per state (mean; clear cubes {results['mean_clear_cubes']:.2f}) | "
              f"{results['mean_distinct_cubes']:.2f} | - |",
              f"| Samples going for a covered cube | {results['covered_cube_share']:.3f} | - |",
-             f"| Samples going for no cube | {results['no_cube_share']:.3f} | - |"]
+             f"| Samples going for no cube | {results['no_cube_share']:.3f} | - |",
+             f"| ... from home ({results['states_from_home']} states) | {_fmt(results['no_cube_share_from_home'])} | - |",
+             f"| ... after a move ({n - results['states_from_home']} states) | "
+             f"{_fmt(results['no_cube_share_after_a_move'])} | - |"]
     for key, label in (("success_all_samples", "Execution succeeds (every sample)"),
                        ("success_first_sample", "Execution succeeds (first sample per state)"),
                        ("holds_a_cube", "Gripper holds a cube afterwards (every sample)")):

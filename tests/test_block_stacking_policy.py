@@ -37,6 +37,11 @@ def test_report_end_to_end_tiny(tmp_path):
         assert 0.0 <= lo <= r[key]["rate"] <= hi <= 1.0
     assert r["success_all_samples"]["n"] == 12 and r["success_first_sample"]["n"] == 3
     assert 0.0 <= r["covered_cube_share"] + r["no_cube_share"] <= 1.0
+    # The split by where the gripper starts adds back up to the overall share.
+    n_home = r["states_from_home"]
+    parts = [(r["no_cube_share_from_home"], n_home), (r["no_cube_share_after_a_move"], 3 - n_home)]
+    assert all((x is None) == (k == 0) for x, k in parts)
+    assert abs(sum((x or 0.0) * k for x, k in parts) / 3 - r["no_cube_share"]) < 1e-9
     assert json.loads((out / "policy.json").read_text())["results"] == r
     assert "Execution succeeds" in (out / "policy.md").read_text()
     assert (out / "samples.png").read_bytes()[:4] == b"\x89PNG"
