@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
-# Fine-tunes the block-stacking DP on one GPU: regenerates the demonstrations (the same seed as
-# scripts/train_block_stacking.sh, so the same 4096 episodes), then continues training from
-# INIT's weights and statistics with a fresh warm-up and a cosine from LR to 0 over STEPS steps,
-# and exports the result.
+# Fine-tunes the block-stacking DP on one GPU: regenerates the demonstrations (seed 0, as
+# scripts/train_block_stacking.sh: EPISODES of them), then continues training from INIT's weights
+# and statistics with a fresh warm-up and a cosine from LR to 0 over STEPS steps, and exports the
+# result. The trainer reads the demonstrations through envs.block_stacking.demos.training_arrays:
+# the cubes' centres, and decision windows drawn DECISION_WEIGHT times as often as the others.
 #
 #   bash scripts/finetune_block_stacking.sh OUT INIT
 #
-# The first run (train_block_stacking.sh) was stopped by its wall-clock budget at step 74.5 k
-# with its cosine (over 200 k steps) still at 7e-5; this anneals it. Sized for one NVIDIA H100 or
-# H200 within a 10-minute limit: about 40 s of demonstrations, then STEPS at ~290 steps/s.
+# INIT must observe what training_arrays gives (the cubes' centres: fold a DP that observes their
+# quaternions first, scripts/fold_block_stacking_inputs.py). Sized for one NVIDIA H100 or H200
+# within a 10-minute limit: about 40 s per 4096 episodes of demonstrations, then STEPS at
+# ~290 steps/s.
 set -euo pipefail
 
 if [ $# -ne 2 ]; then

@@ -10,7 +10,11 @@
 #    30 action steps: a plan from a move's start reaches the grasp at step 24; 1.22 M parameters,
 #    2.45 MB in float16) for TRAIN_SECONDS of wall clock (python -m itps_jax.train --max-seconds),
 #    observing the gripper and the cubes' centres (envs.block_stacking.scene.policy_inputs; the
-#    shipped DP, trained before that rule, also observes their quaternions).
+#    shipped DP, trained before that rule, also observes their quaternions), with windows that
+#    start at a decision frame drawn 3 times as often (envs.block_stacking.demos.training_arrays)
+#    and a peak learning rate LR (default 1e-3: trained to reach one observed cube from home on
+#    the 2-core CPU, this U-Net's plans ended 10.6 cm from it after 1.5 k steps x 64 at 1e-4,
+#    and 7 mm from it after 3 k steps at 1e-3; loss at step 1.5 k 0.053 and 0.012).
 # 3. Exports it to OUT/block_stacking_dp (config.json + model.safetensors, float16), copies the
 #    loss log to OUT/loss.jsonl and checks the weights' size.
 #
@@ -37,6 +41,7 @@ SEED=${SEED:-0}
 TRAIN_SECONDS=${TRAIN_SECONDS:-300}
 STEPS=${STEPS:-200000}
 BATCH=${BATCH:-256}
+LR=${LR:-1e-3}
 DOWN_DIMS=${DOWN_DIMS:-32,64,128}
 STEP_EMBED=${STEP_EMBED:-64}
 N_GROUPS=${N_GROUPS:-8}
@@ -54,7 +59,7 @@ stamp "2/3 training: DP $DOWN_DIMS, horizon $HORIZON, for at most $TRAIN_SECONDS
 # shellcheck disable=SC2086  # EXTRA holds extra flags, split on purpose
 timeout $(( TRAIN_SECONDS + 150 )) python -m itps_jax.train --policy dp --scene block_stacking \
   --data "$OUT/demos.npz" --out "$OUT/run" --overwrite --seed "$SEED" \
-  --steps "$STEPS" --batch "$BATCH" --max-seconds "$TRAIN_SECONDS" --log-every 100 --ckpt-every 5000 \
+  --steps "$STEPS" --batch "$BATCH" --lr "$LR" --max-seconds "$TRAIN_SECONDS" --log-every 100 --ckpt-every 5000 \
   --down-dims "$DOWN_DIMS" --step-embed "$STEP_EMBED" --kernel 5 --n-groups "$N_GROUPS" \
   --horizon "$HORIZON" --n-obs-steps 2 --n-action-steps "$N_ACTION_STEPS" --num-inference-steps 10 \
   --no-progress $EXTRA
