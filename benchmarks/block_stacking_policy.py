@@ -11,6 +11,10 @@ the shipped trials), the policy draws ``--batch`` unconditional samples (RS, 10 
   least two cubes; and the share of samples that go for a covered cube (one with another on top)
   or for none, overall and split by where the gripper starts: at home (an episode's first pick,
   where only the cubes can tell it where to go) or above the cube it just put down.
+* **Does it read the cubes?** (:func:`layout_reliance`) How far each sample's close point is
+  from the nearest cube of its own state, beside how far it is from the nearest cube of another
+  state's layout: a policy that ignores where the cubes are lands as near the other layout's
+  cubes as its own.
 * **Unconditional execution success**: every sample is executed from its state in C MuJoCo (the
   plan's first ``n_action_steps`` actions, the steering benchmark's CS rule,
   :func:`envs.block_stacking.metrics.pick_success`): it succeeds if the gripper then holds the
@@ -43,7 +47,7 @@ from envs.block_stacking.scene import GRIPPER_HOME
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.trials import clear_blocks, synthesize_trials
 
-__all__ = ["STATE_SEED_OFFSET", "coverage", "main"]
+__all__ = ["STATE_SEED_OFFSET", "coverage", "layout_reliance", "main"]
 
 #: The report's states are drawn with ``seed + STATE_SEED_OFFSET``, apart from the shipped trials (seed 0).
 STATE_SEED_OFFSET = 1000
@@ -67,6 +71,34 @@ def coverage(target: np.ndarray, block_pos: np.ndarray) -> dict[str, np.ndarray]
     hit_clear = np.take_along_axis(clear, np.maximum(target, 0), axis=1)
     return {"distinct": distinct, "clear": clear.sum(1),
             "covered": ((target >= 0) & ~hit_clear).sum(1), "none": (target < 0).sum(1)}
+
+
+def layout_reliance(samples: np.ndarray, block_pos: np.ndarray) -> dict[str, float] | None:
+    """How much the samples' close points follow their own state's cubes.
+
+    Args:
+        samples: ``(N, B, T, 4)`` actions per state.
+        block_pos: ``(N, K, 3)`` cube centres per state.
+
+    Returns:
+        None for fewer than 2 states, else the median horizontal distance (m) from each close
+        point (:func:`envs.block_stacking.metrics.close_point`) to the nearest cube of its own
+        state (``own_median_m``) and of the next state's layout (``other_median_m``, state
+        ``(n + 1) mod N``), and the shares within :data:`~envs.block_stacking.metrics.TARGET_RADIUS`
+        of one (``own_within_radius``, ``other_within_radius``).
+    """
+    block_pos = np.asarray(block_pos, np.float64)
+    if len(block_pos) < 2:
+        return None
+    point = metrics.close_point(samples)[..., None, :2]                          # (N, B, 1, 2)
+
+    def nearest(layouts):
+        return np.linalg.norm(point - layouts[:, None, :, :2], axis=-1).min(-1)  # (N, B)
+
+    own, other = nearest(block_pos), nearest(np.roll(block_pos, -1, axis=0))
+    return {"own_median_m": float(np.median(own)), "other_median_m": float(np.median(other)),
+            "own_within_radius": float((own <= metrics.TARGET_RADIUS).mean()),
+            "other_within_radius": float((other <= metrics.TARGET_RADIUS).mean())}
 
 
 def _rate(x: np.ndarray) -> dict:
@@ -148,6 +180,8 @@ def main(argv=None) -> dict:
         "no_cube_share_from_home": _share(cov["none"][home], b),
         "no_cube_share_after_a_move": _share(cov["none"][~home], b),
         "states_from_home": int(home.sum()),
+        "layout_reliance": layout_reliance(samples, blocks),
+        "layout_reliance_from_home": layout_reliance(samples[home], blocks[home]),
         "success_all_samples": _rate(success),
         "success_first_sample": _rate(success[:, 0]),
         "holds_a_cube": _rate(picked),
@@ -170,6 +204,11 @@ def main(argv=None) -> dict:
                        ("holds_a_cube", "Gripper holds a cube afterwards (every sample)")):
         r = results[key]
         lines.append(f"| {label} | {r['rate']:.3f} | [{r['ci95'][0]:.3f}, {r['ci95'][1]:.3f}] |")
+    for key, label in (("layout_reliance", "all states"), ("layout_reliance_from_home", "from home")):
+        rel = results[key]
+        if rel is not None:
+            lines.append(f"| Close point to the nearest cube, {label}: own layout / another state's (median, m) | "
+                         f"{rel['own_median_m']:.3f} / {rel['other_median_m']:.3f} | - |")
     hist = ", ".join(f"{k}: {v}" for k, v in results["distinct_histogram"].items())
     lines += ["", f"States by distinct cubes their samples go for: {hist}."]
     table = "\n".join(lines) + "\n"

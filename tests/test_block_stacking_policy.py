@@ -26,6 +26,26 @@ def test_coverage_counts_distinct_clear_covered_and_none():
     np.testing.assert_array_equal(cov["none"], [1, 0])
 
 
+def test_layout_reliance_tells_reading_the_cubes_from_ignoring_them():
+    rng = np.random.default_rng(0)
+    blocks = np.concatenate([rng.uniform(-0.15, 0.15, (5, 4, 2)), np.full((5, 4, 1), 0.025)], -1)
+    # A policy that closes on its own state's cubes, and one that closes at the same spots
+    # whatever the layout.
+    reads = np.zeros((5, 8, 6, 4))
+    reads[..., 3:, 3] = 1.0
+    reads[..., :3] = blocks[:, np.arange(8) % 4][:, :, None, :]
+    ignores = reads.copy()
+    ignores[..., :3] = blocks[0, np.arange(8) % 4][None, :, None, :]
+    r = bp.layout_reliance(reads, blocks)
+    assert r["own_median_m"] == 0.0 and r["own_within_radius"] == 1.0
+    assert r["other_median_m"] > 0.01 and r["other_within_radius"] < 1.0
+    i = bp.layout_reliance(ignores, blocks)
+    # Ignoring the layout, a sample is as near its own cubes as another state's: only state 0's
+    # samples are on their own cubes, and only state 4's on the next layout's (state 0's).
+    assert i["own_within_radius"] == i["other_within_radius"] == 0.2
+    assert bp.layout_reliance(reads[:1], blocks[:1]) is None
+
+
 def test_report_end_to_end_tiny(tmp_path):
     out = tmp_path / "pol"
     report = bp.main(["--tiny", "--n-states", "3", "--batch", "4", "--out", str(out)])
@@ -42,6 +62,7 @@ def test_report_end_to_end_tiny(tmp_path):
     parts = [(r["no_cube_share_from_home"], n_home), (r["no_cube_share_after_a_move"], 3 - n_home)]
     assert all((x is None) == (k == 0) for x, k in parts)
     assert abs(sum((x or 0.0) * k for x, k in parts) / 3 - r["no_cube_share"]) < 1e-9
+    assert set(r["layout_reliance"]) == {"own_median_m", "other_median_m", "own_within_radius", "other_within_radius"}
     assert json.loads((out / "policy.json").read_text())["results"] == r
     assert "Execution succeeds" in (out / "policy.md").read_text()
     assert (out / "samples.png").read_bytes()[:4] == b"\x89PNG"

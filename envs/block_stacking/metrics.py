@@ -40,6 +40,7 @@ __all__ = [
     "TARGET_RADIUS",
     "UPRIGHT_COS",
     "aligned",
+    "close_point",
     "closest_sample",
     "collision_rate",
     "outcome_rates",
@@ -94,6 +95,18 @@ def closest_sample(l2: np.ndarray) -> np.ndarray:
     return np.argmin(l2, axis=-1)
 
 
+def close_point(samples: np.ndarray) -> np.ndarray:
+    """Where each sample first closes the gripper (its last point if it never does): ``(..., 3)``.
+
+    Args:
+        samples: ``(..., T, 4)`` actions (xyz target, grip > 0.5 closes).
+    """
+    samples = np.asarray(samples, np.float64)
+    closes = samples[..., 3] > 0.5
+    first = np.where(closes.any(-1), closes.argmax(-1), samples.shape[-2] - 1)
+    return np.take_along_axis(samples[..., :3], first[..., None, None], axis=-2)[..., 0, :]
+
+
 def targeted_block(samples: np.ndarray, block_pos: np.ndarray) -> np.ndarray:
     """The cube each sample goes for (see the module docstring): ``(..., B)`` int, -1 for none.
 
@@ -101,10 +114,7 @@ def targeted_block(samples: np.ndarray, block_pos: np.ndarray) -> np.ndarray:
         samples: ``(..., B, T, 4)`` actions (xyz target, grip > 0.5 closes).
         block_pos: ``(..., K, 3)`` cube centres (one layout per leading index).
     """
-    samples = np.asarray(samples, np.float64)
-    closes = samples[..., 3] > 0.5
-    first = np.where(closes.any(-1), closes.argmax(-1), samples.shape[-2] - 1)
-    point = np.take_along_axis(samples[..., :3], first[..., None, None], axis=-2)[..., 0, :]
+    point = close_point(samples)
     blocks = np.asarray(block_pos, np.float64)[..., None, :, :]            # (..., 1, K, 3)
     dxy = np.linalg.norm(point[..., None, :2] - blocks[..., :2], axis=-1)   # (..., B, K)
     dz = np.abs(point[..., None, 2] - blocks[..., 2])
