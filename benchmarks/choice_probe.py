@@ -1,0 +1,153 @@
+"""Can a diffusion policy learn to choose among the objects it observes? A synthetic probe.
+
+The block-stacking DP must pick one of several cubes from rest and reach it, reading the cubes'
+positions from its observation. This probe isolates that skill from everything else in the
+scene: every episode starts with the gripper at rest above the table, ``--cubes`` points are
+drawn uniformly on the table, one of them (uniformly) is the goal, and the demonstrated action
+is a minimum-jerk reach from the gripper to it. The policy observes the gripper (4 values) and
+the points (3 per point, as the block-stacking DP observes the cubes' centres).
+
+After training (the library's trainer, the block-stacking DP's U-Net unless told otherwise), the
+policy samples ``--batch`` plans from each of ``--n-states`` new layouts. The probe reports the
+share of plans ending within :data:`RADIUS` of a point (``hit``), beside the share a plan that
+ignores the layout would get (``chance``: uniform end points, Monte Carlo), the mean distance
+from each plan's end to the nearest point, and how many distinct points a state's plans reach.
+
+With one point the task is a regression; with several the policy must also choose, which is
+what the block-stacking DP did not learn (``docs/block_stacking.md``).
+
+Usage::
+
+    python -m benchmarks.choice_probe --cubes 4 --steps 3000 --lr 1e-3 [--prediction-type sample]
+        [--out results/choice_probe]
+
+Writes ``probe.json`` (the measures, the device, the training command's settings) to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import itps_jax
+from benchmarks.runner import device_info, write_text
+from itps_jax.train import build_parser, config_from_args, train
+
+__all__ = ["HOME", "RADIUS", "chance_hit", "evaluate", "make_dataset", "main"]
+
+#: Where every episode starts (m): above the table's centre, as the block-stacking gripper.
+HOME = (0.0, 0.0, 0.25)
+#: Half the side (m) of the square the points are drawn in, and their height.
+_HALF, _Z = 0.18, 0.025
+#: A plan "reaches" a point when it ends within this horizontal distance (m) of it.
+RADIUS = 0.03
+_HORIZON = 32
+
+
+def _layouts(rng: np.random.Generator, n: int, cubes: int) -> np.ndarray:
+    xy = rng.uniform(-_HALF, _HALF, (n, cubes, 2))
+    return np.concatenate([xy, np.full((n, cubes, 1), _Z)], -1)
+
+
+def make_dataset(cubes: int, episodes: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """The trainer's arrays: ``episodes`` episodes of ``_HORIZON + 2`` frames each.
+
+    Each episode holds the gripper at :data:`HOME` (state: xyz and an open grip), a layout of
+    ``cubes`` points (environment state) and a minimum-jerk reach to one of them (action: xyz
+    and grip 0), held at the goal after ``_HORIZON`` steps.
+    """
+    if cubes < 1 or episodes < 1:
+        raise ValueError(f"cubes and episodes must be at least 1, got {cubes} and {episodes}")
+    rng = np.random.default_rng(seed)
+    length = _HORIZON + 2
+    s = np.linspace(0.0, 1.0, _HORIZON)
+    profile = np.concatenate([10 * s**3 - 15 * s**4 + 6 * s**5, np.ones(length - _HORIZON)])
+    layouts = _layouts(rng, episodes, cubes)                                     # (E, K, 3)
+    goal = layouts[np.arange(episodes), rng.integers(0, cubes, episodes)]       # (E, 3)
+    home = np.asarray(HOME)
+    path = home + (goal - home)[:, None, :] * profile[None, :, None]            # (E, L, 3)
+    n = episodes * length
+    return {
+        "observation.state": np.tile(np.r_[home, 0.0], (n, 1)).astype(np.float32),
+        "observation.environment_state": np.repeat(layouts.reshape(episodes, -1), length, 0).astype(np.float32),
+        "action": np.concatenate([path, np.zeros((episodes, length, 1))], -1).reshape(n, 4).astype(np.float32),
+        "episode_ends": np.arange(1, episodes + 1, dtype=np.int64) * length,
+    }
+
+
+def chance_hit(cubes: int, n: int = 200_000, seed: int = 0) -> float:
+    """Share of uniform end points within :data:`RADIUS` of a random layout's nearest point."""
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-_HALF, _HALF, (n, 1, 2))
+    d = np.linalg.norm(pts - _layouts(rng, n, cubes)[..., :2], axis=-1).min(-1)
+    return float((d <= RADIUS).mean())
+
+
+def evaluate(policy, cubes: int, n_states: int, batch: int, seed: int = 1) -> dict:
+    """The probe's measures for ``policy`` on ``n_states`` new layouts (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    state = np.tile(np.r_[np.asarray(HOME), 0.0], (policy.config.n_obs_steps, 1)).astype(np.float32)
+    hit, dist, distinct = [], [], []
+    for i, layout in enumerate(_layouts(rng, n_states, cubes)):
+        obs = {"observation.state": state,
+               "observation.environment_state": np.tile(layout.reshape(-1), (policy.config.n_obs_steps, 1)).astype(np.float32)}
+        plans = np.asarray(itps_jax.steer(policy, None, "rs", obs=obs, key=jax.random.key(seed * 100_003 + i),
+                                          batch_size=batch).actions)
+        d = np.linalg.norm(plans[:, -1, None, :2] - layout[None, :, :2], axis=-1)   # (B, K)
+        near = d.min(1) <= RADIUS
+        hit.append(near.mean())
+        dist.append(d.min(1).mean())
+        distinct.append(len(set(d.argmin(1)[near].tolist())))
+    return {"hit": float(np.mean(hit)), "chance": chance_hit(cubes), "mean_end_distance_m": float(np.mean(dist)),
+            "distinct_points_reached": float(np.mean(distinct))}
+
+
+def main(argv=None) -> dict:
+    """CLI entry point; returns what it writes to ``probe.json``."""
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.choice_probe", description=__doc__.splitlines()[0])
+    ap.add_argument("--cubes", type=int, default=4)
+    ap.add_argument("--episodes", type=int, default=2048)
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--batch", type=int, default=64, help="training batch")
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--prediction-type", choices=("epsilon", "sample"), default="epsilon")
+    ap.add_argument("--down-dims", default="32,64,128")
+    ap.add_argument("--step-embed", type=int, default=64)
+    ap.add_argument("--n-groups", type=int, default=8)
+    ap.add_argument("--n-states", type=int, default=12)
+    ap.add_argument("--samples", type=int, default=32, help="plans per evaluation state")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=Path("results/choice_probe"))
+    ap.add_argument("--fast-compile", action="store_true", help=argparse.SUPPRESS)  # CI
+    args = ap.parse_args(argv)
+
+    t0 = time.perf_counter()
+    data = make_dataset(args.cubes, args.episodes, args.seed)
+    train_argv = ["--policy", "dp", "--data", "(in memory)", "--out", str(args.out / "run"), "--overwrite", "--seed", str(args.seed),
+                  "--steps", str(args.steps), "--batch", str(args.batch), "--lr", str(args.lr),
+                  "--log-every", str(max(1, args.steps // 10)), "--ckpt-every", str(10 * args.steps), "--no-progress",
+                  "--down-dims", args.down_dims, "--step-embed", str(args.step_embed), "--kernel", "5",
+                  "--n-groups", str(args.n_groups), "--horizon", str(_HORIZON), "--n-obs-steps", "2",
+                  "--n-action-steps", "30", "--num-inference-steps", "10"] + (["--fast-compile"] if args.fast_compile else [])
+    cfg = config_from_args(build_parser().parse_args(train_argv), data)
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, prediction_type=args.prediction_type))
+    policy = train(cfg, data, args.out / "run")
+    t_train = time.perf_counter() - t0
+    log = [json.loads(line) for line in (args.out / "run" / "log.jsonl").read_text().splitlines()]
+    report = {**device_info(), "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+              "final_loss": log[-1]["loss"], "train_s": round(t_train, 1),
+              "results": evaluate(policy, args.cubes, args.n_states, args.samples, args.seed + 1)}
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_text(args.out / "probe.json", json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report["results"]))
+    return report
+
+
+if __name__ == "__main__":
+    main()
