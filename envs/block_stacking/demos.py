@@ -199,9 +199,10 @@ def training_arrays(data: dict[str, np.ndarray], env_dim: int = CUBE_CENTRE_DIMS
 
     Windows that start at a decision frame (:func:`decision_frames`) are drawn
     ``decision_weight`` times as often as the others (the dataset's ``sample_weight``). Drawn
-    uniformly, a policy learns to continue its own motion, which most frames reward, and
-    barely learns to choose a cube from rest: the first shipped DP, trained so, went for no cube
-    from 90% of its demonstrations' starting states.
+    uniformly, a policy is rewarded mostly for continuing its own motion, and the first shipped
+    DP, trained so, went for no cube from 90% of its demonstrations' starting states. The
+    weighting spends more of each batch on the choice; on its own it did not teach the choice in
+    a short CPU fine-tune (``docs/block_stacking.md``).
 
     Args:
         data: :func:`generate_demos` / :func:`load_demos` output; ``observations`` (N, 32),

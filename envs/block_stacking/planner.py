@@ -37,6 +37,7 @@ import numpy as np
 from envs.block_stacking.scene import CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS, WORKSPACE
 
 __all__ = [
+    "DECISION_LEAD",
     "MIN_SEPARATION",
     "MOVE_SEGMENTS",
     "MOVE_STEPS",
