@@ -27,7 +27,6 @@ Writes ``probe.json`` (the measures, the device, the training command's settings
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 from pathlib import Path
@@ -37,16 +36,19 @@ import numpy as np
 
 import itps_jax
 from benchmarks.runner import device_info, write_text
-from itps_jax.train import build_parser, config_from_args, train
+from envs.block_stacking.metrics import TARGET_RADIUS
+from envs.block_stacking.scene import GRIPPER_HOME
+from itps_jax.train import TrainConfig, dp_config, fit_to_data, train
 
 __all__ = ["HOME", "RADIUS", "chance_hit", "evaluate", "make_dataset", "main"]
 
-#: Where every episode starts (m): above the table's centre, as the block-stacking gripper.
-HOME = (0.0, 0.0, 0.25)
+#: Where every episode starts (m): the block-stacking gripper's home, above the table's centre.
+HOME = GRIPPER_HOME
 #: Half the side (m) of the square the points are drawn in, and their height.
 _HALF, _Z = 0.18, 0.025
-#: A plan "reaches" a point when it ends within this horizontal distance (m) of it.
-RADIUS = 0.03
+#: A plan "reaches" a point when it ends within this horizontal distance (m) of it: the radius
+#: within which the block-stacking metrics count a cube as targeted.
+RADIUS = TARGET_RADIUS
 _HORIZON = 32
 
 
@@ -129,14 +131,12 @@ def main(argv=None) -> dict:
 
     t0 = time.perf_counter()
     data = make_dataset(args.cubes, args.episodes, args.seed)
-    train_argv = ["--policy", "dp", "--data", "(in memory)", "--out", str(args.out / "run"), "--overwrite", "--seed", str(args.seed),
-                  "--steps", str(args.steps), "--batch", str(args.batch), "--lr", str(args.lr),
-                  "--log-every", str(max(1, args.steps // 10)), "--ckpt-every", str(10 * args.steps), "--no-progress",
-                  "--down-dims", args.down_dims, "--step-embed", str(args.step_embed), "--kernel", "5",
-                  "--n-groups", str(args.n_groups), "--horizon", str(_HORIZON), "--n-obs-steps", "2",
-                  "--n-action-steps", "30", "--num-inference-steps", "10"] + (["--fast-compile"] if args.fast_compile else [])
-    cfg = config_from_args(build_parser().parse_args(train_argv), data)
-    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, prediction_type=args.prediction_type))
+    dp = dp_config(down_dims=tuple(int(d) for d in args.down_dims.split(",")), diffusion_step_embed_dim=args.step_embed,
+                   kernel_size=5, n_groups=args.n_groups, horizon=_HORIZON, n_obs_steps=2, n_action_steps=30,
+                   num_inference_steps=10, prediction_type=args.prediction_type)
+    cfg = TrainConfig(policy=fit_to_data(dp, data), steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
+                      log_every=max(1, args.steps // 10), ckpt_every=10 * args.steps, overwrite=True, progress=False,
+                      fast_compile=args.fast_compile)
     policy = train(cfg, data, args.out / "run")
     t_train = time.perf_counter() - t0
     log = [json.loads(line) for line in (args.out / "run" / "log.jsonl").read_text().splitlines()]
