@@ -184,8 +184,8 @@ def decision_frames(episode_ends: np.ndarray) -> np.ndarray:
     if np.any(lengths % MOVE_STEPS):
         raise ValueError(f"block-stacking episodes are whole moves of {MOVE_STEPS} steps; got lengths "
                          f"{sorted(set(lengths.tolist()))[:5]}")
-    phase = np.concatenate([np.arange(n) % MOVE_STEPS for n in lengths])
-    return decision_phases()[phase]
+    begins = np.repeat(ends - lengths, lengths)                 # each frame's episode start
+    return decision_phases()[(np.arange(ends[-1]) - begins) % MOVE_STEPS]
 
 
 def training_arrays(data: dict[str, np.ndarray], env_dim: int = CUBE_CENTRE_DIMS,
