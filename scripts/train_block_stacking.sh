@@ -20,6 +20,8 @@
 #
 # Sized for one NVIDIA H100 with a 10-minute limit: every step runs under its own `timeout`,
 # 240 s + (TRAIN_SECONDS + 150) s + a few seconds in all (about 8.5 minutes at the default 300 s).
+# PREDICTION=sample trains the U-Net to predict the clean plan instead of the noise; DEMOS=FILE
+# reuses demonstrations made already with the same EPISODES and SEED (several runs on one GPU).
 # Every size is an environment variable, so the same script runs a CPU smoke test, e.g.
 #
 #   EPISODES=8 GEN_BATCH=8 ENGINE=c STEPS=3 TRAIN_SECONDS=60 BATCH=8 DOWN_DIMS=8,16 HORIZON=16 \
@@ -48,12 +50,19 @@ N_GROUPS=${N_GROUPS:-8}
 HORIZON=${HORIZON:-32}
 N_ACTION_STEPS=${N_ACTION_STEPS:-30}
 MAX_BYTES=${MAX_BYTES:-2500000}
+PREDICTION=${PREDICTION:-epsilon}
+DEMOS=${DEMOS:-}
 EXTRA=${EXTRA:-}
 
 mkdir -p "$OUT"
 # shellcheck source=scripts/block_stacking_common.sh
 source scripts/block_stacking_common.sh
-make_demos "$OUT" "$SEED"
+if [ -n "$DEMOS" ]; then  # the same EPISODES and SEED made already (several runs share one file)
+  stamp "1/3 demonstrations: reusing $DEMOS"
+  cp "$DEMOS" "$OUT/demos.npz"
+else
+  make_demos "$OUT" "$SEED"
+fi
 
 stamp "2/3 training: DP $DOWN_DIMS, horizon $HORIZON, for at most $TRAIN_SECONDS s / $STEPS steps"
 # shellcheck disable=SC2086  # EXTRA holds extra flags, split on purpose
@@ -62,7 +71,7 @@ timeout $(( TRAIN_SECONDS + 150 )) python -m itps_jax.train --policy dp --scene 
   --steps "$STEPS" --batch "$BATCH" --lr "$LR" --max-seconds "$TRAIN_SECONDS" --log-every 100 --ckpt-every 5000 \
   --down-dims "$DOWN_DIMS" --step-embed "$STEP_EMBED" --kernel 5 --n-groups "$N_GROUPS" \
   --horizon "$HORIZON" --n-obs-steps 2 --n-action-steps "$N_ACTION_STEPS" --num-inference-steps 10 \
-  --no-progress $EXTRA
+  --prediction-type "$PREDICTION" --no-progress $EXTRA
 
 stamp "3/3 export to $OUT/block_stacking_dp"
 rm -rf "$OUT/block_stacking_dp.tmp"

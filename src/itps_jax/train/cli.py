@@ -89,6 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--n-obs-steps", type=int, default=2)
     dp.add_argument("--n-action-steps", type=int, default=None, help="DP 63, ACT = --chunk")
     dp.add_argument("--num-inference-steps", type=int, default=10)
+    dp.add_argument("--prediction-type", choices=("epsilon", "sample"), default="epsilon",
+                    help="what the U-Net predicts: the noise (the ITPS and LeRobot default) or the clean plan")
     act = p.add_argument_group("ACT")
     act.add_argument("--dim-model", type=int, default=512)
     act.add_argument("--n-heads", type=int, default=8)
@@ -114,7 +116,7 @@ def config_from_args(args: argparse.Namespace, data: Optional[Mapping[str, np.nd
             down_dims=args.down_dims, diffusion_step_embed_dim=args.step_embed, kernel_size=args.kernel,
             n_groups=args.n_groups, horizon=args.horizon, n_obs_steps=args.n_obs_steps,
             n_action_steps=63 if args.n_action_steps is None else args.n_action_steps,
-            num_inference_steps=args.num_inference_steps)
+            num_inference_steps=args.num_inference_steps, prediction_type=args.prediction_type)
     else:
         policy = act_config(
             chunk_size=args.chunk, n_action_steps=args.n_action_steps, dim_model=args.dim_model,
