@@ -253,3 +253,36 @@ def test_the_sampler_diagnostics_are_returned(dp_policy):
     assert np.all(np.asarray(out.info.finite))
     # the alignment cost of the entering sample falls as SS denoises toward the sketch
     assert float(out.info.step_cost[-1].mean()) < float(out.info.step_cost[0].mean())
+
+
+def test_a_clean_sample_policy_is_steered_through_its_implied_noise(dp_policy):
+    # A U-Net that predicts the clean plan: the denoiser hands the samplers the ε it implies,
+    # so guidance, added to ε, pulls toward the sketch as it does for an ε-network.
+    import dataclasses
+
+    from itps_jax import schedules as sch
+
+    x0_cfg = dataclasses.replace(dp_policy.config, prediction_type="sample")
+    x0_pol = dataclasses.replace(dp_policy, config=x0_cfg)
+    cond = x0_pol.global_cond(x0_pol.normalize_obs({k: jnp.asarray(START)[None] for k in KEYS}))
+    x = jax.random.normal(jax.random.key(7), (1, 64, 2))
+    raw = dp_policy.denoiser(cond)(x, 40)  # the same weights' output, read as is
+    a = sch.make_schedule(100).alphas_cumprod[40]
+    np.testing.assert_allclose(x0_pol.denoiser(cond)(x, 40), (x - np.sqrt(a) * raw) / np.sqrt(1 - a),
+                               rtol=1e-4, atol=1e-4)
+    assert x0_pol.schedule.prediction_type == "epsilon"
+    # Guidance is added to ε, so one guided step's clean estimate moves down the cost (adding
+    # the gradient to the clean plan itself would move it up).
+    from itps_jax.samplers import guided_eps
+
+    def linear(tau):
+        return tau.sum(axis=(1, 2))
+
+    split = x0_pol.denoiser(cond)
+    for beta, sign in ((0.0, 0), (5.0, -1)):
+        e, _ = guided_eps(split.eps, linear if beta else None, x, split.condition(40), beta)
+        est = sch.predict_x0(dataclasses.replace(x0_pol.schedule, clip_sample=False), e, x, 40)[0]
+        if not beta:
+            base = float(linear(est)[0])
+        else:
+            assert np.sign(float(linear(est)[0]) - base) == sign

@@ -1,6 +1,7 @@
 """The diffusion policy: a frozen ε-network, its schedule and its normalisation statistics.
 
-The network predicts ε(x, t, cond) and nothing else; sampling lives in
+The network predicts ε(x, t, cond) (or the clean plan, which the policy turns into ε, so the
+samplers see ε either way) and nothing else; sampling lives in
 :mod:`itps_jax.samplers`. The policy is a pytree whose parameters and statistics are traced leaves
 and whose config is static, so it passes through ``jax.jit`` as an ordinary argument.
 """
@@ -64,10 +65,19 @@ class DiffusionPolicy(NormalizedIO):
 
     @property
     def schedule(self) -> sch.Schedule:
+        """The noise schedule of the ε that :meth:`denoiser` returns (always ε-typed).
+
+        A U-Net trained to predict the clean plan (``prediction_type="sample"``) has its output
+        turned into ε in :meth:`denoiser`, so guidance, which adds cost gradients to ε, and the
+        stochastic sampler's score mean the same for both kinds of policy.
+        """
+        return self._schedule("epsilon")
+
+    def _schedule(self, prediction_type: str) -> sch.Schedule:
         c = self.config
         return sch.make_schedule(
             c.num_train_timesteps, c.beta_schedule, c.beta_start, c.beta_end,
-            c.prediction_type, c.clip_sample, c.clip_sample_range,
+            prediction_type, c.clip_sample, c.clip_sample_range,
         )
 
     @property
@@ -98,7 +108,18 @@ class DiffusionPolicy(NormalizedIO):
         def eps(x, films):
             return unet.apply(params, x, films=films)
 
-        return StepConditioned(condition, eps)
+        if self.config.prediction_type == "epsilon":
+            return StepConditioned(condition, eps)
+        clean = self._schedule(self.config.prediction_type)
+
+        def condition_at(t):  # the conversion to ε needs t itself
+            return condition(t), t
+
+        def eps_from_clean(x, films_t):
+            films, t = films_t
+            return sch.predict_x0(clean, unet.apply(params, x, films=films), x, t)[1].astype(x.dtype)
+
+        return StepConditioned(condition_at, eps_from_clean)
 
     def action_slice(self, plan: jax.Array) -> jax.Array:
         """The executed actions: steps ``n_obs_steps − 1 … n_obs_steps − 2 + n_action_steps``."""
