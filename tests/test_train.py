@@ -387,3 +387,12 @@ def test_init_from_starts_at_the_given_weights(dp_runs, tmp_path):
     other = dp_config(down_dims=(16, 64), diffusion_step_embed_dim=16, horizon=16, n_action_steps=15)
     with pytest.raises(ValueError, match="down_dims"):
         train(_dp_cfg(policy=other, init_from=start), dp_runs["data"], tmp_path / "bad")
+
+
+def test_the_command_line_sets_what_the_unet_predicts():
+    argv = ["--policy", "dp", "--data", "d.npz", "--out", "o"]
+    assert config_from_args(build_parser().parse_args(argv)).policy.prediction_type == "epsilon"
+    clean = config_from_args(build_parser().parse_args(argv + ["--prediction-type", "sample"]))
+    assert clean.policy.prediction_type == "sample"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(argv + ["--prediction-type", "v_prediction"])
