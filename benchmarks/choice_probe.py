@@ -38,6 +38,7 @@ import itps_jax
 from benchmarks.runner import device_info, write_text
 from envs.block_stacking.metrics import TARGET_RADIUS
 from envs.block_stacking.scene import GRIPPER_HOME
+from itps_jax.schedules import PREDICTION_TYPES
 from itps_jax.train import TrainConfig, dp_config, fit_to_data, train
 
 __all__ = ["HOME", "RADIUS", "chance_hit", "evaluate", "make_dataset", "main"]
@@ -118,7 +119,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch", type=int, default=64, help="training batch")
     ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--prediction-type", choices=("epsilon", "sample"), default="epsilon")
+    ap.add_argument("--prediction-type", choices=PREDICTION_TYPES, default="epsilon")
     ap.add_argument("--down-dims", default="32,64,128")
     ap.add_argument("--step-embed", type=int, default=64)
     ap.add_argument("--n-groups", type=int, default=8)

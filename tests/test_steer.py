@@ -279,10 +279,10 @@ def test_a_clean_sample_policy_is_steered_through_its_implied_noise(dp_policy):
         return tau.sum(axis=(1, 2))
 
     split = x0_pol.denoiser(cond)
-    for beta, sign in ((0.0, 0), (5.0, -1)):
-        e, _ = guided_eps(split.eps, linear if beta else None, x, split.condition(40), beta)
-        est = sch.predict_x0(dataclasses.replace(x0_pol.schedule, clip_sample=False), e, x, 40)[0]
-        if not beta:
-            base = float(linear(est)[0])
-        else:
-            assert np.sign(float(linear(est)[0]) - base) == sign
+    unclipped = dataclasses.replace(x0_pol.schedule, clip_sample=False)
+
+    def estimate_cost(beta, objective):
+        e, _ = guided_eps(split.eps, objective, x, split.condition(40), beta)
+        return float(linear(sch.predict_x0(unclipped, e, x, 40)[0])[0])
+
+    assert np.sign(estimate_cost(5.0, linear) - estimate_cost(0.0, None)) == -1

@@ -21,6 +21,7 @@ import jax
 import numpy as np
 
 from itps_jax.policies.configs import STATE_KEY
+from itps_jax.schedules import PREDICTION_TYPES
 from itps_jax.train.checkpoint import write_atomic
 from itps_jax.train.config import TrainConfig, act_config, dp_config
 from itps_jax.train.data import fit_to_data, load_demos
@@ -89,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--n-obs-steps", type=int, default=2)
     dp.add_argument("--n-action-steps", type=int, default=None, help="DP 63, ACT = --chunk")
     dp.add_argument("--num-inference-steps", type=int, default=10)
-    dp.add_argument("--prediction-type", choices=("epsilon", "sample"), default="epsilon",
+    dp.add_argument("--prediction-type", choices=PREDICTION_TYPES, default="epsilon",
                     help="what the U-Net predicts: the noise (the ITPS and LeRobot default) or the clean plan")
     act = p.add_argument_group("ACT")
     act.add_argument("--dim-model", type=int, default=512)
