@@ -41,3 +41,30 @@ def test_probe_end_to_end_tiny(tmp_path):
     assert 0.0 <= r["hit"] <= 1.0 and 0.0 < r["chance"] < 1.0 and r["mean_end_distance_m"] > 0.0
     assert 0.0 <= r["distinct_points_reached"] <= 2.0
     assert json.loads((tmp_path / "probe.json").read_text())["results"] == r
+
+
+def _oracle(cubes=3, episodes=512):
+    # Enough episodes that the min-max statistics span the table (a goal outside them is clipped).
+    data = cp.make_dataset(cubes=cubes, episodes=episodes, seed=3)
+    cfg = cp.fit_to_data(cp.dp_config(horizon=32, n_obs_steps=2, n_action_steps=30, num_inference_steps=10), data)
+    return cp.oracle_policy(cfg, data)
+
+
+def test_oracle_denoiser_recovers_the_noise_of_a_demonstrated_window():
+    policy = _oracle()
+    one = cp.make_dataset(cubes=1, episodes=1, seed=4)       # a demonstrated reach and its point
+    plan = one["action"][:32]                                 # the window starting at its first frame
+    layout = np.concatenate([one["observation.environment_state"][:1], [[0.1, 0.0, 0.025], [-0.1, 0.1, 0.025]]])
+    eps_fn = cp.oracle_denoiser(policy, layout)
+    x0 = np.asarray(policy.normalize_action(plan.astype(np.float32)))[None]
+    noise = np.random.default_rng(0).standard_normal(x0.shape).astype(np.float32)
+    a = float(policy.schedule.alphas_cumprod[5])
+    x = np.sqrt(a) * x0 + np.sqrt(1 - a) * noise
+    # At low noise the posterior is sure which window it came from, so the ε is the one added.
+    np.testing.assert_allclose(np.asarray(eps_fn(x, 5)), noise, atol=2e-3)
+
+
+def test_oracle_through_the_reverse_loop_reaches_every_point():
+    res = cp.evaluate(_oracle(), cubes=3, n_states=3, batch=16, seed=1, oracle=True)
+    assert res["hit"] >= 0.95 and res["mean_end_distance_m"] < 0.005
+    assert res["distinct_points_reached"] >= 2.5  # it chooses among the points, it does not collapse onto one
