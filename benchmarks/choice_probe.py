@@ -34,6 +34,7 @@ Writes ``probe.json`` (the measures, the device, the training command's settings
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -191,6 +192,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--down-dims", default="32,64,128")
     ap.add_argument("--step-embed", type=int, default=64)
     ap.add_argument("--n-groups", type=int, default=8)
+    ap.add_argument("--object-tokens", action="store_true",
+                    help="the U-Net also attends to the points as per-object tokens (DiffusionConfig.object_tokens)")
     ap.add_argument("--n-states", type=int, default=12)
     ap.add_argument("--samples", type=int, default=32, help="plans per evaluation state")
     ap.add_argument("--seed", type=int, default=0)
@@ -205,13 +208,16 @@ def main(argv=None) -> dict:
     dp = dp_config(down_dims=tuple(int(d) for d in args.down_dims.split(",")), diffusion_step_embed_dim=args.step_embed,
                    kernel_size=5, n_groups=args.n_groups, horizon=_HORIZON, n_obs_steps=2, n_action_steps=30,
                    num_inference_steps=10, prediction_type=args.prediction_type)
+    dp = fit_to_data(dp, data)
+    if args.object_tokens:
+        dp = dataclasses.replace(dp, object_tokens=args.cubes)
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
     if args.oracle:
-        policy = oracle_policy(fit_to_data(dp, data), data)
+        policy = oracle_policy(dp, data)
         report = {**device_info(), "settings": settings,
                   "results": evaluate(policy, args.cubes, args.n_states, args.samples, args.seed + 1, oracle=True)}
     else:
-        cfg = TrainConfig(policy=fit_to_data(dp, data), steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
+        cfg = TrainConfig(policy=dp, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
                           log_every=max(1, args.steps // 10), ckpt_every=10 * args.steps, overwrite=True,
                           progress=False, fast_compile=args.fast_compile)
         policy = train(cfg, data, args.out / "run")

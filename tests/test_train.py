@@ -396,3 +396,16 @@ def test_the_command_line_sets_what_the_unet_predicts():
     assert clean.policy.prediction_type == "sample"
     with pytest.raises(SystemExit):
         build_parser().parse_args(argv + ["--prediction-type", "v_prediction"])
+
+
+def test_the_command_line_sets_object_tokens_on_the_datas_environment_state():
+    argv = ["--policy", "dp", "--data", "d.npz", "--out", "o", "--object-tokens", "4"]
+    data = {"observation.state": np.zeros((40, 4), np.float32),
+            "observation.environment_state": np.zeros((40, 12), np.float32),
+            "action": np.zeros((40, 4), np.float32), "episode_ends": np.array([40])}
+    cfg = config_from_args(build_parser().parse_args(argv), data).policy
+    assert cfg.object_tokens == 4 and cfg.input_shapes["observation.environment_state"] == (12,)
+    assert config_from_args(build_parser().parse_args(argv[:-2]), data).policy.object_tokens == 0
+    data["observation.environment_state"] = np.zeros((40, 10), np.float32)  # 10 values: not 4 equal slices
+    with pytest.raises(ValueError, match="must divide the environment state"):
+        config_from_args(build_parser().parse_args(argv), data)

@@ -37,6 +37,9 @@ ENV_STATE_KEY = "observation.environment_state"
 ACTION_KEY = "action"
 # Fields of ours, not LeRobot's: written to config.json only when they differ from the default.
 _OWN_FIELDS = ("latent_sampling",)
+# Fields of ours that change the network: written, in both layouts, only when they differ from
+# the default, so a file LeRobot could not build is one its parser refuses by the key's name.
+_NETWORK_FIELDS = ("object_tokens",)
 # Largest feature size accepted; far above any state vector, small enough to allocate.
 _MAX_FEATURE_DIM = 4096
 
@@ -46,7 +49,7 @@ _MAX_FEATURE_DIM = 4096
 _INT_BOUNDS = {
     "n_obs_steps": (1, 64), "horizon": (1, 4096), "n_action_steps": (1, 4096),
     "kernel_size": (1, 63), "n_groups": (1, 4096), "diffusion_step_embed_dim": (2, 8192),
-    "num_train_timesteps": (1, 10_000),
+    "num_train_timesteps": (1, 10_000), "object_tokens": (0, 256),
     "chunk_size": (1, 4096), "dim_model": (1, 8192), "n_heads": (1, 256),
     "dim_feedforward": (1, 65_536), "n_encoder_layers": (1, 64), "n_decoder_layers": (1, 64),
     "n_vae_encoder_layers": (1, 64), "latent_dim": (1, 4096),
@@ -203,7 +206,7 @@ class _ConfigBase:
             if f.name == "extra":
                 continue
             v = getattr(self, f.name)
-            if f.name in _OWN_FIELDS and v == f.default:
+            if f.name in _OWN_FIELDS + _NETWORK_FIELDS and v == f.default:
                 continue  # keep config.json loadable by LeRobot, which knows no such field
             out[f.name] = list(v) if isinstance(v, tuple) else v
         return dict(sorted(out.items()))
@@ -260,6 +263,11 @@ class _ConfigBase:
 class DiffusionConfig(_ConfigBase):
     """LeRobot ``DiffusionConfig`` (state inputs only). Defaults are LeRobot's.
 
+    One field is an itps_jax extension: ``object_tokens`` (default 0, LeRobot's U-Net) splits the
+    environment state into that many equal per-object slices, which the U-Net attends to
+    (:class:`~itps_jax.policies.unet.ConditionalUnet1D`). A config.json with it set is one
+    LeRobot refuses, by the key's name.
+
     Example:
       >>> cfg = DiffusionConfig(down_dims=(32, 64), horizon=16, n_action_steps=8)
       >>> cfg.global_cond_dim
@@ -291,6 +299,7 @@ class DiffusionConfig(_ConfigBase):
     clip_sample_range: float = 1.0
     num_inference_steps: int | None = None
     do_mask_loss_for_padding: bool = False
+    object_tokens: int = 0
     extra: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     policy_type = "diffusion"
@@ -332,6 +341,12 @@ class DiffusionConfig(_ConfigBase):
                              "block normalises with 8 GroupNorm groups (as LeRobot's does).")
         if self.num_inference_steps is not None:
             _check_int("DiffusionConfig", "num_inference_steps", self.num_inference_steps, 1, self.num_train_timesteps)
+        if self.object_tokens:
+            env = self.input_shapes.get(ENV_STATE_KEY)
+            if env is None or int(env[0]) % self.object_tokens:
+                raise ValueError(
+                    f"DiffusionConfig.object_tokens ({self.object_tokens}) must divide the environment state's "
+                    f"size ({None if env is None else int(env[0])}) into equal per-object slices.")
 
     @property
     def global_cond_dim(self) -> int:

@@ -61,7 +61,16 @@ class DiffusionPolicy(NormalizedIO):
             use_film_scale_modulation=c.use_film_scale_modulation,
             dtype=jnp.dtype(self.compute_dtype),
             impl=self.unet_impl,
+            object_tokens=c.object_tokens,
+            token_split=self._token_split(),
         )
+
+    def _token_split(self) -> tuple[int, ...]:
+        c = self.config
+        if not c.object_tokens:
+            return ()
+        s_dim, e_dim = (int(c.input_shapes[k][0]) for k in c.input_keys)  # object_tokens needs both keys
+        return (c.n_obs_steps, s_dim, e_dim)
 
     @property
     def schedule(self) -> sch.Schedule:

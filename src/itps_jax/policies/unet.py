@@ -28,7 +28,8 @@ from itps_jax.policies import conv_ops
 from itps_jax.policies.conv_ops import mish as _mish
 from itps_jax.policies.pallas_group_norm import taps_group_norm_mish
 
-__all__ = ["IMPLS", "ConditionalUnet1D", "gemm_weights", "params_from_state_dict", "params_to_state_dict"]
+__all__ = ["IMPLS", "OBJECT_TOKENS", "ConditionalUnet1D", "gemm_weights", "params_from_state_dict",
+           "params_to_state_dict"]
 
 
 def _sinusoidal_embedding(t: jax.Array, dim: int) -> jax.Array:
@@ -368,6 +369,36 @@ class _ConvTranspose1d(nn.Module):
         return y + bias
 
 
+class _ObjectAttention(nn.Module):
+    """Cross-attention from every time step of the features to the per-object tokens, added back.
+
+    A plan that goes for one of several observed objects must weigh them by how near the noised
+    plan runs to each; a softmax over objects expresses that directly, where FiLM conditioning
+    on their concatenated poses has to learn it (``docs/block_stacking.md``).
+    """
+
+    features: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, h: jax.Array, tokens: jax.Array) -> jax.Array:
+        heads, width = _ATTENTION_HEADS, _ATTENTION_HEAD_DIM
+        b, t, _ = h.shape
+        q = nn.Dense(heads * width, dtype=self.dtype, name="query")(nn.LayerNorm(dtype=self.dtype, name="norm")(h))
+        k = nn.Dense(heads * width, dtype=self.dtype, name="key")(tokens)
+        v = nn.Dense(heads * width, dtype=self.dtype, name="value")(tokens)
+        q, k, v = q.reshape(b, t, heads, width), k.reshape(b, -1, heads, width), v.reshape(b, -1, heads, width)
+        w = jax.nn.softmax(jnp.einsum("bthd,bkhd->bhtk", q, k) / math.sqrt(width), axis=-1)
+        o = jnp.einsum("bhtk,bkhd->bthd", w, v).reshape(b, t, heads * width)
+        return h + nn.Dense(self.features, dtype=self.dtype, name="out")(o)
+
+
+# Object attention's shape: heads x width per head, and the width of the encoded object tokens.
+_ATTENTION_HEADS, _ATTENTION_HEAD_DIM, _TOKEN_WIDTH = 4, 32, 128
+#: The conditioning entry holding the encoded object tokens (beside the FiLM vectors).
+OBJECT_TOKENS = "object_tokens"
+
+
 class ConditionalUnet1D(nn.Module):
     """1-D conditional U-Net predicting diffusion noise for an action sequence.
 
@@ -393,6 +424,13 @@ class ConditionalUnet1D(nn.Module):
             (:mod:`itps_jax.policies.pallas_group_norm`; needs a power-of-two horizon and channels
             per group; interpreted, slowly, off GPUs).
             All three replay the published sampler traces to ~1e-6 in float32.
+        object_tokens: 0 (LeRobot's network) or the number of objects K in the environment
+            state. With K > 0 the U-Net also reads the observation as K tokens, object k's slice
+            of the environment state at every observed step, encoded by a small MLP; after the
+            middle blocks and after each up level's residual blocks, every time step attends to
+            them (:class:`_ObjectAttention`). FiLM conditioning on the whole vector stays.
+        token_split: ``(n_obs_steps, state_dim, env_dim)``, how ``global_cond`` is laid out
+            (``[s₀, e₀, s₁, e₁, …]``); needed only with ``object_tokens``.
     """
 
     action_dim: int
@@ -404,6 +442,8 @@ class ConditionalUnet1D(nn.Module):
     use_film_scale_modulation: bool = True
     dtype: Any = jnp.float32
     impl: str = "reference"
+    object_tokens: int = 0
+    token_split: tuple[int, ...] = ()
 
     @property
     def horizon_multiple(self) -> int:
@@ -423,9 +463,21 @@ class ConditionalUnet1D(nn.Module):
         They depend on the timestep and the observation only, not on the noisy sample, so a
         sampler that evaluates the network several times at one timestep (SS's M passes, or
         every step of a fixed schedule) computes them once and passes them to ``__call__`` as
-        ``films``. (B, C) shifts without scale modulation.
+        ``films``. (B, C) shifts without scale modulation. With ``object_tokens``, the encoded
+        tokens ride along as :data:`OBJECT_TOKENS`, ``(B, K, width)``.
         """
         return self(None, timestep, global_cond)
+
+    def split_objects(self, global_cond: jax.Array) -> jax.Array:
+        """``(B, K, n_obs·e/K)``: object k's slice of the environment state at every observed step.
+
+        The tokens' raw features, before the encoder (``global_cond`` as ``__call__`` takes it).
+        """
+        n_obs, s_dim, e_dim = self.token_split
+        k = self.object_tokens
+        env = global_cond.reshape(global_cond.shape[0], n_obs, s_dim + e_dim)[:, :, s_dim:]
+        env = env.reshape(env.shape[0], n_obs, k, e_dim // k)
+        return jnp.swapaxes(env, 1, 2).reshape(env.shape[0], k, n_obs * (e_dim // k))
 
     @nn.compact
     def __call__(self, x: Optional[jax.Array], timestep: Optional[jax.Array] = None,
@@ -458,10 +510,18 @@ class ConditionalUnet1D(nn.Module):
                     f"horizon {x.shape[1]} must be divisible by 2**(len(down_dims)-1) = "
                     f"{self.horizon_multiple} (down_dims={tuple(self.down_dims)})"
                 )
+        if self.object_tokens:
+            n_obs, s_dim, e_dim = (tuple(self.token_split) + (0, 0, 0))[:3]
+            if (len(self.token_split) != 3 or e_dim % self.object_tokens
+                    or n_obs * (s_dim + e_dim) != self.global_cond_dim):
+                raise ValueError(f"token_split {self.token_split} must be (n_obs_steps, state_dim, env_dim) "
+                                 f"laying out global_cond ({self.global_cond_dim}) with env_dim divisible by "
+                                 f"object_tokens ({self.object_tokens})")
+        expected = {name for name, _ in blocks} | ({OBJECT_TOKENS} if self.object_tokens else set())
         if films is not None:
-            if set(films) != {name for name, _ in blocks}:
-                raise ValueError(f"films must hold one vector per residual block {[n for n, _ in blocks]}, "
-                                 f"got {sorted(films)}")
+            if set(films) != expected:
+                raise ValueError(f"films must hold one vector per residual block {[n for n, _ in blocks]}"
+                                 f"{' and ' + repr(OBJECT_TOKENS) if self.object_tokens else ''}, got {sorted(films)}")
             cond = None
         else:
             batch = x.shape[0] if x is not None else jnp.shape(global_cond)[0]
@@ -476,6 +536,15 @@ class ConditionalUnet1D(nn.Module):
             emb = nn.Dense(dsed, dtype=self.dtype, name="diffusion_step_encoder_3")(_mish(emb))
             cond = jnp.concatenate([emb, global_cond.astype(self.dtype)], axis=-1)
 
+        tokens = None
+        if self.object_tokens:
+            if films is not None:
+                tokens = films[OBJECT_TOKENS]
+            else:
+                tokens = self.split_objects(global_cond.astype(self.dtype))
+                tokens = nn.Dense(_TOKEN_WIDTH, dtype=self.dtype, name="object_encoder_0")(tokens)
+                tokens = nn.Dense(_TOKEN_WIDTH, dtype=self.dtype, name="object_encoder_2")(_mish(tokens))
+
         modules = {
             name: _ConditionalResidualBlock1D(features, self.kernel_size, self.n_groups,
                                               self.use_film_scale_modulation, self.dtype, self.impl,
@@ -483,7 +552,13 @@ class ConditionalUnet1D(nn.Module):
             for name, features in blocks
         }
         if x is None:
-            return {name: module(None, cond) for name, module in modules.items()}
+            films = {name: module(None, cond) for name, module in modules.items()}
+            return {**films, OBJECT_TOKENS: tokens} if self.object_tokens else films
+
+        def attend(name: str, h: jax.Array) -> jax.Array:
+            if not self.object_tokens:
+                return h
+            return _ObjectAttention(h.shape[-1], self.dtype, name=name)(h, tokens)
 
         def res_block(name: str):
             return lambda h: modules[name](h, cond, None if films is None else films[name])
@@ -500,6 +575,7 @@ class ConditionalUnet1D(nn.Module):
 
         h = res_block("mid_modules_0")(h)
         h = res_block("mid_modules_1")(h)
+        h = attend("mid_attention", h)
 
         # Each up level consumes the skip of the matching down level, deepest first, then upsamples;
         # there is one up level fewer than down levels, so the top-level skip is never used (as in
@@ -509,6 +585,7 @@ class ConditionalUnet1D(nn.Module):
             h = jnp.concatenate([h, skips.pop()], axis=-1)
             h = res_block(f"up_modules_{j}_0")(h)
             h = res_block(f"up_modules_{j}_1")(h)
+            h = attend(f"up_attention_{j}", h)
             h = _ConvTranspose1d(dim_out, dtype=self.dtype, impl=self.impl, name=f"up_modules_{j}_2")(h)
 
         # LeRobot's (and the published fork's) final block keeps its default 8 groups whatever
@@ -566,13 +643,16 @@ def _abstract_params(module: ConditionalUnet1D) -> dict[tuple[str, ...], tuple[i
         module.n_groups,
         module.diffusion_step_embed_dim,
         module.use_film_scale_modulation,
+        module.object_tokens,
+        tuple(module.token_split),
     )
 
 
 @functools.lru_cache(maxsize=32)
 def _abstract_params_cached(*config) -> dict[tuple[str, ...], tuple[int, ...]]:
     # Tracing the init costs ~0.5 s; loaders and converters call this repeatedly.
-    module = ConditionalUnet1D(*config)
+    *unet, object_tokens, token_split = config
+    module = ConditionalUnet1D(*unet, object_tokens=object_tokens, token_split=token_split)
     x = jax.ShapeDtypeStruct((1, module.horizon_multiple, module.action_dim), jnp.float32)
     t = jax.ShapeDtypeStruct((1,), jnp.int32)
     c = jax.ShapeDtypeStruct((1, module.global_cond_dim), jnp.float32)

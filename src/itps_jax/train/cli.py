@@ -9,6 +9,7 @@ or a scene's own demonstration file, which ``envs.<--scene>.demos.training_array
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import os
 import shlex
@@ -92,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--num-inference-steps", type=int, default=10)
     dp.add_argument("--prediction-type", choices=PREDICTION_TYPES, default="epsilon",
                     help="what the U-Net predicts: the noise (the ITPS and LeRobot default) or the clean plan")
+    dp.add_argument("--object-tokens", type=int, default=0,
+                    help="split the environment state into this many per-object tokens the U-Net attends to "
+                         "(an itps_jax extension that LeRobot cannot load; 0: LeRobot's U-Net)")
     act = p.add_argument_group("ACT")
     act.add_argument("--dim-model", type=int, default=512)
     act.add_argument("--n-heads", type=int, default=8)
@@ -126,6 +130,8 @@ def config_from_args(args: argparse.Namespace, data: Optional[Mapping[str, np.nd
             latent_dim=args.latent_dim, kl_weight=args.kl_weight, dropout=args.dropout)
     if data is not None:
         policy = fit_to_data(policy, data)
+    if args.policy == "dp" and args.object_tokens:  # after the shapes: the tokens split the data's env state
+        policy = dataclasses.replace(policy, object_tokens=args.object_tokens)
     return TrainConfig(
         policy=policy, steps=args.steps, batch=args.batch, lr=args.lr, warmup_steps=args.warmup,
         lr_schedule=args.lr_schedule, weight_decay=args.weight_decay, ema=args.ema, seed=args.seed,
