@@ -40,6 +40,7 @@ class SteerRequest(NamedTuple):
       mcmc_steps: M for SS.
       batch_size: B.
       seed: the sampling key's seed (every method sees the same key).
+      layout: the scene's layout number (None: its default; :meth:`SceneAdapter.at_layout`).
     """
 
     start: np.ndarray
@@ -50,6 +51,7 @@ class SteerRequest(NamedTuple):
     mcmc_steps: int
     batch_size: int
     seed: int
+    layout: Optional[int] = None
 
 
 def _lists(a, decimals: int = 4):
@@ -105,21 +107,22 @@ class Steerer:
         inter = itps_jax.prepare_interaction(self.policy, z)
         beta = PAPER_BETA.get(method, 0.0) if req.guide_ratio is None else req.guide_ratio
         g = np.full(fn.n_visit, beta if method in PAPER_BETA else 0.0, np.float32)
+        obs = self.scene.at_layout(req.layout).observation(req.start)
         t0 = time.perf_counter()
-        out = fn(self.policy, inter, self.scene.observation(req.start), jax.random.key(req.seed), g, None)
+        out = fn(self.policy, inter, obs, jax.random.key(req.seed), g, None)
         actions = np.asarray(out.actions, np.float64)
         return actions, (time.perf_counter() - t0) * 1e3, compile_s, beta
 
     def _unconditional_actions(self, req: SteerRequest) -> np.ndarray:
-        key = (tuple(np.round(req.start, 6)), req.batch_size, req.seed)
+        key = (tuple(np.round(req.start, 6)), req.batch_size, req.seed, req.layout)
         if key not in self._unconditional:
             self._unconditional[key] = self._run("rs", req, None)[0]
             while len(self._unconditional) > _MAX_UNCONDITIONAL:
                 self._unconditional.popitem(last=False)
         return self._unconditional[key]
 
-    def _summary(self, actions, kind, points) -> dict:
-        s = self.scene.score(actions, kind, points)
+    def _summary(self, scene, actions, kind, points) -> dict:
+        s = scene.score(actions, kind, points)
         hit = s.collision_steps.any(-1)
         # Best-ranked plan: collision-free first, then the lowest cost.
         best = int(np.lexsort((s.cost, hit))[0])
@@ -135,30 +138,38 @@ class Steerer:
         if req.kind == "none" and any(m != "rs" for m in req.methods):
             raise InputError("kind", "only 'rs' samples without an interaction; draw a sketch, click a point "
                              "or drag a correction to steer.")
-        zs = {m: self.scene.interaction(req.kind, req.points, m) for m in req.methods}
+        scene = self.scene.at_layout(req.layout)
+        zs = {m: scene.interaction(req.kind, req.points, m) for m in req.methods}
         results = {}
         for m in req.methods:
             actions, latency_ms, compile_s, beta = self._run(m, req, zs[m])
             if m == "rs" and req.kind == "none":
-                key = (tuple(np.round(req.start, 6)), req.batch_size, req.seed)
+                key = (tuple(np.round(req.start, 6)), req.batch_size, req.seed, req.layout)
                 self._unconditional[key] = actions
             results[m] = {"actions": _lists(actions), "latency_ms": latency_ms, "compile_s": compile_s,
                           "guide_ratio": beta if m in PAPER_BETA else None,
                           "mcmc_steps": req.mcmc_steps if m == "ss" else None,
-                          **self._summary(actions, req.kind, req.points)}
+                          **self._summary(scene, actions, req.kind, req.points)}
             z = zs[m]
             if isinstance(z, itps_jax.Nudge):
                 results[m]["correction"] = _lists(z.points)
-        out = {"kind": req.kind, "start": _lists(req.start), "methods": results}
+        out = {"kind": req.kind, "start": _lists(req.start), "points": _lists(req.points), "methods": results}
+        if req.layout is not None:
+            out["layout"] = req.layout
         if req.kind != "none":
-            u = self._summary(self._unconditional_actions(req), req.kind, req.points)
+            u = self._summary(scene, self._unconditional_actions(req), req.kind, req.points)
             out["unconditional"] = {"mean_cost": u["mean_cost"], "min_cost": u["min_cost"],
                                     "collision_rate": u["collision_rate"]}
         return out
 
-    def play(self, start: np.ndarray, plan: np.ndarray) -> dict:
-        """Rolls ``plan`` out from ``start`` in the scene's physics."""
+    def play(self, start: np.ndarray, plan: np.ndarray, layout: Optional[int] = None) -> dict:
+        """Rolls ``plan`` out from ``start`` in the scene's physics (in its layout ``layout``)."""
         t0 = time.perf_counter()
-        r = self.scene.rollout(start, plan)
-        return {"path": _lists(r.path), "collision_steps": np.flatnonzero(r.collision_steps).tolist(),
-                "collided": bool(r.collision_steps.any()), "latency_ms": (time.perf_counter() - t0) * 1e3}
+        r = self.scene.at_layout(layout).rollout(start, plan)
+        out = {"path": _lists(r.path), "collision_steps": np.flatnonzero(r.collision_steps).tolist(),
+               "collided": bool(r.collision_steps.any()), "latency_ms": (time.perf_counter() - t0) * 1e3}
+        if r.success is not None:
+            out["success"] = bool(r.success)
+        if r.objects is not None:
+            out["objects"] = _lists(r.objects)
+        return out

@@ -1,9 +1,15 @@
 """What the app needs from a scene, and the scenes it can serve.
 
 The server and the page are written once over :class:`SceneAdapter`; each scene is one module
-that implements it (``maze2d`` today). A scene describes itself to the page in view units
-(``describe``), validates what a person drew, turns it into a steering interaction, scores a
+that implements it (``maze2d``, ``block_stacking``). A scene describes itself to the page in view
+units (``describe``), validates what a person drew, turns it into a steering interaction, scores a
 batch of trajectories, rolls a plan out in its physics and reads and writes its trial files.
+
+Three members have defaults that fit a scene whose agent state, drawing and action share one
+space (the maze): ``start_dim`` and ``point_dim`` (the action's size), ``lift`` (a drawing is
+already in scene units) and ``at_layout`` (one fixed layout). A scene drawn in a 2-D view of a
+3-D world (block stacking, seen from above) overrides them: the page draws ``point_dim = 2``
+points, the adapter lifts them to 3-D, and the request names one of the scene's layouts.
 """
 
 from __future__ import annotations
@@ -11,7 +17,7 @@ from __future__ import annotations
 import abc
 import importlib
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -21,7 +27,8 @@ __all__ = ["InputError", "SceneAdapter", "Scored", "Rollout", "SCENES", "load_sc
 KINDS = ("none", "sketch", "point", "correction")
 
 #: ``--scene`` name -> ``module:class`` of its adapter (imported only when chosen).
-SCENES = {"maze2d": "itps_jax.app.maze2d:Maze2DAdapter"}
+SCENES = {"maze2d": "itps_jax.app.maze2d:Maze2DAdapter",
+          "block_stacking": "itps_jax.app.block_stacking:BlockStackingAdapter"}
 
 
 class InputError(ValueError):
@@ -55,10 +62,14 @@ class Rollout(NamedTuple):
     Attributes:
       path: ``(K, D)`` the agent's states, one per plan waypoint.
       collision_steps: ``(K,)`` bool.
+      success: whether the execution met the scene's success rule (None: the scene has none).
+      objects: ``(K, N, D)`` the scene's movable objects after each waypoint (None: it has none).
     """
 
     path: np.ndarray
     collision_steps: np.ndarray
+    success: Optional[bool] = None
+    objects: Optional[np.ndarray] = None
 
 
 class SceneAdapter(abc.ABC):
@@ -74,9 +85,35 @@ class SceneAdapter(abc.ABC):
 
     @abc.abstractmethod
     def describe(self) -> dict:
-        """JSON for the page: ``size`` (view width, height), ``world_to_view`` (2 x 3 affine from
-        scene to view units), ``rects`` (obstacles ``[u, v, w, h]`` in view units), ``bounds``
-        (per scene axis ``[lo, hi]``), ``default_start`` and ``horizon`` (executed steps)."""
+        """JSON for the page: ``size`` (view width, height), ``world_to_view`` (2 x (D + 1) affine
+        from scene to view units, D = ``start_dim``), ``rects`` (obstacles ``[u, v, w, h]`` in view
+        units), ``bounds`` (per scene axis ``[lo, hi]``), ``default_start`` and ``horizon``
+        (executed steps). Optional: ``boxes`` (``{rect, color, label}`` objects drawn in colour),
+        ``kinds`` (the interaction kinds it takes), ``layouts`` and ``layout`` (how many, which)."""
+
+    @property
+    def start_dim(self) -> int:
+        """Size of the agent state a person sets (default: the action's)."""
+        return int(self.policy.config.action_dim)
+
+    @property
+    def point_dim(self) -> int:
+        """Size of one drawn point as the page sends it (default: the action's)."""
+        return int(self.policy.config.action_dim)
+
+    def lift(self, kind: str, points: np.ndarray, start: np.ndarray) -> np.ndarray:
+        """The drawing ``(L, point_dim)`` in scene units, after :meth:`check_points` (default: as drawn)."""
+        return points
+
+    def at_layout(self, layout) -> "SceneAdapter":
+        """The scene with its layout number ``layout`` (the request's ``layout``; None: the default).
+
+        Raises:
+          InputError: the scene has no such layout (by default it has one, and takes no number).
+        """
+        if layout is not None:
+            raise InputError("layout", f"the {self.name} scene has one layout; leave layout out.")
+        return self
 
     @abc.abstractmethod
     def check_start(self, start: np.ndarray) -> None:

@@ -5,7 +5,7 @@ Every request is validated here before anything reaches JAX, and every refusal i
 the :class:`~itps_jax.app.worker.LatestWins` thread; the event loop only awaits their futures.
 
 Endpoints:
-  ``GET /api/scene``: the scene to draw, the methods and the defaults.
+  ``GET /api/scene[?layout=N]``: the scene to draw (in layout N), the methods and the defaults.
   ``GET /api/status``: generations, waiting and compiled programs.
   ``POST /api/steer``: ``{start, kind, points, method | "all", guide_ratio, mcmc_steps,
   batch_size, seed}`` -> per-method trajectories, costs, collisions and latency.
@@ -94,17 +94,19 @@ def parse_steer(body, scene: SceneAdapter, methods: Sequence[str]) -> SteerReque
     """Validates a ``/api/steer`` body into a :class:`SteerRequest`; raises :class:`InputError`."""
     if not isinstance(body, dict):
         raise InputError("body", f"the request body must be a JSON object, got {_type(body)}.")
-    dim = int(scene.policy.config.action_dim)
-    start = _vector(body.get("start"), "start", dim)
+    layout = body.get("layout")
+    scene = scene.at_layout(layout)
+    start = _vector(body.get("start"), "start", scene.start_dim)
     scene.check_start(start)
     kind = body.get("kind", "sketch")
     if kind not in KINDS:
         raise InputError("kind", f"kind must be one of {list(KINDS)}, got {kind!r}.")
-    points = _points(body.get("points", []), "points", dim)
+    points = _points(body.get("points", []), "points", scene.point_dim)
     lo, hi = _MIN_POINTS[kind]
     if not lo <= len(points) <= hi:
         raise InputError("points", f"got {len(points)} point(s): {_HINT[kind]}")
     scene.check_points(points, kind)
+    points = scene.lift(kind, points, start)
     method = body.get("method", "ss")
     if not isinstance(method, str):
         raise InputError("method", f"method must be a string, got {_type(method)}.")
@@ -126,7 +128,7 @@ def parse_steer(body, scene: SceneAdapter, methods: Sequence[str]) -> SteerReque
         start=start, kind=kind, points=points, methods=chosen, guide_ratio=beta,
         mcmc_steps=_integer(body.get("mcmc_steps", 4), "mcmc_steps", 1, MAX_MCMC),
         batch_size=_integer(body.get("batch_size", 32), "batch_size", 1, MAX_BATCH),
-        seed=_integer(body.get("seed", 0), "seed", 0, 2**31 - 1))
+        seed=_integer(body.get("seed", 0), "seed", 0, 2**31 - 1), layout=layout)
 
 
 def resolve_trials_path(path, dirs: Sequence[Path], suffix: str = ".jsonl") -> Path:
@@ -173,14 +175,13 @@ def _trial_list(value, scene: SceneAdapter) -> list:
         raise InputError("trials", f"trials must be a non-empty list of {{start, sketch}}, got {_type(value)}.")
     if len(value) > MAX_TRIALS:
         raise InputError("trials", f"{len(value)} trials; the limit is {MAX_TRIALS}.")
-    dim = int(scene.policy.config.action_dim)
     out = []
     for i, t in enumerate(value):
         if not isinstance(t, dict):
             raise InputError(f"trials[{i}]", f"trials[{i}] must be an object {{start, sketch}}, got {_type(t)}.")
-        start = _vector(t.get("start"), f"trials[{i}].start", dim)
+        start = _vector(t.get("start"), f"trials[{i}].start", scene.start_dim)
         scene.check_start(start)
-        sketch = _points(t.get("sketch"), f"trials[{i}].sketch", dim)
+        sketch = _points(t.get("sketch"), f"trials[{i}].sketch", scene.point_dim)
         if len(sketch) < 2:
             raise InputError(f"trials[{i}].sketch", f"trials[{i}].sketch has {len(sketch)} point(s); {_HINT['sketch']}")
         scene.check_points(sketch, f"trials[{i}].sketch")
@@ -256,8 +257,8 @@ def create_app(scene: SceneAdapter, trials_dirs: Sequence[Path], precompile: Seq
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
     @app.get("/api/scene")
-    async def scene_info():
-        return {**scene.describe(), "methods": list(steerer.methods), "defaults": {
+    async def scene_info(layout: Optional[int] = None):
+        return {**scene.at_layout(layout).describe(), "methods": list(steerer.methods), "defaults": {
             "batch_size": batch_size, "mcmc_steps": 4, "guide_ratio": None, "seed": 0},
             "limits": {"max_points": MAX_POINTS, "max_batch": MAX_BATCH, "max_mcmc": MAX_MCMC}}
 
@@ -276,14 +277,15 @@ def create_app(scene: SceneAdapter, trials_dirs: Sequence[Path], precompile: Seq
         body = await _json_body(request)
         if not isinstance(body, dict):
             raise InputError("body", f"the request body must be a JSON object, got {_type(body)}.")
-        dim = int(scene.policy.config.action_dim)
-        start = _vector(body.get("start"), "start", dim)
-        scene.check_start(start)
-        plan = _points(body.get("plan"), "plan", dim)
+        layout = body.get("layout")
+        here = scene.at_layout(layout)
+        start = _vector(body.get("start"), "start", here.start_dim)
+        here.check_start(start)
+        plan = _points(body.get("plan"), "plan", int(scene.policy.config.action_dim))
         if not 1 <= len(plan) <= 4 * scene.describe()["horizon"]:
             raise InputError("plan", f"plan has {len(plan)} waypoints; give 1 to {4 * scene.describe()['horizon']}.")
-        scene.check_points(plan, "plan")
-        return await on_worker("play", lambda: steerer.play(start, plan))
+        here.check_points(plan, "plan")
+        return await on_worker("play", lambda: steerer.play(start, plan, layout))
 
     @app.get("/api/trials")
     async def list_trials():

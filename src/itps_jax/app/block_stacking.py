@@ -1,0 +1,274 @@
+"""The block-stacking scene for the app: every call into ``envs.block_stacking`` lives here.
+
+A layout is one of the shipped trials' scene states (:mod:`envs.block_stacking.trials`): four
+cubes and the gripper. The page shows it from above (``x`` to the right, ``y`` up, in
+centimetres) and the person steers the pick policy there:
+
+* **Start**: the gripper's ``(x, y, z)``. A click moves it in ``x, y`` at the layout's gripper
+  height; it must lie in the workspace (:data:`REACH`) and must not put the gripper inside a cube
+  by the scene's collision rule (:func:`envs.block_stacking.plan_collision`).
+* **Stroke**: drawn in ``(x, y)`` and lifted to 3-D by one rule (:func:`lift_stroke`): the height
+  falls linearly in arc length from the gripper's height to the grasp height of the cube under
+  the stroke's end, as the shipped trials' strokes run from the gripper to the intended cube's
+  centre. It is then the benchmark's interaction (:meth:`envs.block_stacking.SCENE.interaction`).
+* **Score**: the benchmark's ranking distance (:func:`envs.block_stacking.metrics.sample_l2`) and
+  the collision rule's per-step flags.
+* **Play**: the plan executed in C MuJoCo as the benchmark executes it
+  (:meth:`envs.block_stacking.SCENE.execute`), with the collision rule's contact test on the
+  executed states and the benchmark's success rule (:func:`envs.block_stacking.metrics.pick_success`).
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import itps_jax
+from envs.block_stacking import (BLOCK_COLORS, BLOCK_NAMES, COLLISION_TOL, CUBE_HALF, WORKSPACE,
+                                 contact_depths, metrics)
+from envs.block_stacking.stacking import SCENE
+from envs.block_stacking.trials import DEFAULT_PATH, Trial, clear_blocks, load_trials
+from envs.tabletop.gripper import Z_RANGE
+from itps_jax.app.scenes import InputError, Rollout, SceneAdapter, Scored
+
+__all__ = ["BlockStackingAdapter", "REACH", "VIEW_HALF", "cube_under", "lift_stroke"]
+
+#: Largest ``|x|``, ``|y|`` (m) of a start or a stroke point: the cubes' workspace and the half
+#: cube by which a cube at its edge reaches beyond it.
+REACH = WORKSPACE + CUBE_HALF
+#: The top view spans ``[-VIEW_HALF, VIEW_HALF]`` (m) in ``x`` and ``y``.
+VIEW_HALF = 0.25
+_CM = 100.0
+# Gripper heights a start may have: the z joint's lower limit to the policy's action range.
+_Z_LIMITS = (float(Z_RANGE[0]), float(SCENE.bounds[1][2]))
+# A probe height above any tower: the target rule then picks the top cube under the probe.
+_ABOVE = 10.0
+# Collision checks run on batches padded to a power of two, at least this, so that a few
+# programs serve every batch size.
+_MIN_CHUNK = 8
+
+
+def cube_under(xy: np.ndarray, block_pos: np.ndarray) -> int:
+    """The top cube under ``xy`` (2,) seen from above, or -1.
+
+    The benchmark's target rule (:func:`envs.block_stacking.metrics.targeted_block`) for a gripper
+    closing high above ``xy``: among the cubes within its radius in ``x, y``, the highest.
+
+    Example:
+      >>> cube_under(np.zeros(2), np.array([[0.0, 0, 0.025], [0, 0, 0.075], [0.2, 0, 0.025], [0, 0.2, 0.025]]))
+      1
+    """
+    probe = np.array([[[float(xy[0]), float(xy[1]), _ABOVE, 1.0]]])
+    return int(metrics.targeted_block(probe, np.asarray(block_pos, np.float64))[0])
+
+
+def lift_stroke(points: np.ndarray, gripper_z: float, block_pos: np.ndarray) -> np.ndarray:
+    """A stroke drawn from above, ``(L, 2)``, as the 3-D stroke ``(L, 3)`` the policy is steered by.
+
+    The one rule: the height falls linearly in the stroke's arc length from ``gripper_z`` at its
+    first point to the grasp height at its last, the centre height of the cube under the last
+    point (:func:`cube_under`; a cube's centre is its grasp point, the shipped trials' ``target``),
+    or the centre height of a cube on the table when no cube is under it.
+
+    Example:
+      >>> blocks = np.array([[0.1, 0, 0.025], [0.1, 0, 0.075], [-0.1, 0, 0.025], [0, 0.1, 0.025]])
+      >>> lift_stroke(np.array([[0.0, 0.0], [0.05, 0.0], [0.1, 0.0]]), 0.2, blocks)[:, 2].round(3).tolist()
+      [0.2, 0.138, 0.075]
+    """
+    p = np.asarray(points, np.float64)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=-1))])
+    s = arc / arc[-1] if arc[-1] > 0 else np.linspace(0.0, 1.0, len(p))
+    k = cube_under(p[-1], block_pos)
+    z_end = float(block_pos[k, 2]) if k >= 0 else CUBE_HALF
+    return np.concatenate([p, (gripper_z + s * (z_end - gripper_z))[:, None]], axis=-1)
+
+
+def _hex(rgba) -> str:
+    return "#" + "".join(f"{int(round(255 * c)):02x}" for c in rgba[:3])
+
+
+def _padded(a: np.ndarray) -> tuple[np.ndarray, int]:
+    n = len(a)
+    size = max(_MIN_CHUNK, 1 << max(n - 1, 0).bit_length())
+    return np.concatenate([a, np.repeat(a[-1:], size - n, axis=0)]), n
+
+
+class BlockStackingAdapter(SceneAdapter):
+    """Block stacking and its pick policy, in one of the shipped trials' layouts.
+
+    Args:
+      policy: the policy to steer (default: the shipped ``block_stacking_dp``).
+      trials_path: the trial file whose scene states are the layouts (default: the shipped trials).
+      layout: the default layout's number.
+    """
+
+    name = "block_stacking"
+
+    def __init__(self, policy=None, trials_path: Path = DEFAULT_PATH, layout: int = 0):
+        self.policy = itps_jax.load_pretrained("block_stacking_dp") if policy is None else policy
+        self.layouts: list[Trial] = load_trials(trials_path)
+        if not self.layouts:
+            raise ValueError(f"{trials_path} holds no trials to take layouts from")
+        self.horizon = int(self.policy.config.n_action_steps)
+        # Shared by every layout's view: compiled programs and the views themselves.
+        self._shared = {"views": {}, "collide": None, "contact": None}
+        self._set_layout(layout)
+
+    def _set_layout(self, index: int) -> None:
+        self.layout = index
+        trial = self.layouts[index]
+        self.qpos = np.asarray(trial.qpos, np.float64)
+        self.grip = float(trial.grip)
+        self.block_pos = np.asarray(trial.block_pos, np.float64)
+
+    @property
+    def start_dim(self) -> int:
+        return 3
+
+    @property
+    def point_dim(self) -> int:
+        return 2
+
+    def at_layout(self, layout) -> "BlockStackingAdapter":
+        if layout is None:
+            return self
+        n = len(self.layouts)
+        if isinstance(layout, bool) or not isinstance(layout, int) or not 0 <= layout < n:
+            raise InputError("layout", f"layout must be an integer 0 to {n - 1}, got {layout!r}.")
+        if layout == self.layout:
+            return self
+        views = self._shared["views"]
+        if layout not in views:
+            view = copy.copy(self)
+            view._set_layout(layout)
+            views[layout] = view
+        return views[layout]
+
+    def describe(self) -> dict:
+        boxes = []
+        for k in np.argsort(self.block_pos[:, 2], kind="stable"):   # lower cubes first, so upper ones cover them
+            x, y, z = self.block_pos[k]
+            level = int(round((z - CUBE_HALF) / (2 * CUBE_HALF))) + 1
+            boxes.append({"rect": [(x - CUBE_HALF + VIEW_HALF) * _CM, (VIEW_HALF - y - CUBE_HALF) * _CM,
+                                   2 * CUBE_HALF * _CM, 2 * CUBE_HALF * _CM],
+                          "color": _hex(BLOCK_COLORS[k]), "label": f"{BLOCK_NAMES[k][0].upper()}{level}"})
+        return {
+            "name": self.name,
+            "title": f"Block stacking (layout {self.layout} of {len(self.layouts)})",
+            "size": [2 * VIEW_HALF * _CM, 2 * VIEW_HALF * _CM],
+            # view (u, v) = (x, -y) in cm from the top-left corner; z is not drawn.
+            "world_to_view": [[_CM, 0.0, 0.0, VIEW_HALF * _CM], [0.0, -_CM, 0.0, VIEW_HALF * _CM]],
+            "rects": [],
+            "boxes": boxes,
+            "cubes": [{"name": n, "pos": np.round(p, 4).tolist(), "color": _hex(c),
+                       "clear": bool(c_)} for n, p, c, c_ in
+                      zip(BLOCK_NAMES, self.block_pos, BLOCK_COLORS, clear_blocks(self.block_pos))],
+            "bounds": [[-REACH, REACH], [-REACH, REACH], list(_Z_LIMITS)],
+            "default_start": np.round(self.qpos[0:3], 6).tolist(),
+            "horizon": self.horizon,
+            "agent_radius": 0.01,
+            "kinds": ["none", "sketch"],
+            "layouts": len(self.layouts),
+            "layout": self.layout,
+            "start_dim": self.start_dim,
+            "point_dim": self.point_dim,
+        }
+
+    def _state(self, start: np.ndarray) -> np.ndarray:
+        q = self.qpos.copy()
+        q[0:3] = start
+        return q
+
+    def _collision_steps(self, plans: np.ndarray) -> np.ndarray:
+        """The collision rule's per-step flags of ``(B, T, 4)`` plans in this layout: ``(B, T)``."""
+        if self._shared["collide"] is None:
+            mx = SCENE.mjx_model()
+            one = lambda state, plan: SCENE.collision(mx, plan, state=state)[0]  # noqa: E731
+            self._shared["collide"] = jax.jit(jax.vmap(one, in_axes=(None, 0)))
+        # A non-finite target is far outside the scene, which is what the benchmark makes of it.
+        plans = np.nan_to_num(np.asarray(plans, np.float32), nan=1e3, posinf=1e3, neginf=-1e3)
+        padded, n = _padded(plans)
+        hits = self._shared["collide"](jnp.asarray(self.qpos, jnp.float32), jnp.asarray(padded))
+        return np.asarray(hits)[:n]
+
+    def check_start(self, start: np.ndarray) -> None:
+        x, y, z = (float(v) for v in start)
+        if not (abs(x) <= REACH and abs(y) <= REACH and _Z_LIMITS[0] <= z <= _Z_LIMITS[1]):
+            raise InputError("start", f"start ({x:.3f}, {y:.3f}, {z:.3f}) lies outside the workspace "
+                             f"(|x|, |y| <= {REACH:g} m, z in [{_Z_LIMITS[0]:g}, {_Z_LIMITS[1]:g}] m).")
+        held = np.concatenate([np.asarray(start, np.float64), [0.0]])
+        if self._collision_steps(np.broadcast_to(held, (1, self.horizon, 4)))[0].any():
+            k = cube_under(start[:2], self.block_pos)
+            what = f"the {BLOCK_NAMES[k]} cube" if k >= 0 else "a cube"
+            raise InputError("start", f"start ({x:.3f}, {y:.3f}, {z:.3f}) puts the gripper inside {what}; "
+                             "click beside the cubes, or above them.")
+
+    def check_points(self, points: np.ndarray, field: str) -> None:
+        for n, p in enumerate(points):
+            if not (abs(p[0]) <= REACH and abs(p[1]) <= REACH):
+                raise InputError(f"{field}[{n}]", f"{field} point {n} ({p[0]:.3f}, {p[1]:.3f}) lies outside the "
+                                 f"workspace (|x|, |y| <= {REACH:g} m).")
+
+    def lift(self, kind: str, points: np.ndarray, start: np.ndarray) -> np.ndarray:
+        if kind not in ("none", "sketch"):
+            raise InputError("kind", f"block stacking is steered by a sketch toward a cube, not a {kind}; "
+                             "drag from the gripper to the cube to pick.")
+        if kind == "none":
+            return np.zeros((0, 3))
+        return lift_stroke(points, float(start[2]), self.block_pos)
+
+    def _trial(self, start: np.ndarray, sketch: np.ndarray) -> Trial:
+        """The person's interaction as a benchmark trial in this layout (what the benchmark reads)."""
+        k = cube_under(sketch[-1, :2], self.block_pos) if len(sketch) else -1
+        return Trial(qpos=self._state(start).astype(np.float32), grip=self.grip,
+                     sketch=np.asarray(sketch, np.float32), intended_block=k,
+                     target=self.block_pos[max(k, 0)].astype(np.float32), placement=None, choice="person",
+                     cuts=False)
+
+    def observation(self, start: np.ndarray) -> dict:
+        return SCENE.observation(self._trial(np.asarray(start, np.float64), np.zeros((0, 3))), self.policy)
+
+    def interaction(self, kind: str, points: np.ndarray, method: str):
+        if kind == "none":
+            return None
+        if kind != "sketch":
+            raise InputError("kind", f"block stacking is steered by a sketch, not a {kind}.")
+        return SCENE.interaction(self._trial(self.qpos[0:3], points), method, self.policy)
+
+    def score(self, actions: np.ndarray, kind: str, points: np.ndarray) -> Scored:
+        a = np.asarray(actions, np.float64)
+        cost = metrics.sample_l2(a, points) if kind == "sketch" else np.zeros(a.shape[0])
+        return Scored(cost=np.asarray(cost), collision_steps=self._collision_steps(a))
+
+    def _contact(self, qpos: np.ndarray, held: np.ndarray) -> np.ndarray:
+        """The collision rule's contact test on executed configurations ``(K, 31)``: ``(K,)`` bool."""
+        if self._shared["contact"] is None:
+            mx = SCENE.mjx_model()
+            self._shared["contact"] = jax.jit(jax.vmap(lambda q, h: contact_depths(mx, q, h) < -COLLISION_TOL))
+        q, n = _padded(np.asarray(qpos, np.float32))
+        h, _ = _padded(np.asarray(held, np.int32))
+        return np.asarray(self._shared["contact"](jnp.asarray(q), jnp.asarray(h)))[:n]
+
+    def rollout(self, start: np.ndarray, plan: np.ndarray) -> Rollout:
+        state = self._state(start)
+        plan = np.asarray(plan, np.float64)
+        rec = SCENE.execute(plan[None], state[None])
+        qpos, held = np.asarray(rec["qpos"][0, 1:]), np.asarray(rec["held"][0, 1:])
+        target = metrics.targeted_block(plan[None], self.block_pos)[0]
+        success = metrics.pick_success(state[None], qpos[-1:], held[-1:], np.array([target]))[0]
+        cubes = qpos[:, 3:].reshape(len(qpos), -1, 7)[:, :, 0:3]
+        return Rollout(path=qpos[:, 0:3], collision_steps=self._contact(qpos, held), success=bool(success),
+                       objects=cubes)
+
+    def load_trials(self, path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
+        raise InputError("path", "block-stacking trials carry their own cube layouts, which a (start, sketch) "
+                         "replay cannot set; the shipped trials are the layout picker's layouts.", 501)
+
+    def save_trials(self, path: Path, trials: Sequence[tuple[np.ndarray, np.ndarray]]) -> Path:
+        raise InputError("name", "recording block-stacking trials is not supported yet: a trial needs its "
+                         "layout, which the recorded (start, sketch) pairs do not carry.", 501)
