@@ -1,0 +1,174 @@
+"""The steering app on the block-stacking scene: layouts, lifted strokes, refusals and play (tiny random DP)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+fastapi = pytest.importorskip("fastapi", reason="the app extra (fastapi) is not installed")
+pytest.importorskip("httpx", reason="httpx (FastAPI's TestClient) is not installed")
+from fastapi.testclient import TestClient  # noqa: E402
+
+import itps_jax  # noqa: E402
+from envs.block_stacking import BLOCK_COLORS, CUBE_HALF, SCENE, metrics  # noqa: E402
+from envs.block_stacking.trials import load_trials  # noqa: E402
+from itps_jax.app import create_app, load_scene  # noqa: E402
+from itps_jax.app.block_stacking import REACH, cube_under, lift_stroke  # noqa: E402
+
+TRIALS = load_trials()
+# Layout 0: two towers, red under yellow and green under blue; the gripper above yellow.
+LAYOUT = TRIALS[0]
+START = LAYOUT.gripper_pos.astype(float).tolist()
+BLUE = LAYOUT.block_pos[2].astype(float)
+
+
+def tiny_policy(seed: int = 0):
+    """A random DP of the shipped block-stacking DP's sizes (state 4, cubes 28, action 4, 30 steps)."""
+    cfg = itps_jax.DiffusionConfig(
+        horizon=32, n_action_steps=30, down_dims=(8, 16), kernel_size=3, n_groups=4, diffusion_step_embed_dim=8,
+        input_shapes={"observation.state": (4,), "observation.environment_state": (28,)},
+        output_shapes={"action": (4,)}, noise_scheduler_type="DDIM", num_inference_steps=4)
+    shell = itps_jax.DiffusionPolicy(params=None, stats=None, config=cfg)
+    shapes = jax.eval_shape(shell.unet.init, jax.random.key(seed), jnp.zeros((1, 32, 4)),
+                            jnp.zeros((1,), jnp.int32), jnp.zeros((1, cfg.global_cond_dim)))
+    rng = np.random.default_rng(seed)
+    # Random weights without running the initialisers (which compile op by op on a CPU).
+    params = jax.tree.map(lambda s: jnp.asarray(rng.normal(0.0, 0.3, s.shape), s.dtype), shapes)
+    lo, hi = SCENE.bounds
+    cubes_lo = np.concatenate([np.tile([-0.2, -0.2, 0.0], 4), -np.ones(16)])
+    cubes_hi = np.concatenate([np.tile([0.2, 0.2, 0.2], 4), np.ones(16)])
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    stats = {"observation.state": {"min": f32(lo), "max": f32(hi)},
+             "observation.environment_state": {"min": f32(cubes_lo), "max": f32(cubes_hi)},
+             "action": {"min": f32(lo), "max": f32(hi)}}
+    return itps_jax.DiffusionPolicy(params=params, stats=stats, config=cfg)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return load_scene("block_stacking", policy=tiny_policy())
+
+
+@pytest.fixture(scope="module")
+def client(scene, tmp_path_factory):
+    with TestClient(create_app(scene, [tmp_path_factory.mktemp("trials")], log=lambda msg: None)) as c:
+        yield c
+
+
+def stroke_to(xy, n=16):
+    """A straight top-view stroke from the gripper to ``xy``."""
+    return [[START[0] + (xy[0] - START[0]) * i / (n - 1), START[1] + (xy[1] - START[1]) * i / (n - 1)]
+            for i in range(n)]
+
+
+def steer_body(**kw):
+    body = {"start": START, "kind": "sketch", "points": stroke_to(BLUE[:2]), "method": "ss", "batch_size": 8,
+            "seed": 0}
+    body.update(kw)
+    return body
+
+
+def test_scene_describes_the_cubes_of_each_layout(client):
+    r = client.get("/api/scene").json()
+    assert r["name"] == "block_stacking" and r["layouts"] == len(TRIALS) and r["layout"] == 0
+    assert r["start_dim"] == 3 and r["point_dim"] == 2 and r["kinds"] == ["none", "sketch"]
+    assert r["methods"] == list(itps_jax.METHODS)
+    np.testing.assert_allclose([c["pos"] for c in r["cubes"]], LAYOUT.block_pos, atol=1e-4)
+    np.testing.assert_allclose(r["default_start"], LAYOUT.gripper_pos, atol=1e-6)
+    assert [c["clear"] for c in r["cubes"]] == [False, False, True, True]
+    # Top view: one coloured square per cube, lower cubes first, labelled with their level.
+    colors = {"#" + "".join(f"{round(255 * v):02x}" for v in c[:3]) for c in BLOCK_COLORS}
+    assert {b["color"] for b in r["boxes"]} == colors
+    assert [b["label"][1] for b in r["boxes"]] == ["1", "1", "2", "2"]
+    m = np.asarray(r["world_to_view"])
+    u, v = m @ np.append(BLUE, 1.0)
+    rect = next(b["rect"] for b in r["boxes"] if b["label"] == "B2")
+    assert rect[0] < u < rect[0] + rect[2] and rect[1] < v < rect[1] + rect[3]
+    other = client.get("/api/scene", params={"layout": 5}).json()
+    assert other["layout"] == 5
+    np.testing.assert_allclose([c["pos"] for c in other["cubes"]], TRIALS[5].block_pos, atol=1e-4)
+    np.testing.assert_allclose(other["default_start"], TRIALS[5].gripper_pos, atol=1e-6)
+    bad = client.get("/api/scene", params={"layout": len(TRIALS)})
+    assert bad.status_code == 400 and bad.json()["field"] == "layout"
+
+
+def test_the_lift_rule_ends_at_the_grasp_height_of_the_cube_under_the_stroke():
+    gz = float(LAYOUT.gripper_pos[2])
+    pts = np.asarray(stroke_to(BLUE[:2]))
+    lifted = lift_stroke(pts, gz, LAYOUT.block_pos)
+    np.testing.assert_allclose(lifted[:, :2], pts)
+    assert lifted[0, 2] == pytest.approx(gz) and lifted[-1, 2] == pytest.approx(BLUE[2])   # blue tops its tower
+    np.testing.assert_allclose(np.diff(lifted[:, 2]), (BLUE[2] - gz) / (len(pts) - 1), atol=1e-9)  # even arc steps
+    assert lift_stroke(np.array([[0.0, 0.0], [0.2, -0.2]]), gz, LAYOUT.block_pos)[-1, 2] == pytest.approx(CUBE_HALF)  # no cube there
+    # The cube under each shipped stroke's end is the cube its synthetic user intended.
+    assert all(cube_under(t.sketch[-1, :2], t.block_pos) == t.intended_block for t in TRIALS)
+
+
+def test_a_sketch_steers_the_batch_toward_it(client, scene):
+    for method in ("ss", "gd"):
+        out = client.post("/api/steer", json=steer_body(method=method)).json()
+        r = out["methods"][method]
+        a = np.asarray(r["actions"])
+        assert a.shape == (8, 30, 4) and np.isfinite(a).all()
+        lifted = np.asarray(out["points"])
+        np.testing.assert_allclose(lifted, lift_stroke(np.asarray(steer_body()["points"]), START[2],
+                                                       LAYOUT.block_pos), atol=1e-4)
+        # The benchmark's ranking distance, recomputed here.
+        np.testing.assert_allclose(r["cost"], metrics.sample_l2(a, lifted), atol=1e-3)
+        assert r["mean_cost"] < out["unconditional"]["mean_cost"], method
+    best = a[r["best"]]
+    hits = np.asarray(jax.jit(lambda p: SCENE.collision(SCENE.mjx_model(), p, state=jnp.asarray(LAYOUT.qpos))[0])(
+        jnp.asarray(best, jnp.float32)))
+    assert r["collision_steps"][r["best"]] == np.flatnonzero(hits).tolist()
+
+
+@pytest.mark.parametrize("name,body,field,phrase", [
+    ("stroke outside", steer_body(points=[[0.0, 0.0], [0.1, 0.0], [REACH + 0.05, 0.0]]), "sketch[2]", "outside the workspace"),
+    ("start inside the blue cube", steer_body(start=[float(BLUE[0]), float(BLUE[1]), float(BLUE[2]) - 0.02]),
+     "start", "inside the blue cube"),
+    ("start off the table", steer_body(start=[0.4, 0.0, 0.2]), "start", "outside the workspace"),
+    ("a 2-D start", steer_body(start=START[:2]), "start", "list of 3 numbers"),
+    ("a point", steer_body(kind="point", points=[[0.0, 0.0]]), "kind", "steered by a sketch"),
+    ("no such layout", steer_body(layout=100), "layout", "0 to 99"),
+    ("layout not a number", steer_body(layout="3"), "layout", "0 to 99"),
+])
+def test_refusals_name_the_field(client, name, body, field, phrase):
+    r = client.post("/api/steer", json=body)
+    assert r.status_code == 400, r.text
+    assert r.json()["field"] == field and phrase in r.json()["error"]
+
+
+def test_a_start_is_checked_against_the_chosen_layout(client):
+    t = TRIALS[1]   # a tower of three at x = 0.02, y = 0.14 whose top cube is red
+    inside = [float(t.block_pos[0, 0]), float(t.block_pos[0, 1]), float(t.block_pos[0, 2]) - 0.02]
+    assert client.post("/api/steer", json=steer_body(start=inside, kind="none", points=[], method="rs")).status_code == 200
+    r = client.post("/api/steer", json=steer_body(start=inside, kind="none", points=[], method="rs", layout=1))
+    assert r.status_code == 400 and "inside the red cube" in r.json()["error"]
+    ok = client.post("/api/steer", json=steer_body(start=t.gripper_pos.tolist(), layout=1,
+                                                    points=[t.gripper_pos[:2].tolist(), t.block_pos[0, :2].tolist()]))
+    assert ok.status_code == 200 and ok.json()["layout"] == 1
+    assert np.asarray(ok.json()["points"])[-1, 2] == pytest.approx(t.block_pos[0, 2], abs=1e-4)
+
+
+def test_play_executes_the_plan_and_reports_the_pick(client):
+    t = TRIALS[2]   # four single cubes; the gripper 9 cm above yellow
+    g, cube = t.gripper_pos.astype(float), t.block_pos[3].astype(float)
+    down = np.linspace(g, cube, 10)
+    up = np.linspace(cube, cube + [0.0, 0.0, 0.12], 15)
+    plan = np.concatenate([np.c_[down, np.zeros(10)], np.c_[np.repeat(cube[None], 5, 0), np.ones(5)],
+                           np.c_[up, np.ones(15)]])
+    r = client.post("/api/play", json={"start": g.tolist(), "plan": plan.tolist(), "layout": 2})
+    assert r.status_code == 200, r.text
+    out = r.json()
+    path, cubes = np.asarray(out["path"]), np.asarray(out["objects"])
+    assert path.shape == (30, 3) and cubes.shape == (30, 4, 3)
+    assert out["success"] is True and not out["collided"]
+    assert cubes[-1, 3, 2] > cube[2] + 0.08 and np.linalg.norm(cubes[-1, :3] - t.block_pos[:3]) < 0.01
+    # The benchmark's executor gives the same path.
+    rec = SCENE.execute(plan[None], t.qpos[None].astype(np.float64))
+    np.testing.assert_allclose(path, rec["qpos"][0, 1:, 0:3], atol=1e-4)
+    # Closing beside the cube picks nothing.
+    beside = plan.copy()
+    beside[:, 0] += 0.08
+    miss = client.post("/api/play", json={"start": g.tolist(), "plan": beside.tolist(), "layout": 2}).json()
+    assert miss["success"] is False and len(miss["path"]) == 30
