@@ -1,6 +1,8 @@
 // The steering page: draws the scene from /api/scene, turns pointer gestures into interactions,
 // posts them to /api/steer and draws the returned batch. Everything is in scene units except
-// drawing, which maps scene -> view (the scene's affine) -> canvas pixels.
+// drawing, which maps scene -> view (the scene's affine) -> canvas pixels. A scene seen from
+// above (block stacking) has a 2 x (D + 1) affine that ignores height; the page draws in (x, y),
+// the server lifts strokes to 3-D and answers with the lifted points.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
@@ -23,16 +25,34 @@ function setStatus(text, cls) {
 
 // ------------------------------------------------------------------------------- coordinates
 
+// The affine's last column is the offset; its first D columns weigh the scene axes (a point
+// or action may have more entries, such as the grip, which are not drawn).
 function toView(p) {
-  const m = itps.scene.world_to_view;
-  return [m[0][0] * p[0] + m[0][1] * p[1] + m[0][2], m[1][0] * p[0] + m[1][1] * p[1] + m[1][2]];
+  const m = itps.scene.world_to_view, n = m[0].length - 1;
+  const row = (r) => r.slice(0, n).reduce((acc, w, i) => acc + w * p[i], r[n]);
+  return [row(m[0]), row(m[1])];
 }
 
+// A view point back to the drawn (x, y): the inverse of the affine's first two columns.
 function fromView(u, v) {
-  const m = itps.scene.world_to_view;
+  const m = itps.scene.world_to_view, n = m[0].length - 1;
   const a = m[0][0], b = m[0][1], c = m[1][0], d = m[1][1];
-  const du = u - m[0][2], dv = v - m[1][2], det = a * d - b * c;
+  const du = u - m[0][n], dv = v - m[1][n], det = a * d - b * c;
   return [(d * du - b * dv) / det, (-c * du + a * dv) / det];
+}
+
+// The agent state a click at drawn point p sets: the scene's other axes (a gripper's height)
+// stay as the layout has them.
+function startAt(p) {
+  const dim = itps.scene.start_dim || p.length;
+  return p.slice(0, 2).concat(itps.scene.default_start.slice(2, dim));
+}
+
+function kinds() { return itps.scene.kinds || ["none", "sketch", "point", "correction"]; }
+
+// The layout a request names, for a scene that has several.
+function withLayout(body) {
+  return itps.scene.layouts ? { ...body, layout: itps.scene.layout } : body;
 }
 
 function scaleOf(canvas) { return canvas.width / itps.scene.size[0]; }
@@ -51,7 +71,7 @@ function eventPoint(canvas, e) {
 
 // ---------------------------------------------------------------------------------- drawing
 
-function drawScene(canvas) {
+function drawScene(canvas, boxes) {
   const g = canvas.getContext("2d"), s = scaleOf(canvas);
   g.fillStyle = "#f4f1ea";
   g.fillRect(0, 0, canvas.width, canvas.height);
@@ -61,6 +81,35 @@ function drawScene(canvas) {
     const x0 = Math.round(u * s), y0 = Math.round(v * s);
     g.fillRect(x0, y0, Math.round((u + w) * s) - x0, Math.round((v + h) * s) - y0);
   }
+  drawBoxes(canvas, boxes || itps.scene.boxes || []);
+}
+
+// Coloured squares with a label (block stacking's cubes, lower ones first, their stack level).
+function drawBoxes(canvas, boxes) {
+  const g = canvas.getContext("2d"), s = scaleOf(canvas);
+  for (const b of boxes) {
+    const [u, v, w, h] = b.rect;
+    g.fillStyle = b.color; g.globalAlpha = 0.85;
+    g.fillRect(u * s, v * s, w * s, h * s);
+    g.globalAlpha = 1.0; g.strokeStyle = "#222"; g.lineWidth = 1;
+    g.strokeRect(u * s, v * s, w * s, h * s);
+    if (b.label) {
+      g.fillStyle = "#111"; g.font = `${Math.max(9, Math.round(h * s * 0.4))}px system-ui, sans-serif`;
+      g.textAlign = "center"; g.textBaseline = "middle";
+      g.fillText(b.label, (u + w / 2) * s, (v + h / 2) * s);
+    }
+  }
+}
+
+// The boxes of a rollout frame: each cube's square moved to where the physics has it
+// (objects[k] is cube k's centre), lower cubes drawn first.
+function movedBoxes(objects) {
+  const boxes = (itps.scene.boxes || []).map((b) => {
+    const k = itps.scene.cubes.findIndex((c) => c.color === b.color);
+    const [u, v] = toView(objects[k]), [, , w, h] = b.rect;
+    return { ...b, rect: [u - w / 2, v - h / 2, w, h], z: objects[k][2] };
+  });
+  return boxes.sort((a, b) => a.z - b.z);
 }
 
 function timeColor(t) {
@@ -130,9 +179,9 @@ function pickMain(resp) {
   return names.reduce((a, b) => (resp.methods[b].mean_cost < resp.methods[a].mean_cost ? b : a));
 }
 
-function redraw() {
+function redraw(boxes) {
   const canvas = $("scene");
-  drawScene(canvas);
+  drawScene(canvas, boxes);
   let drawn = 0;
   const resp = itps.last || itps.unconditional;
   drawDrawing(canvas, itps.drawing);
@@ -212,7 +261,7 @@ async function steer(kind, points, t0, start) {
   start = start || itps.start;
   if (!start) { setStatus("Set the start first: click a free cell.", "error"); return null; }
   const method = kind === "none" ? "rs" : $("method").value;
-  const body = { start, kind, points, method, ...settings() };
+  const body = withLayout({ start, kind, points, method, ...settings() });
   const seq = ++itps.seq;
   setStatus(`steering with ${method.toUpperCase()} ...`, "busy");
   let resp;
@@ -229,6 +278,8 @@ async function steer(kind, points, t0, start) {
     // A start becomes the agent's only once the server accepted it (not in a wall).
     itps.start = start; itps.drawing = null; itps.unconditional = resp; itps.last = null;
   } else itps.last = resp;
+  // The stroke as the server lifted it into the scene (3-D for a scene seen from above).
+  itps.lifted = kind === "none" ? null : resp.points;
   const drawn = redraw();
   const rtt = performance.now() - t0;
   itps.rtts.push(rtt);
@@ -243,8 +294,10 @@ async function steer(kind, points, t0, start) {
     itps.recorded.push({ start: itps.start.slice(), sketch: points });
     $("recorded").textContent = String(itps.recorded.length);
   }
+  const lifted = itps.lifted && itps.lifted.length && itps.lifted[0].length > 2
+    ? ` Stroke lifted from z = ${itps.lifted[0][2].toFixed(3)} to ${itps.lifted[itps.lifted.length - 1][2].toFixed(3)} m.` : "";
   setStatus(kind === "none" ? `${drawn} unconditional samples; now draw an interaction.`
-    : `${drawn} steered samples (${Object.keys(resp.methods).map((x) => METHOD_NAMES[x]).join(", ")}).`);
+    : `${drawn} steered samples (${Object.keys(resp.methods).map((x) => METHOD_NAMES[x]).join(", ")}).${lifted}`);
   return resp;
 }
 
@@ -271,7 +324,7 @@ function onMove(e) {
   if (d < SAMPLE_PX) return;
   gesture.pts.push(q);
   gesture.moved += d;
-  const kind = gesture.shift || $("mode").value === "correction" ? "correction" : "sketch";
+  const kind = (gesture.shift && kinds().includes("correction")) || $("mode").value === "correction" ? "correction" : "sketch";
   itps.drawing = { kind, points: gesture.pts.map((x) => x.p) };
   redraw();
 }
@@ -285,14 +338,16 @@ function onUp(e) {
   const isClick = g.moved < CLICK_PX;
   let mode = $("mode").value;
   if (mode === "auto" && !itps.start) mode = "start";
+  // Without point interactions (block stacking), a click moves the agent.
+  if (mode === "auto" && isClick && !kinds().includes("point")) mode = "start";
   if (mode === "start") {
     $("mode").value = "auto";
     if (!isClick) { setStatus("Click (without dragging) a free cell to set the start.", "error"); return; }
-    setStart(g.pts[0].p, t0);
+    setStart(startAt(g.pts[0].p), t0);
     return;
   }
   let kind;
-  if (mode === "auto") kind = isClick ? "point" : (g.shift ? "correction" : "sketch");
+  if (mode === "auto") kind = isClick ? "point" : (g.shift && kinds().includes("correction") ? "correction" : "sketch");
   else kind = mode;
   const points = kind === "point" ? [g.pts[0].p] : g.pts.map((x) => x.p);
   itps.drawing = { kind, points };
@@ -309,20 +364,21 @@ async function play() {
   const plan = r.actions[r.best];
   setStatus(`rolling out the best ${METHOD_NAMES[m]} plan ...`, "busy");
   let out;
-  try { out = await api("/api/play", { start: itps.start, plan }); } catch (e) {
+  try { out = await api("/api/play", withLayout({ start: itps.start, plan })); } catch (e) {
     setStatus(e.superseded ? `superseded: ${e.error}` : `Error: ${e.error}`, e.superseded ? "" : "error"); return;
   }
   const canvas = $("scene"), g = canvas.getContext("2d"), path = out.path;
   const hits = new Set(out.collision_steps);
   let i = 0;
+  const picked = out.success === undefined ? "" : out.success ? "; the pick succeeded" : "; the pick failed";
   const frame = () => {
-    redraw();
+    redraw(out.objects ? movedBoxes(out.objects[i]) : undefined);
     g.strokeStyle = "#111"; g.lineWidth = 2; g.beginPath();
     path.slice(0, i + 1).forEach((p, k) => { const [x, y] = toCanvas(canvas, p); k ? g.lineTo(x, y) : g.moveTo(x, y); });
     g.stroke();
     drawAgent(canvas, path[i], hits.has(i) ? "#000" : "#e00000");
     if (++i < path.length) requestAnimationFrame(frame);
-    else setStatus(`played the best ${METHOD_NAMES[m]} plan: ${out.collided ? "it collides" : "no collision"} (${path.length} waypoints, ${out.latency_ms.toFixed(0)} ms rollout).`);
+    else setStatus(`played the best ${METHOD_NAMES[m]} plan: ${out.collided ? "it collides" : "no collision"}${picked} (${path.length} waypoints, ${out.latency_ms.toFixed(0)} ms rollout).`);
   };
   requestAnimationFrame(frame);
 }
@@ -372,11 +428,38 @@ async function replay() {
 
 // ---------------------------------------------------------------------------------- start-up
 
+// Shows layout number i of a scene with layouts: its cubes, and the gripper where it starts.
+async function showLayout(i) {
+  let scene;
+  try { scene = await api(`/api/scene?layout=${i}`); } catch (e) { setStatus(`Error: ${e.error}`, "error"); return; }
+  itps.scene = scene;
+  itps.start = null; itps.drawing = null; itps.lifted = null; itps.last = null; itps.unconditional = null;
+  $("scene-title").textContent = `· ${scene.title}`;
+  redraw();
+  await setStart(scene.default_start, performance.now());
+}
+
 async function init() {
   try {
     itps.scene = await api("/api/scene");
   } catch (e) { setStatus(`Error: ${e.error}`, "error"); return; }
   $("scene-title").textContent = `· ${itps.scene.title}`;
+  for (const o of $("mode").options) if (["point", "correction"].includes(o.value) && !kinds().includes(o.value)) o.disabled = true;
+  if (itps.scene.layouts) {
+    $("layout-box").hidden = false;
+    $("layout").max = String(itps.scene.layouts - 1);
+    $("layout").value = String(itps.scene.layout);
+    $("layout").addEventListener("change", () => {
+      const i = Math.trunc(Number($("layout").value));
+      if (Number.isInteger(i) && i >= 0 && i < itps.scene.layouts) showLayout(i);
+      else setStatus(`Layout must be 0 to ${itps.scene.layouts - 1}.`, "error");
+    });
+    // Trial files hold (start, sketch) pairs, which cannot carry a layout.
+    $("trials-box").hidden = true;
+    $("hint").textContent = "Seen from above: cubes are labelled with their colour and stack level. Click to move the "
+      + "gripper (red) at its height; drag from it to the cube to pick, and the server lifts the stroke to 3-D. "
+      + "Samples run blue → red over time; × marks a collision.";
+  }
   const canvas = $("scene");
   canvas.height = Math.round(canvas.width * itps.scene.size[1] / itps.scene.size[0]);
   for (const o of $("method").options) if (o.value !== "all" && !itps.scene.methods.includes(o.value)) o.disabled = true;
@@ -399,8 +482,13 @@ async function init() {
   $("replay").addEventListener("click", replay);
   $("stop").addEventListener("click", () => { itps.replaying = false; });
   redraw();
-  refreshTrialFiles();
-  setStatus("Click a free cell to set the agent's start.");
+  if (itps.scene.layouts) {
+    setStatus("Drag from the gripper to a cube to steer the pick; pick another layout on the right.");
+    await setStart(itps.scene.default_start, performance.now());
+  } else {
+    refreshTrialFiles();
+    setStatus("Click a free cell to set the agent's start.");
+  }
   document.body.dataset.ready = "1";
 }
 
