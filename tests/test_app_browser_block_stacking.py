@@ -1,0 +1,131 @@
+"""The steering page on block stacking in a real headless Chromium, on the shipped block-stacking DP.
+
+Starts ``python -m itps_jax.app --scene block_stacking``, reads that the cubes are drawn in their
+colours, sketches from the gripper to the blue cube with SS and reads that the server lifted the
+stroke to the cube's grasp height and that the steered cost is below the unconditional samples',
+plays the best plan, then picks another layout.
+"""
+
+import os
+import queue
+import subprocess
+import sys
+import threading
+
+import pytest
+
+pytest.importorskip("selenium.webdriver", reason="selenium is not installed")
+pytest.importorskip("fastapi", reason="the app extra (fastapi) is not installed")
+from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
+from selenium.webdriver.common.by import By  # noqa: E402
+from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
+
+from envs.block_stacking.trials import load_trials  # noqa: E402
+from tests.test_app_browser import browser, pytestmark  # noqa: E402,F401  (the same Chromium and skip rule)
+
+TRIALS = load_trials()
+
+
+@pytest.fixture
+def server(tmp_path):
+    env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"), PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "itps_jax.app", "--scene", "block_stacking", "--port", "0",
+         "--trials-dir", str(tmp_path / "trials"), "--precompile", "rs,ss"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines: "queue.Queue[str]" = queue.Queue()
+    log = []
+
+    def drain():
+        for line in proc.stdout:
+            log.append(line)
+            lines.put(line)
+        lines.put("")
+
+    threading.Thread(target=drain, daemon=True).start()
+    url = None
+    while url is None:
+        try:
+            line = lines.get(timeout=120)
+        except queue.Empty:
+            break
+        if not line:
+            break
+        if " at http://" in line:
+            url = line.rsplit(" at ", 1)[1].strip()
+    try:
+        assert url, "the app printed no URL:\n" + "".join(log)
+        yield url, log
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def offset(driver, canvas, xy):
+    """Offset from the canvas centre (Selenium's origin) of table point ``xy``, in CSS pixels."""
+    w, h, m, size = driver.execute_script(
+        "const r = arguments[0].getBoundingClientRect();"
+        "return [r.width, r.height, itps.scene.world_to_view, itps.scene.size];", canvas)
+    u = m[0][0] * xy[0] + m[0][1] * xy[1] + m[0][-1]
+    v = m[1][0] * xy[0] + m[1][1] * xy[1] + m[1][-1]
+    return round(u * w / size[0] - w / 2), round(v * h / size[1] - h / 2)
+
+
+def pixel(driver, canvas, xy):
+    """The canvas's RGB at table point ``xy``."""
+    return driver.execute_script(
+        "const c = arguments[0], m = itps.scene.world_to_view, s = c.width / itps.scene.size[0];"
+        "const u = m[0][0] * arguments[1] + m[0][1] * arguments[2] + m[0][3];"
+        "const v = m[1][0] * arguments[1] + m[1][1] * arguments[2] + m[1][3];"
+        "return Array.from(c.getContext('2d').getImageData(Math.round(u * s), Math.round(v * s), 1, 1).data).slice(0, 3);",
+        canvas, *xy)
+
+
+def test_a_stroke_to_a_cube_is_lifted_and_steers_the_pick(server, browser, tmp_path):
+    url, log = server
+    d = browser
+    d.get(url)
+    WebDriverWait(d, 300).until(
+        lambda d: d.execute_script("return document.body.dataset.ready === '1' && itps.unconditional !== null"))
+    assert d.execute_script("return itps.drawn") == 32
+    canvas = d.find_element(By.ID, "scene")
+    layout = TRIALS[0]
+    gripper, blue = layout.gripper_pos.tolist(), layout.block_pos[2].tolist()
+    assert d.execute_script("return itps.start") == pytest.approx(gripper, abs=1e-5)
+    # The top-right corner of the blue cube (which tops a tower), away from the samples, is blue.
+    r, g, b = pixel(d, canvas, (blue[0] + 0.02, blue[1] + 0.02))
+    assert b > 150 and r < 100 and g < 150, (r, g, b)
+
+    d.find_element(By.CSS_SELECTOR, "#method option[value='ss']").click()
+    n = 12
+    pts = [[gripper[0] + (blue[0] - gripper[0]) * i / n, gripper[1] + (blue[1] - gripper[1]) * i / n] for i in range(n + 1)]
+    chain = ActionChains(d).move_to_element_with_offset(canvas, *offset(d, canvas, pts[0])).click_and_hold()
+    for p in pts[1:]:
+        chain.move_to_element_with_offset(canvas, *offset(d, canvas, p))
+    chain.release().perform()
+    WebDriverWait(d, 300).until(lambda d: d.execute_script("return itps.lastInfo && itps.lastInfo.kind === 'sketch'"))
+    status = d.find_element(By.ID, "status")
+    assert "error" not in status.get_attribute("class"), status.text
+    info = d.execute_script("return itps.lastInfo")
+    lifted = d.execute_script("return itps.lifted")
+    assert lifted[0][2] == pytest.approx(gripper[2], abs=1e-4) and lifted[-1][2] == pytest.approx(blue[2], abs=1e-4)
+    assert info["method"] == "ss" and info["drawn"] == 32
+    assert info["mean_cost"] < info["unconditional_cost"], info
+    shot = tmp_path / "app_block_stacking_ss.png"
+    d.save_screenshot(str(shot))
+
+    d.find_element(By.ID, "play").click()
+    WebDriverWait(d, 120).until(lambda d: "played" in d.find_element(By.ID, "status").text)
+    assert "the pick" in d.find_element(By.ID, "status").text
+
+    box = d.find_element(By.ID, "layout")
+    box.clear()
+    box.send_keys("1")
+    d.execute_script("arguments[0].dispatchEvent(new Event('change'))", box)
+    WebDriverWait(d, 120).until(lambda d: d.execute_script("return itps.scene.layout === 1 && itps.unconditional !== null"))
+    assert d.execute_script("return itps.start") == pytest.approx(TRIALS[1].gripper_pos.tolist(), abs=1e-5)
+    print(f"\nscreenshot: {shot}\nSS cost {info['mean_cost']:.4f} vs unconditional {info['unconditional_cost']:.4f}, "
+          f"round trip {info['rtt']:.0f} ms; {d.find_element(By.ID, 'status').text}")
