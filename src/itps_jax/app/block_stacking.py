@@ -49,8 +49,9 @@ _Z_LIMITS = (float(Z_RANGE[0]), float(SCENE.bounds[1][2]))
 # A probe height above any tower: the target rule then picks the top cube under the probe.
 _ABOVE = 10.0
 # Collision checks run on batches padded to a power of two, at least this, so that a few
-# programs serve every batch size.
-_MIN_CHUNK = 8
+# programs serve every batch size; the page's default batch, so that checking a start and
+# scoring its batch share one program.
+_MIN_CHUNK = 32
 
 
 def cube_under(xy: np.ndarray, block_pos: np.ndarray) -> int:
