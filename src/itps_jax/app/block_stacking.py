@@ -20,7 +20,9 @@ centimetres) and the person steers the pick policy there:
 
 from __future__ import annotations
 
+import collections
 import copy
+import hashlib
 from pathlib import Path
 from typing import Sequence
 
@@ -52,6 +54,9 @@ _ABOVE = 10.0
 # programs serve every batch size; the page's default batch, so that checking a start and
 # scoring its batch share one program.
 _MIN_CHUNK = 32
+# Collision results kept: a person draws many strokes from one start, and every stroke scores
+# the same unconditional batch again.
+_MAX_CACHED = 32
 
 
 def cube_under(xy: np.ndarray, block_pos: np.ndarray) -> int:
@@ -117,7 +122,7 @@ class BlockStackingAdapter(SceneAdapter):
             raise ValueError(f"{trials_path} holds no trials to take layouts from")
         self.horizon = int(self.policy.config.n_action_steps)
         # Shared by every layout's view: compiled programs and the views themselves.
-        self._shared = {"views": {}, "collide": None, "contact": None}
+        self._shared = {"views": {}, "collide": None, "contact": None, "hits": collections.OrderedDict()}
         self._set_layout(layout)
 
     def _set_layout(self, index: int) -> None:
@@ -192,10 +197,18 @@ class BlockStackingAdapter(SceneAdapter):
             one = lambda state, plan: SCENE.collision(mx, plan, state=state)[0]  # noqa: E731
             self._shared["collide"] = jax.jit(jax.vmap(one, in_axes=(None, 0)))
         # A non-finite target is far outside the scene, which is what the benchmark makes of it.
-        plans = np.nan_to_num(np.asarray(plans, np.float32), nan=1e3, posinf=1e3, neginf=-1e3)
+        plans = np.ascontiguousarray(np.nan_to_num(np.asarray(plans, np.float32), nan=1e3, posinf=1e3, neginf=-1e3))
+        cache = self._shared["hits"]
+        key = (self.layout, plans.shape, hashlib.sha1(plans.tobytes()).hexdigest())
+        if key in cache:
+            cache.move_to_end(key)
+            return cache[key]
         padded, n = _padded(plans)
-        hits = self._shared["collide"](jnp.asarray(self.qpos, jnp.float32), jnp.asarray(padded))
-        return np.asarray(hits)[:n]
+        hits = np.asarray(self._shared["collide"](jnp.asarray(self.qpos, jnp.float32), jnp.asarray(padded)))[:n]
+        cache[key] = hits
+        while len(cache) > _MAX_CACHED:
+            cache.popitem(last=False)
+        return hits
 
     def check_start(self, start: np.ndarray) -> None:
         x, y, z = (float(v) for v in start)
