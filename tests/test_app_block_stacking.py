@@ -12,7 +12,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 import itps_jax  # noqa: E402
 from envs.block_stacking import BLOCK_COLORS, CUBE_HALF, SCENE, metrics  # noqa: E402
 from envs.block_stacking.trials import load_trials  # noqa: E402
-from itps_jax.app import create_app, load_scene  # noqa: E402
+from itps_jax.app import InputError, create_app, load_scene  # noqa: E402
 from itps_jax.app.block_stacking import REACH, cube_under, lift_stroke  # noqa: E402
 
 TRIALS = load_trials()
@@ -88,8 +88,9 @@ def test_scene_describes_the_cubes_of_each_layout(client):
     assert other["layout"] == 5
     np.testing.assert_allclose([c["pos"] for c in other["cubes"]], TRIALS[5].block_pos, atol=1e-4)
     np.testing.assert_allclose(other["default_start"], TRIALS[5].gripper_pos, atol=1e-6)
-    bad = client.get("/api/scene", params={"layout": len(TRIALS)})
-    assert bad.status_code == 400 and bad.json()["field"] == "layout"
+    for bad in (len(TRIALS), "first"):
+        r = client.get("/api/scene", params={"layout": bad})
+        assert r.status_code == 400 and r.json()["field"] == "layout", r.text
 
 
 def test_the_lift_rule_ends_at_the_grasp_height_of_the_cube_under_the_stroke():
@@ -172,3 +173,11 @@ def test_play_executes_the_plan_and_reports_the_pick(client):
     beside[:, 0] += 0.08
     miss = client.post("/api/play", json={"start": g.tolist(), "plan": beside.tolist(), "layout": 2}).json()
     assert miss["success"] is False and len(miss["path"]) == 30
+
+
+def test_a_scene_without_layouts_refuses_a_layout_number():
+    maze = load_scene("maze2d", policy=tiny_policy())
+    assert maze.at_layout(None) is maze
+    with pytest.raises(InputError) as e:
+        maze.at_layout(0)
+    assert e.value.field == "layout" and "one layout" in str(e.value)

@@ -1,4 +1,5 @@
-"""A local web app for steering a policy by hand: ``python -m itps_jax.app --scene maze2d``.
+"""A local web app for steering a policy by hand: ``python -m itps_jax.app --scene maze2d``
+(or ``--scene block_stacking``: the pick policy, seen from above, in the shipped trials' layouts).
 
 A person sets the agent's start, sees the policy's unconditional samples, then draws a sketch,
 clicks a point or drags a correction and sees the steered batch for one method or all six side

@@ -1,4 +1,4 @@
-"""``python -m itps_jax.app --scene maze2d [--port N] [--host H] [--trials-dir DIR]``."""
+"""``python -m itps_jax.app --scene maze2d|block_stacking [--port N] [--host H] [--trials-dir DIR]``."""
 
 from __future__ import annotations
 

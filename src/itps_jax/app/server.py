@@ -257,7 +257,13 @@ def create_app(scene: SceneAdapter, trials_dirs: Sequence[Path], precompile: Seq
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
 
     @app.get("/api/scene")
-    async def scene_info(layout: Optional[int] = None):
+    async def scene_info(request: Request):
+        raw, layout = request.query_params.get("layout"), None
+        if raw is not None:
+            try:
+                layout = int(raw)
+            except ValueError:
+                raise InputError("layout", f"layout must be an integer, got {raw!r}.") from None
         return {**scene.at_layout(layout).describe(), "methods": list(steerer.methods), "defaults": {
             "batch_size": batch_size, "mcmc_steps": 4, "guide_ratio": None, "seed": 0},
             "limits": {"max_points": MAX_POINTS, "max_batch": MAX_BATCH, "max_mcmc": MAX_MCMC}}
