@@ -100,7 +100,8 @@ def test_the_lift_rule_ends_at_the_grasp_height_of_the_cube_under_the_stroke():
     np.testing.assert_allclose(lifted[:, :2], pts)
     assert lifted[0, 2] == pytest.approx(gz) and lifted[-1, 2] == pytest.approx(BLUE[2])   # blue tops its tower
     np.testing.assert_allclose(np.diff(lifted[:, 2]), (BLUE[2] - gz) / (len(pts) - 1), atol=1e-9)  # even arc steps
-    assert lift_stroke(np.array([[0.0, 0.0], [0.2, -0.2]]), gz, LAYOUT.block_pos)[-1, 2] == pytest.approx(CUBE_HALF)  # no cube there
+    no_cube = lift_stroke(np.array([[0.0, 0.0], [0.2, -0.2]]), gz, LAYOUT.block_pos)
+    assert no_cube[-1, 2] == pytest.approx(CUBE_HALF)
     # The cube under each shipped stroke's end is the cube its synthetic user intended.
     assert all(cube_under(t.sketch[-1, :2], t.block_pos) == t.intended_block for t in TRIALS)
 
@@ -124,7 +125,8 @@ def test_a_sketch_steers_the_batch_toward_it(client, scene):
 
 
 @pytest.mark.parametrize("name,body,field,phrase", [
-    ("stroke outside", steer_body(points=[[0.0, 0.0], [0.1, 0.0], [REACH + 0.05, 0.0]]), "sketch[2]", "outside the workspace"),
+    ("stroke outside", steer_body(points=[[0.0, 0.0], [0.1, 0.0], [REACH + 0.05, 0.0]]), "sketch[2]",
+     "outside the workspace"),
     ("start inside the blue cube", steer_body(start=[float(BLUE[0]), float(BLUE[1]), float(BLUE[2]) - 0.02]),
      "start", "inside the blue cube"),
     ("start off the table", steer_body(start=[0.4, 0.0, 0.2]), "start", "outside the workspace"),
@@ -142,8 +144,9 @@ def test_refusals_name_the_field(client, name, body, field, phrase):
 def test_a_start_is_checked_against_the_chosen_layout(client):
     t = TRIALS[1]   # a tower of three at x = 0.02, y = 0.14 whose top cube is red
     inside = [float(t.block_pos[0, 0]), float(t.block_pos[0, 1]), float(t.block_pos[0, 2]) - 0.02]
-    assert client.post("/api/steer", json=steer_body(start=inside, kind="none", points=[], method="rs")).status_code == 200
-    r = client.post("/api/steer", json=steer_body(start=inside, kind="none", points=[], method="rs", layout=1))
+    unconditional = steer_body(start=inside, kind="none", points=[], method="rs")
+    assert client.post("/api/steer", json=unconditional).status_code == 200
+    r = client.post("/api/steer", json={**unconditional, "layout": 1})
     assert r.status_code == 400 and "inside the red cube" in r.json()["error"]
     ok = client.post("/api/steer", json=steer_body(start=t.gripper_pos.tolist(), layout=1,
                                                     points=[t.gripper_pos[:2].tolist(), t.block_pos[0, :2].tolist()]))

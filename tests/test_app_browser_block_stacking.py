@@ -80,7 +80,8 @@ def pixel(driver, canvas, xy):
         "const c = arguments[0], m = itps.scene.world_to_view, s = c.width / itps.scene.size[0];"
         "const u = m[0][0] * arguments[1] + m[0][1] * arguments[2] + m[0][3];"
         "const v = m[1][0] * arguments[1] + m[1][1] * arguments[2] + m[1][3];"
-        "return Array.from(c.getContext('2d').getImageData(Math.round(u * s), Math.round(v * s), 1, 1).data).slice(0, 3);",
+        "const px = c.getContext('2d').getImageData(Math.round(u * s), Math.round(v * s), 1, 1).data;"
+        "return Array.from(px).slice(0, 3);",
         canvas, *xy)
 
 
@@ -101,7 +102,8 @@ def test_a_stroke_to_a_cube_is_lifted_and_steers_the_pick(server, browser, tmp_p
 
     d.find_element(By.CSS_SELECTOR, "#method option[value='ss']").click()
     n = 12
-    pts = [[gripper[0] + (blue[0] - gripper[0]) * i / n, gripper[1] + (blue[1] - gripper[1]) * i / n] for i in range(n + 1)]
+    pts = [[gripper[0] + (blue[0] - gripper[0]) * i / n, gripper[1] + (blue[1] - gripper[1]) * i / n]
+           for i in range(n + 1)]
     chain = ActionChains(d).move_to_element_with_offset(canvas, *offset(d, canvas, pts[0])).click_and_hold()
     for p in pts[1:]:
         chain.move_to_element_with_offset(canvas, *offset(d, canvas, p))
@@ -125,7 +127,8 @@ def test_a_stroke_to_a_cube_is_lifted_and_steers_the_pick(server, browser, tmp_p
     box.clear()
     box.send_keys("1")
     d.execute_script("arguments[0].dispatchEvent(new Event('change'))", box)
-    WebDriverWait(d, 120).until(lambda d: d.execute_script("return itps.scene.layout === 1 && itps.unconditional !== null"))
+    WebDriverWait(d, 120).until(
+        lambda d: d.execute_script("return itps.scene.layout === 1 && itps.unconditional !== null"))
     assert d.execute_script("return itps.start") == pytest.approx(TRIALS[1].gripper_pos.tolist(), abs=1e-5)
     print(f"\nscreenshot: {shot}\nSS cost {info['mean_cost']:.4f} vs unconditional {info['unconditional_cost']:.4f}, "
           f"round trip {info['rtt']:.0f} ms; {d.find_element(By.ID, 'status').text}")
