@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 
 import itps_jax  # noqa: E402
 from envs.block_stacking import BLOCK_COLORS, CUBE_HALF, SCENE, metrics  # noqa: E402
-from envs.block_stacking.trials import load_trials  # noqa: E402
+from envs.block_stacking.trials import DEFAULT_PATH, load_trials  # noqa: E402
 from itps_jax.app import InputError, create_app, load_scene  # noqa: E402
 from itps_jax.app.block_stacking import REACH, cube_under, lift_stroke  # noqa: E402
 
@@ -184,3 +184,29 @@ def test_a_scene_without_layouts_refuses_a_layout_number():
     with pytest.raises(InputError) as e:
         maze.at_layout(0)
     assert e.value.field == "layout" and "one layout" in str(e.value)
+
+
+def test_recorded_strokes_are_saved_as_benchmark_trials_and_read_back_in_their_layouts(client, scene):
+    t1 = TRIALS[1]
+    to_yellow = [t1.gripper_pos[:2].tolist(), t1.block_pos[3, :2].tolist()]
+    recorded = [{"start": START, "sketch": stroke_to(BLUE[:2]), "layout": 0},
+                {"start": t1.gripper_pos.tolist(), "sketch": to_yellow, "layout": 1}]
+    r = client.post("/api/trials/save", json={"name": "picks", "trials": recorded})
+    assert r.status_code == 200, r.text
+    saved = load_trials(r.json()["path"])   # the benchmark's reader
+    for t, rec, lay in zip(saved, recorded, (LAYOUT, t1)):
+        np.testing.assert_allclose(t.qpos[3:], lay.qpos[3:], atol=1e-6)
+        np.testing.assert_allclose(t.gripper_pos, rec["start"], atol=1e-6)
+        np.testing.assert_allclose(t.sketch, lift_stroke(np.asarray(rec["sketch"]), rec["start"][2], lay.block_pos),
+                                   atol=1e-5)
+    assert [t.intended_block for t in saved] == [2, 3] and [t.choice for t in saved] == ["person", "person"]
+    np.testing.assert_allclose(saved[0].target, BLUE, atol=1e-6)
+    back = client.post("/api/trials/load", json={"path": "picks.jsonl"}).json()["trials"]
+    assert [b["layout"] for b in back] == [0, 1]
+    np.testing.assert_allclose(back[1]["sketch"], recorded[1]["sketch"], atol=1e-5)
+    # A stroke ending on the bare table names no cube to pick.
+    bare = [{**recorded[0], "sketch": [[0.0, 0.0], [0.2, -0.2]]}]
+    off = client.post("/api/trials/save", json={"name": "off", "trials": bare})
+    assert off.status_code == 400 and off.json()["field"] == "trials[0].sketch"
+    # The shipped trials read back in their own layouts.
+    assert [j for _, _, j in scene.load_trials(DEFAULT_PATH)] == list(range(len(TRIALS)))

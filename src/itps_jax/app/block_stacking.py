@@ -16,12 +16,16 @@ centimetres) and the person steers the pick policy there:
 * **Play**: the plan executed in C MuJoCo as the benchmark executes it
   (:meth:`envs.block_stacking.SCENE.execute`), with the collision rule's contact test on the
   executed states and the benchmark's success rule (:func:`envs.block_stacking.metrics.pick_success`).
+* **Trials**: recorded strokes are saved as the benchmark's pick trials (the intended cube is the
+  one under the stroke's end), so ``python -m benchmarks.block_stacking --trials FILE`` runs
+  them; a trial file is read back with each trial's layout found by its cubes.
 """
 
 from __future__ import annotations
 
 import collections
 import copy
+import dataclasses
 import hashlib
 from pathlib import Path
 from typing import Sequence
@@ -34,7 +38,8 @@ import itps_jax
 from envs.block_stacking import (BLOCK_COLORS, BLOCK_NAMES, COLLISION_TOL, CUBE_HALF, WORKSPACE,
                                  contact_depths, metrics)
 from envs.block_stacking.stacking import SCENE
-from envs.block_stacking.trials import DEFAULT_PATH, Trial, clear_blocks, load_trials
+from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, load_trials, save_trials,
+                                        sketch_cuts)
 from envs.tabletop.gripper import Z_RANGE
 from itps_jax.app.scenes import InputError, Rollout, SceneAdapter, Scored
 
@@ -57,6 +62,9 @@ _MIN_CHUNK = 32
 # Collision results kept: a person draws many strokes from one start, and every stroke scores
 # the same unconditional batch again.
 _MAX_CACHED = 32
+# Largest difference (m, or quaternion units) between a trial's cubes and a layout's for the
+# trial to be in that layout (the trial files round to 1e-6).
+_SAME_POSE = 1e-4
 
 
 def cube_under(xy: np.ndarray, block_pos: np.ndarray) -> int:
@@ -279,10 +287,44 @@ class BlockStackingAdapter(SceneAdapter):
         return Rollout(path=qpos[:, 0:3], collision_steps=self._contact(qpos, held), success=bool(success),
                        objects=cubes)
 
-    def load_trials(self, path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
-        raise InputError("path", "block-stacking trials carry their own cube layouts, which a (start, sketch) "
-                         "replay cannot set; the shipped trials are the layout picker's layouts.", 501)
+    def _layout_of(self, trial: Trial) -> int:
+        """The number of the layout whose cubes stand where ``trial``'s do, or -1."""
+        for j, lay in enumerate(self.layouts):
+            if np.allclose(lay.qpos[3:], trial.qpos[3:], atol=_SAME_POSE):
+                return j
+        return -1
 
-    def save_trials(self, path: Path, trials: Sequence[tuple[np.ndarray, np.ndarray]]) -> Path:
-        raise InputError("name", "recording block-stacking trials is not supported yet: a trial needs its "
-                         "layout, which the recorded (start, sketch) pairs do not carry.", 501)
+    def load_trials(self, path: Path) -> list[tuple]:
+        """The benchmark's trial file as ``(gripper xyz, stroke as drawn from above, layout number)``.
+
+        Raises:
+          InputError: a trial's cubes match none of the layouts (a replay could not set them).
+        """
+        out = []
+        for i, t in enumerate(load_trials(path)):
+            j = self._layout_of(t)
+            if j < 0:
+                raise InputError("path", f"{path}: trial {i}'s cubes stand in none of the app's layouts "
+                                 "(those of the trial file it was started with).")
+            out.append((np.asarray(t.gripper_pos, np.float64), np.asarray(t.sketch[:, :2], np.float64), j))
+        return out
+
+    def save_trials(self, path: Path, trials: Sequence[tuple]) -> Path:
+        """Writes the person's strokes as the benchmark's pick trials
+        (:func:`envs.block_stacking.trials.save_trials`): the layout with the gripper at the start,
+        the lifted stroke, and as the intended cube the one under the stroke's end.
+
+        Raises:
+          InputError: a stroke ends on no cube (a pick trial names the cube to pick).
+        """
+        out = []
+        for i, (start, sketch, *layout) in enumerate(trials):
+            view = self.at_layout(layout[0] if layout else None)
+            lifted = view.lift("sketch", np.asarray(sketch, np.float64), np.asarray(start, np.float64))
+            t = view._trial(np.asarray(start, np.float64), lifted)
+            if t.intended_block < 0:
+                raise InputError(f"trials[{i}].sketch", f"trials[{i}].sketch ends on no cube; a pick trial's "
+                                 "stroke ends on the cube to pick.")
+            out.append(dataclasses.replace(t, cuts=sketch_cuts(lifted, view.block_pos, t.intended_block)))
+        save_trials(path, out)
+        return Path(path)

@@ -140,12 +140,15 @@ class SceneAdapter(abc.ABC):
         """Executes ``plan`` ``(T, D)`` from ``start`` in the scene's physics."""
 
     @abc.abstractmethod
-    def load_trials(self, path: Path) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Reads a trial file of the scene's published format as ``[(start, sketch)]``."""
+    def load_trials(self, path: Path) -> list[tuple]:
+        """Reads a trial file of the scene's published format as ``[(start, sketch)]``, as drawn
+        (``point_dim`` points); a scene with layouts adds each trial's layout number: ``(start,
+        sketch, layout)``."""
 
     @abc.abstractmethod
-    def save_trials(self, path: Path, trials: Sequence[tuple[np.ndarray, np.ndarray]]) -> Path:
-        """Writes ``[(start, sketch)]`` atomically in the scene's published trial format."""
+    def save_trials(self, path: Path, trials: Sequence[tuple]) -> Path:
+        """Writes ``[(start, sketch)]`` (sketches as drawn; ``(start, sketch, layout)`` where the
+        request named a layout) atomically in the scene's published trial format."""
 
     #: File name pattern of the scene's trial files.
     trial_suffix = ".jsonl"

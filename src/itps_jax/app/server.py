@@ -179,13 +179,15 @@ def _trial_list(value, scene: SceneAdapter) -> list:
     for i, t in enumerate(value):
         if not isinstance(t, dict):
             raise InputError(f"trials[{i}]", f"trials[{i}] must be an object {{start, sketch}}, got {_type(t)}.")
-        start = _vector(t.get("start"), f"trials[{i}].start", scene.start_dim)
-        scene.check_start(start)
-        sketch = _points(t.get("sketch"), f"trials[{i}].sketch", scene.point_dim)
+        layout = t.get("layout")
+        here = scene.at_layout(layout)
+        start = _vector(t.get("start"), f"trials[{i}].start", here.start_dim)
+        here.check_start(start)
+        sketch = _points(t.get("sketch"), f"trials[{i}].sketch", here.point_dim)
         if len(sketch) < 2:
             raise InputError(f"trials[{i}].sketch", f"trials[{i}].sketch has {len(sketch)} point(s); {_HINT['sketch']}")
-        scene.check_points(sketch, f"trials[{i}].sketch")
-        out.append((start, sketch))
+        here.check_points(sketch, f"trials[{i}].sketch")
+        out.append((start, sketch) if layout is None else (start, sketch, layout))
     return out
 
 
@@ -306,7 +308,8 @@ def create_app(scene: SceneAdapter, trials_dirs: Sequence[Path], precompile: Seq
             trials = scene.load_trials(path)
         except ValueError as e:
             raise InputError("path", str(e)) from None
-        return {"path": str(path), "trials": [{"start": s.tolist(), "sketch": k.tolist()} for s, k in trials]}
+        return {"path": str(path), "trials": [{"start": np.asarray(t[0]).tolist(), "sketch": np.asarray(t[1]).tolist(),
+                                               **({"layout": int(t[2])} if len(t) > 2 else {})} for t in trials]}
 
     @app.post("/api/trials/save")
     async def save_trials(request: Request):

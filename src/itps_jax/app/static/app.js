@@ -291,7 +291,7 @@ async function steer(kind, points, t0, start) {
     unconditional_cost: resp.unconditional ? resp.unconditional.mean_cost : null,
   };
   if (kind === "sketch" && $("record").checked) {
-    itps.recorded.push({ start: itps.start.slice(), sketch: points });
+    itps.recorded.push(withLayout({ start: itps.start.slice(), sketch: points }));
     $("recorded").textContent = String(itps.recorded.length);
   }
   const lifted = itps.lifted && itps.lifted.length && itps.lifted[0].length > 2
@@ -418,6 +418,10 @@ async function replay() {
   for (let i = 0; i < itps.trials.length && itps.replaying; i++) {
     const t = itps.trials[i];
     $("replay-pos").textContent = `${i + 1}/${itps.trials.length}`;
+    if (t.layout !== undefined && t.layout !== itps.scene.layout) {
+      $("layout").value = String(t.layout);
+      await showLayout(t.layout);
+    }
     const t0 = performance.now();
     if (!(await setStart(t.start, t0))) break;
     itps.drawing = { kind: "sketch", points: t.sketch };
@@ -454,8 +458,6 @@ async function init() {
       if (Number.isInteger(i) && i >= 0 && i < itps.scene.layouts) showLayout(i);
       else setStatus(`Layout must be 0 to ${itps.scene.layouts - 1}.`, "error");
     });
-    // Trial files hold (start, sketch) pairs, which cannot carry a layout.
-    $("trials-box").hidden = true;
     $("hint").textContent = "Seen from above: cubes are labelled with their colour and stack level. Click to move the "
       + "gripper (red) at its height; drag from it to the cube to pick, and the server lifts the stroke to 3-D. "
       + "Samples run blue → red over time; × marks a collision.";
@@ -482,13 +484,11 @@ async function init() {
   $("replay").addEventListener("click", replay);
   $("stop").addEventListener("click", () => { itps.replaying = false; });
   redraw();
+  refreshTrialFiles();
   if (itps.scene.layouts) {
     setStatus("Drag from the gripper to a cube to steer the pick; pick another layout on the right.");
     await setStart(itps.scene.default_start, performance.now());
-  } else {
-    refreshTrialFiles();
-    setStatus("Click a free cell to set the agent's start.");
-  }
+  } else setStatus("Click a free cell to set the agent's start.");
   document.body.dataset.ready = "1";
 }
 
