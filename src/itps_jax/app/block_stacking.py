@@ -17,8 +17,8 @@ centimetres) and the person steers the pick policy there:
   (:meth:`envs.block_stacking.SCENE.execute`), with the collision rule's contact test on the
   executed states and the benchmark's success rule (:func:`envs.block_stacking.metrics.pick_success`).
 * **Trials**: recorded strokes are saved as the benchmark's pick trials (the intended cube is the
-  one under the stroke's end), so ``python -m benchmarks.block_stacking --trials FILE`` runs
-  them; a trial file is read back with each trial's layout found by its cubes.
+  one under the stroke's end), in the format ``python -m benchmarks.block_stacking --trials``
+  reads; a trial file is read back with each trial's layout found by its cubes.
 """
 
 from __future__ import annotations
@@ -128,6 +128,8 @@ class BlockStackingAdapter(SceneAdapter):
         self.layouts: list[Trial] = load_trials(trials_path)
         if not self.layouts:
             raise ValueError(f"{trials_path} holds no trials to take layouts from")
+        if not 0 <= layout < len(self.layouts):
+            raise ValueError(f"layout {layout} is out of range; {trials_path} has {len(self.layouts)} layouts")
         self.horizon = int(self.policy.config.n_action_steps)
         # Shared by every layout's view: compiled programs and the views themselves.
         self._shared = {"views": {}, "collide": None, "contact": None, "hits": collections.OrderedDict()}
