@@ -20,7 +20,8 @@
 #
 # Sized for one NVIDIA H100 with a 10-minute limit: every step runs under its own `timeout`,
 # 240 s + (TRAIN_SECONDS + 150) s + a few seconds in all (about 8.5 minutes at the default 300 s).
-# PREDICTION=sample trains the U-Net to predict the clean plan instead of the noise; DEMOS=FILE
+# PREDICTION=sample trains the U-Net to predict the clean plan instead of the noise;
+# OBJECT_TOKENS=4 lets it attend to the four cubes as tokens (DiffusionConfig.object_tokens); DEMOS=FILE
 # reuses demonstrations made already with the same EPISODES and SEED (several runs on one GPU).
 # Every size is an environment variable, so the same script runs a CPU smoke test, e.g.
 #
@@ -51,6 +52,7 @@ HORIZON=${HORIZON:-32}
 N_ACTION_STEPS=${N_ACTION_STEPS:-30}
 MAX_BYTES=${MAX_BYTES:-2500000}
 PREDICTION=${PREDICTION:-epsilon}
+OBJECT_TOKENS=${OBJECT_TOKENS:-0}
 DEMOS=${DEMOS:-}
 EXTRA=${EXTRA:-}
 
@@ -71,7 +73,7 @@ timeout $(( TRAIN_SECONDS + 150 )) python -m itps_jax.train --policy dp --scene 
   --steps "$STEPS" --batch "$BATCH" --lr "$LR" --max-seconds "$TRAIN_SECONDS" --log-every 100 --ckpt-every 5000 \
   --down-dims "$DOWN_DIMS" --step-embed "$STEP_EMBED" --kernel 5 --n-groups "$N_GROUPS" \
   --horizon "$HORIZON" --n-obs-steps 2 --n-action-steps "$N_ACTION_STEPS" --num-inference-steps 10 \
-  --prediction-type "$PREDICTION" --no-progress $EXTRA
+  --prediction-type "$PREDICTION" --object-tokens "$OBJECT_TOKENS" --no-progress $EXTRA
 
 stamp "3/3 export to $OUT/block_stacking_dp"
 rm -rf "$OUT/block_stacking_dp.tmp"

@@ -58,7 +58,7 @@ def test_precomputed_conditioning_gives_the_same_eps():
     x, t, cond = _inputs()
     direct = p.unet.apply(p.params, x, t, cond)
     films = p.unet.apply(p.params, t, cond, method=type(p.unet).conditioning)
-    assert films[OBJECT_TOKENS].shape == (2, 3, 128)
+    assert films[OBJECT_TOKENS].shape == (2, 3, 64)
     np.testing.assert_allclose(np.asarray(p.unet.apply(p.params, x, films=films)), np.asarray(direct), atol=1e-6)
     with pytest.raises(ValueError, match="object_tokens"):
         p.unet.apply(p.params, x, films={k: v for k, v in films.items() if k != OBJECT_TOKENS})

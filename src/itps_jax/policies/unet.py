@@ -393,8 +393,9 @@ class _ObjectAttention(nn.Module):
         return h + nn.Dense(self.features, dtype=self.dtype, name="out")(o)
 
 
-# Object attention's shape: heads x width per head, and the width of the encoded object tokens.
-_ATTENTION_HEADS, _ATTENTION_HEAD_DIM, _TOKEN_WIDTH = 4, 32, 128
+# Object attention's shape: heads x width per head, and the width of the encoded object tokens;
+# small, so that the block-stacking DP with it stays within the shipped weights' size budget.
+_ATTENTION_HEADS, _ATTENTION_HEAD_DIM, _TOKEN_WIDTH = 4, 16, 64
 #: The conditioning entry holding the encoded object tokens (beside the FiLM vectors).
 OBJECT_TOKENS = "object_tokens"
 
