@@ -5,27 +5,17 @@ reads from the page that the steered batch was drawn and that its mean cost is b
 unconditional samples'. Saves a screenshot (its path is printed; run with ``-s`` to see it).
 """
 
-import os
-import queue
-import shutil
-import subprocess
-import sys
-import threading
-
 import pytest
 
-webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed")
+pytest.importorskip("selenium.webdriver", reason="selenium is not installed")
 pytest.importorskip("fastapi", reason="the app extra (fastapi) is not installed")
-from selenium.webdriver.chrome.options import Options  # noqa: E402
-from selenium.webdriver.chrome.service import Service  # noqa: E402
 from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
-DRIVER = shutil.which("chromedriver")
-pytestmark = pytest.mark.skipif(not (CHROMIUM and DRIVER),
-                                reason="needs chromium and chromedriver (apt-get install chromium chromium-driver)")
+from app_browser import chromium, needs_chromium, serve_app  # noqa: E402  (tests/app_browser.py)
+
+pytestmark = needs_chromium
 
 START = (3.0, 1.0)  # west end of the corridor along row 3
 # East along row 3, then north up column 4 (a hand's stroke: a few mouse events per cell).
@@ -34,55 +24,12 @@ SKETCH = [(3.0, 1.0 + 0.25 * i) for i in range(1, 13)] + [(3.0 - 0.25 * i, 4.0) 
 
 @pytest.fixture
 def server(tmp_path):
-    env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"), PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "itps_jax.app", "--scene", "maze2d", "--port", "0",
-         "--trials-dir", str(tmp_path / "trials"), "--precompile", "rs,ss"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    lines: "queue.Queue[str]" = queue.Queue()
-    log = []
-
-    def drain():
-        for line in proc.stdout:
-            log.append(line)
-            lines.put(line)
-        lines.put("")
-
-    threading.Thread(target=drain, daemon=True).start()
-    url = None
-    while url is None:
-        try:
-            line = lines.get(timeout=120)
-        except queue.Empty:
-            break
-        if not line:
-            break
-        if " at http://" in line:
-            url = line.rsplit(" at ", 1)[1].strip()
-    try:
-        assert url, "the app printed no URL:\n" + "".join(log)
-        assert url.startswith("http://127.0.0.1:"), url  # localhost unless --host says otherwise
-        yield url, log
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+    yield from serve_app("maze2d", tmp_path)
 
 
 @pytest.fixture
 def browser():
-    opts = Options()
-    opts.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
-                "--window-size=1000,860", "--hide-scrollbars"):
-        opts.add_argument(arg)
-    driver = webdriver.Chrome(service=Service(DRIVER), options=opts)
-    try:
-        yield driver
-    finally:
-        driver.quit()
+    yield from chromium()
 
 
 def canvas_offset(driver, canvas, p):

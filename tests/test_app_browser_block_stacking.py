@@ -6,12 +6,6 @@ stroke to the cube's grasp height and that the steered cost is below the uncondi
 plays the best plan, then picks another layout.
 """
 
-import os
-import queue
-import subprocess
-import sys
-import threading
-
 import pytest
 
 pytest.importorskip("selenium.webdriver", reason="selenium is not installed")
@@ -20,48 +14,21 @@ from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
+from app_browser import chromium, needs_chromium, serve_app  # noqa: E402  (tests/app_browser.py)
 from envs.block_stacking.trials import load_trials  # noqa: E402
-from tests.test_app_browser import browser, pytestmark  # noqa: E402,F401  (the same Chromium and skip rule)
 
+pytestmark = needs_chromium
 TRIALS = load_trials()
 
 
 @pytest.fixture
 def server(tmp_path):
-    env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"), PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "itps_jax.app", "--scene", "block_stacking", "--port", "0",
-         "--trials-dir", str(tmp_path / "trials"), "--precompile", "rs,ss"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-    lines: "queue.Queue[str]" = queue.Queue()
-    log = []
+    yield from serve_app("block_stacking", tmp_path)
 
-    def drain():
-        for line in proc.stdout:
-            log.append(line)
-            lines.put(line)
-        lines.put("")
 
-    threading.Thread(target=drain, daemon=True).start()
-    url = None
-    while url is None:
-        try:
-            line = lines.get(timeout=120)
-        except queue.Empty:
-            break
-        if not line:
-            break
-        if " at http://" in line:
-            url = line.rsplit(" at ", 1)[1].strip()
-    try:
-        assert url, "the app printed no URL:\n" + "".join(log)
-        yield url, log
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+@pytest.fixture
+def browser():
+    yield from chromium()
 
 
 def offset(driver, canvas, xy):
