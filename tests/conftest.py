@@ -47,3 +47,14 @@ def act_policy():
 def rel_err(out, ref) -> float:
     out, ref = np.asarray(out, np.float64), np.asarray(ref, np.float64)
     return float(np.linalg.norm(out - ref) / np.linalg.norm(ref))
+
+
+@pytest.fixture
+def app_page(request, tmp_path):
+    """``(url, server log, Chromium driver)``: ``python -m itps_jax.app --scene APP_SCENE`` (the
+    test module's) served on a free port, and a headless Chromium (``tests/app_browser.py``)."""
+    from app_browser import chromium, serve_app
+
+    for url, log in serve_app(request.module.APP_SCENE, tmp_path):
+        for driver in chromium():
+            yield url, log, driver

@@ -13,23 +13,14 @@ from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
-from app_browser import chromium, needs_chromium, serve_app  # noqa: E402  (tests/app_browser.py)
+from app_browser import needs_chromium  # noqa: E402  (tests/app_browser.py; fixtures: app_page)
 
 pytestmark = needs_chromium
+APP_SCENE = "maze2d"  # what the app_page fixture serves
 
 START = (3.0, 1.0)  # west end of the corridor along row 3
 # East along row 3, then north up column 4 (a hand's stroke: a few mouse events per cell).
 SKETCH = [(3.0, 1.0 + 0.25 * i) for i in range(1, 13)] + [(3.0 - 0.25 * i, 4.0) for i in range(1, 7)]
-
-
-@pytest.fixture
-def server(tmp_path):
-    yield from serve_app("maze2d", tmp_path)
-
-
-@pytest.fixture
-def browser():
-    yield from chromium()
 
 
 def canvas_offset(driver, canvas, p):
@@ -40,9 +31,8 @@ def canvas_offset(driver, canvas, p):
     return round((p[1] + 0.5) * w / cols - w / 2), round((p[0] + 0.5) * h / rows - h / 2)
 
 
-def test_sketch_with_ss_is_drawn_and_beats_unconditional(server, browser, tmp_path):
-    url, log = server
-    d = browser
+def test_sketch_with_ss_is_drawn_and_beats_unconditional(app_page, tmp_path):
+    url, log, d = app_page
     d.get(url)
     WebDriverWait(d, 30).until(lambda d: d.execute_script("return document.body.dataset.ready === '1'"))
     canvas = d.find_element(By.ID, "scene")

@@ -14,21 +14,12 @@ from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
-from app_browser import chromium, needs_chromium, serve_app  # noqa: E402  (tests/app_browser.py)
+from app_browser import needs_chromium  # noqa: E402  (tests/app_browser.py; fixtures: app_page)
 from envs.block_stacking.trials import load_trials  # noqa: E402
 
 pytestmark = needs_chromium
+APP_SCENE = "block_stacking"  # what the app_page fixture serves
 TRIALS = load_trials()
-
-
-@pytest.fixture
-def server(tmp_path):
-    yield from serve_app("block_stacking", tmp_path)
-
-
-@pytest.fixture
-def browser():
-    yield from chromium()
 
 
 def offset(driver, canvas, xy):
@@ -52,9 +43,8 @@ def pixel(driver, canvas, xy):
         canvas, *xy)
 
 
-def test_a_stroke_to_a_cube_is_lifted_and_steers_the_pick(server, browser, tmp_path):
-    url, log = server
-    d = browser
+def test_a_stroke_to_a_cube_is_lifted_and_steers_the_pick(app_page, tmp_path):
+    url, log, d = app_page
     d.get(url)
     WebDriverWait(d, 300).until(
         lambda d: d.execute_script("return document.body.dataset.ready === '1' && itps.unconditional !== null"))
