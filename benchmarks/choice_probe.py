@@ -147,11 +147,10 @@ def _oracle_plans(policy, layout: np.ndarray, key: jax.Array, batch: int) -> np.
     c = policy.config
     ts = inference_timesteps(c.num_train_timesteps, c.num_inference_steps)
     n = len(ts)
-    x, _ = sample(oracle_denoiser(policy, layout), None, policy.schedule,
-                  jax.random.normal(key, (batch, c.horizon, len(HOME) + 1)), jnp.asarray(ts), jnp.zeros(n),
-                  jnp.zeros((n, 0, batch, c.horizon, len(HOME) + 1)), c.num_train_timesteps // c.num_inference_steps)
-    start = c.n_obs_steps - 1
-    return np.asarray(policy.unnormalize_action(x))[:, start:start + c.n_action_steps]
+    shape = (batch, c.horizon, c.action_dim)
+    x, _ = sample(oracle_denoiser(policy, layout), None, policy.schedule, jax.random.normal(key, shape),
+                  jnp.asarray(ts), jnp.zeros(n), jnp.zeros((n, 0) + shape), c.num_train_timesteps // c.num_inference_steps)
+    return np.asarray(policy.action_slice(policy.unnormalize_action(x)))
 
 
 def evaluate(policy, cubes: int, n_states: int, batch: int, seed: int = 1, oracle: bool = False) -> dict:

@@ -7,7 +7,8 @@ Example:
 """
 
 import envs.tabletop  # noqa: F401  (sets the CPU XLA flag before JAX starts a backend)
-from envs.block_stacking.collision import COLLISION_TOL, contact_depths, plan_collision
+from envs.block_stacking.collision import (COLLISION_TOL, configuration_collides, contact_depths, finite_plans,
+                                          plan_collision)
 from envs.block_stacking.draw import cube_faces, draw
 from envs.block_stacking.planner import (MIN_SEPARATION, MOVE_SEGMENTS, MOVE_STEPS,
                                          TRAVEL_CLEARANCE, minimum_jerk, plan_episodes,
@@ -45,6 +46,8 @@ __all__ = [
     "block_stacking_mjcf",
     "check_episodes",
     "contact_depths",
+    "configuration_collides",
+    "finite_plans",
     "cube_faces",
     "draw",
     "execute_plans",

@@ -23,12 +23,13 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from mujoco import mjx
 
 from envs.block_stacking.scene import block_geom_ids, gripper_geom_ids
 from envs.tabletop.gripper import CUBE_HALF, TIP_CLEARANCE
 
-__all__ = ["COLLISION_TOL", "contact_depths", "plan_collision"]
+__all__ = ["COLLISION_TOL", "contact_depths", "configuration_collides", "finite_plans", "plan_collision"]
 
 #: Penetration (m) beyond which a contact is a collision.
 COLLISION_TOL = 1e-3
@@ -64,6 +65,19 @@ def contact_depths(mx: mjx.Model, qpos: jax.Array, held: jax.Array) -> jax.Array
     return jnp.min(jnp.where(mine, c.dist, jnp.inf), initial=jnp.inf)
 
 
+def configuration_collides(mx: mjx.Model, qpos: jax.Array, held: jax.Array | int = -1) -> jax.Array:
+    """The contact rule on one configuration ``qpos`` (31,): () bool, a gripper geom in a cube or
+    the held cube in another cube or the table by more than :data:`COLLISION_TOL`."""
+    return contact_depths(mx, qpos, held) < -COLLISION_TOL
+
+
+def finite_plans(plans) -> np.ndarray:
+    """``plans`` as float32 with every non-finite target moved far outside the scene (1 km), where
+    the collision check, like the benchmark, counts it: a diverged sample is never collision-free
+    by accident."""
+    return np.nan_to_num(np.asarray(plans, np.float32), nan=1e3, posinf=1e3, neginf=-1e3)
+
+
 def plan_collision(mx: mjx.Model, state: jax.Array, plan: jax.Array,
                    held: jax.Array | int = -1) -> tuple[jax.Array, jax.Array]:
     """Which steps of a gripper plan collide with the scene.
@@ -89,7 +103,7 @@ def plan_collision(mx: mjx.Model, state: jax.Array, plan: jax.Array,
         q = state.at[0:3].set(xyz)
         moved = jax.lax.dynamic_update_slice(q, xyz + offset, (adr,))
         q = jnp.where(held >= 0, moved, q)
-        return contact_depths(mx, q, held) < -COLLISION_TOL
+        return configuration_collides(mx, q, held)
 
     hit = jax.vmap(per_state)(plan[:, 0:3].astype(state.dtype))
     below = plan[:, 2] - (CUBE_HALF - TIP_CLEARANCE) < 0.0

@@ -32,7 +32,7 @@ import numpy as np
 
 import itps_jax
 from envs.block_stacking import metrics
-from envs.block_stacking.collision import plan_collision
+from envs.block_stacking.collision import finite_plans, plan_collision
 from envs.block_stacking.scene import (CUBE_CENTRE_DIMS, ENV_KEY, STATE_KEY, block_grasp_spec, make_model,
                                        observation_vector, policy_env_dim, policy_inputs, put_model)
 from envs.block_stacking.trials import DEFAULT_PATH, Trial, load_trials, synthesize_trials
@@ -126,8 +126,7 @@ class BlockStacking:
     def collided(self, samples: np.ndarray, states: np.ndarray) -> np.ndarray:
         """Whether each sample collides: ``samples (N, B, T, 4)``, ``states (N, 31)`` -> ``(N, B)``."""
         n, b, t, _ = samples.shape
-        plans = np.nan_to_num(np.asarray(samples, np.float32), nan=1e3, posinf=1e3, neginf=-1e3)
-        plans = plans.reshape(n * b, t, -1)
+        plans = finite_plans(samples).reshape(n * b, t, -1)
         st = np.repeat(np.asarray(states, np.float32), b, axis=0)
         out = np.zeros((n * b,), bool)
         for i in range(0, n * b, _COLLISION_CHUNK):

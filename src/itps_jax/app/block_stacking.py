@@ -35,8 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import itps_jax
-from envs.block_stacking import (BLOCK_COLORS, BLOCK_NAMES, COLLISION_TOL, CUBE_HALF, WORKSPACE,
-                                 contact_depths, metrics)
+from envs.block_stacking import (BLOCK_COLORS, BLOCK_NAMES, CUBE_HALF, WORKSPACE, configuration_collides,
+                                 finite_plans, metrics)
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, load_trials, save_trials,
                                         sketch_cuts)
@@ -206,8 +206,7 @@ class BlockStackingAdapter(SceneAdapter):
             mx = SCENE.mjx_model()
             one = lambda state, plan: SCENE.collision(mx, plan, state=state)[0]  # noqa: E731
             self._shared["collide"] = jax.jit(jax.vmap(one, in_axes=(None, 0)))
-        # A non-finite target is far outside the scene, which is what the benchmark makes of it.
-        plans = np.ascontiguousarray(np.nan_to_num(np.asarray(plans, np.float32), nan=1e3, posinf=1e3, neginf=-1e3))
+        plans = np.ascontiguousarray(finite_plans(plans))  # as the benchmark checks a diverged sample
         cache = self._shared["hits"]
         key = (self.layout, plans.shape, hashlib.sha1(plans.tobytes()).hexdigest())
         if key in cache:
@@ -273,7 +272,7 @@ class BlockStackingAdapter(SceneAdapter):
         """The collision rule's contact test on executed configurations ``(K, 31)``: ``(K,)`` bool."""
         if self._shared["contact"] is None:
             mx = SCENE.mjx_model()
-            self._shared["contact"] = jax.jit(jax.vmap(lambda q, h: contact_depths(mx, q, h) < -COLLISION_TOL))
+            self._shared["contact"] = jax.jit(jax.vmap(lambda q, h: configuration_collides(mx, q, h)))
         q, n = _padded(np.asarray(qpos, np.float32))
         h, _ = _padded(np.asarray(held, np.int32))
         return np.asarray(self._shared["contact"](jnp.asarray(q), jnp.asarray(h)))[:n]

@@ -113,8 +113,12 @@ class Steerer:
         actions = np.asarray(out.actions, np.float64)
         return actions, (time.perf_counter() - t0) * 1e3, compile_s, beta
 
+    @staticmethod
+    def _unconditional_key(req: SteerRequest) -> tuple:
+        return (tuple(np.round(req.start, 6)), req.batch_size, req.seed, req.layout)
+
     def _unconditional_actions(self, req: SteerRequest) -> np.ndarray:
-        key = (tuple(np.round(req.start, 6)), req.batch_size, req.seed, req.layout)
+        key = self._unconditional_key(req)
         if key not in self._unconditional:
             self._unconditional[key] = self._run("rs", req, None)[0]
             while len(self._unconditional) > _MAX_UNCONDITIONAL:
@@ -144,8 +148,7 @@ class Steerer:
         for m in req.methods:
             actions, latency_ms, compile_s, beta = self._run(m, req, zs[m])
             if m == "rs" and req.kind == "none":
-                key = (tuple(np.round(req.start, 6)), req.batch_size, req.seed, req.layout)
-                self._unconditional[key] = actions
+                self._unconditional[self._unconditional_key(req)] = actions
             results[m] = {"actions": _lists(actions), "latency_ms": latency_ms, "compile_s": compile_s,
                           "guide_ratio": beta if m in PAPER_BETA else None,
                           "mcmc_steps": req.mcmc_steps if m == "ss" else None,
