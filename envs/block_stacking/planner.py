@@ -47,6 +47,7 @@ __all__ = [
     "plan_episodes",
     "sample_layout",
     "scripted_plan_fn",
+    "travel_height",
 ]
 
 CUBE = 2 * CUBE_HALF
@@ -89,6 +90,12 @@ def decision_phases() -> np.ndarray:
         mask[at[first][0]:at[last][1]] = True
         mask[at[transfer][0]:at[transfer][0] + DECISION_LEAD] = True
     return mask
+
+
+def travel_height(stack_top):
+    """The gripper's height while a move travels over the table: :data:`TRAVEL_CLEARANCE` between
+    the held cube's bottom face and ``stack_top``, the top of the tallest stack (m)."""
+    return stack_top + TRAVEL_CLEARANCE + CUBE_HALF
 
 
 def minimum_jerk(n: int) -> jax.Array:
@@ -164,8 +171,7 @@ def _move(carry, key, p_stack):
     new_pos = pos.at[src].set(dst)
 
     top = lambda lv: (jnp.max(lv) + 1) * CUBE
-    travel = (jnp.maximum(top(_stack_height(support)), top(_stack_height(new_support)))
-              + TRAVEL_CLEARANCE + CUBE_HALF)
+    travel = travel_height(jnp.maximum(top(_stack_height(support)), top(_stack_height(new_support))))
     src_pos = pos[src]
     above_src = src_pos.at[2].set(travel)
     above_dst = dst.at[2].set(travel)
@@ -219,7 +225,7 @@ def plan_episodes(key: jax.Array, num_scenes: int, num_moves: int,
 #: Speed (m per control step) and tolerances of :func:`scripted_plan_fn`.
 _REACT_STEP = 0.03
 _REACT_ALIGN = 0.004
-_REACT_TRAVEL = 4 * CUBE + TRAVEL_CLEARANCE + CUBE_HALF
+_REACT_TRAVEL = travel_height(4 * CUBE)
 
 
 def scripted_plan_fn(obs: dict, key: jax.Array, task: dict, horizon: int = 8) -> jax.Array:

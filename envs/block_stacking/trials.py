@@ -53,8 +53,9 @@ from envs.block_stacking.metrics import targeted_block
 from envs.block_stacking.scene import CUBE_HALF, NUM_BLOCKS
 from itps_jax.checkpoints import atomic_write_bytes
 
-__all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "Trial", "clear_blocks", "draw_stroke",
-           "load_trials", "save_trials", "sketch_cuts", "synthesize_trials", "trial_states"]
+__all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "Trial", "clear_blocks", "draw_stroke", "load_trials",
+           "pinned_stroke", "reach_stroke", "save_trials", "sketch_cuts", "straight_stroke", "synthesize_trials",
+           "trial_states"]
 
 #: The shipped trials.
 DEFAULT_PATH = Path(__file__).parent / "data" / "trials.jsonl"
@@ -153,6 +154,54 @@ def draw_stroke(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
     tremor = rng.normal(0.0, 0.002, (n, 3))
     tremor = np.apply_along_axis(lambda c: np.convolve(c, np.ones(3) / 3, mode="same"), 0, tremor)
     return (pts + tremor).astype(np.float32)
+
+
+def pinned_stroke(sketch: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """The stroke with its ends moved exactly onto ``start`` and ``goal``: each point shifted by
+    the ends' offsets, blended linearly along the points (the curve's bow and tremor kept).
+
+    Args:
+        sketch: ``(L, 3)`` a stroke (L >= 2).
+        start, goal: ``(3,)`` where its first and last points go.
+    """
+    s = np.asarray(sketch, np.float64)
+    w = np.linspace(0.0, 1.0, len(s))[:, None]
+    s = s + (1 - w) * (np.asarray(start, np.float64) - s[0]) + w * (np.asarray(goal, np.float64) - s[-1])
+    return s.astype(np.float32)
+
+
+def straight_stroke(start: np.ndarray, goal: np.ndarray, n: int = 30) -> np.ndarray:
+    """A straight ``(n, 3)`` stroke from ``start`` to ``goal`` at minimum-jerk pace (both ends on them)."""
+    tau = np.linspace(0.0, 1.0, n)[:, None]
+    s = tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
+    a, b = np.asarray(start, np.float64), np.asarray(goal, np.float64)
+    return (a + (b - a) * s).astype(np.float32)
+
+
+def reach_stroke(start: np.ndarray, goal: np.ndarray, block_pos: np.ndarray) -> np.ndarray:
+    """The demonstrated reach as a stroke: the scripted planner's first three segments of a move
+    (:data:`envs.block_stacking.planner.MOVE_SEGMENTS`: over to above ``goal`` at the travel
+    height of the tallest stack now, straight down, settle), one point per control step.
+
+    This is the stroke of a user who traces the motion the demonstrations make, point for point
+    (:data:`envs.block_stacking.metrics.SKETCH_STEPS` points). A move that stacks the cube on the
+    tallest stack travels one cube higher; the stroke, drawn before the destination is known,
+    does not.
+
+    Args:
+        start: ``(3,)`` the gripper.
+        goal: ``(3,)`` the grasp point (the cube's centre).
+        block_pos: ``(K, 3)`` the cubes' centres (for the tallest stack's top).
+    """
+    from envs.block_stacking.planner import MOVE_SEGMENTS, minimum_jerk, travel_height
+
+    a, b = np.asarray(start, np.float64), np.asarray(goal, np.float64)
+    above = b.copy()
+    above[2] = travel_height(float(np.max(np.asarray(block_pos)[:, 2])) + CUBE_HALF)
+    ends = ((a, above), (above, b), (b, b))
+    parts = [p + (q - p) * np.asarray(minimum_jerk(n), np.float64)[:, None]
+             for (p, q), (_, n, _) in zip(ends, MOVE_SEGMENTS[0:3])]
+    return np.concatenate(parts).astype(np.float32)
 
 
 def trial_states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,91 @@
+"""Stroke kinds for block-stacking steering (envs.block_stacking.trials) and the benchmark that
+compares them (benchmarks.block_stacking_strokes)."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from benchmarks import block_stacking_strokes as bss
+from envs.block_stacking.metrics import SKETCH_STEPS
+from envs.block_stacking.planner import plan_episodes, travel_height
+from envs.block_stacking.scene import CUBE_HALF
+from envs.block_stacking.stacking import SCENE
+from envs.block_stacking.trials import pinned_stroke, reach_stroke, straight_stroke
+
+
+def test_reach_stroke_is_the_planners_reach_when_the_move_goes_to_the_table():
+    plan = {k: np.asarray(v) for k, v in plan_episodes(jax.random.key(3), 16, 1).items()}
+    to_table = np.flatnonzero(plan["dst_block"][:, 0] < 0)
+    assert to_table.size >= 2
+    for i in to_table:
+        pos, src = plan["block_pos"][i, 0], plan["src"][i, 0]
+        s = reach_stroke(plan["gripper_pos"][i], pos[src], pos)
+        assert s.shape == (SKETCH_STEPS, 3)
+        np.testing.assert_allclose(s, plan["actions"][i, :SKETCH_STEPS, :3], atol=1e-6)
+
+
+def test_reach_stroke_travels_above_the_tallest_stack_and_ends_on_the_cube():
+    blocks = np.array([[0.1, 0.1, CUBE_HALF], [0.1, 0.1, 3 * CUBE_HALF], [-0.1, 0.0, CUBE_HALF], [0.0, -0.1, CUBE_HALF]])
+    s = reach_stroke(np.array([0.0, 0.0, 0.1]), blocks[2], blocks)
+    np.testing.assert_allclose(s[-1], blocks[2], atol=1e-6)
+    assert s[:, 2].max() == pytest.approx(travel_height(4 * CUBE_HALF), abs=1e-6)   # 4 cm over the 2-cube stack
+    np.testing.assert_allclose(s[11], [blocks[2, 0], blocks[2, 1], travel_height(4 * CUBE_HALF)], atol=1e-6)
+
+
+def test_pinned_and_straight_strokes_end_on_the_points():
+    rng = np.random.default_rng(0)
+    sketch = rng.normal(0, 0.05, (20, 3))
+    a, b = np.array([0.0, 0.0, 0.2]), np.array([0.1, -0.05, 0.025])
+    p = pinned_stroke(sketch, a, b)
+    np.testing.assert_allclose(p[0], a, atol=1e-6)
+    np.testing.assert_allclose(p[-1], b, atol=1e-6)
+    # the shape is kept: point-to-point steps change only by the ends' blended offset
+    shift = (b - sketch[-1]) - (a - sketch[0])
+    np.testing.assert_allclose(np.diff(p, axis=0) - np.diff(sketch, axis=0), np.tile(shift / 19, (19, 1)), atol=1e-6)
+    s = straight_stroke(a, b, n=30)
+    assert s.shape == (30, 3)
+    np.testing.assert_allclose(s[[0, -1]], [a, b], atol=1e-6)
+    along = (s - a) @ (b - a) / np.dot(b - a, b - a)
+    assert np.all(np.diff(along) >= -1e-6)
+    np.testing.assert_allclose(s - a, np.outer(along, b - a), atol=1e-6)  # on the line
+
+
+def test_restroke_replaces_the_stroke_and_rejudges_cuts():
+    trials = SCENE.load_trials()[:5]
+    for kind in bss.STROKES:
+        out = bss.restroke(trials, kind)
+        assert [t.intended_block for t in out] == [t.intended_block for t in trials]
+        for t in out:
+            np.testing.assert_allclose(t.sketch[-1], t.target, atol=0.03)
+    assert all(not t.cuts for t in bss.restroke(trials, "reach"))  # over the stacks, then down
+    with pytest.raises(ValueError, match="unknown stroke kind"):
+        bss.restroke(trials, "wobbly")
+
+
+def test_batch_measures_on_hand_made_batches():
+    target = np.array([[2, 2, -1, 0], [1, 1, 1, 1], [3, -1, -1, -1]])
+    per = {"target": target, "chosen": np.array([2, 0, 1])}
+    m = bss.batch_measures(per, np.array([2, 0, 3]))
+    assert m["batch_intended"] == pytest.approx(3 / 12)
+    assert m["any_intended"] == pytest.approx(2 / 3)
+    assert m["chosen_other"] == pytest.approx(1 / 3)   # trial 1 executes a sample going for cube 1
+    assert m["chosen_none"] == pytest.approx(2 / 3)    # trials 0 and 2 execute samples going for none
+
+
+def test_cli_tiny_run_writes_a_report(tmp_path):
+    rep = bss.main(["--tiny", "--n-trials", "3", "--batch", "4", "--steps", "2", "--chunk", "3",
+                    "--methods", "pr,ss", "--strokes", "hand,reach", "--out", str(tmp_path)])
+    saved = json.loads((tmp_path / "strokes.json").read_text())
+    assert saved["results"].keys() == {"hand", "reach"} == rep["results"].keys()
+    for kind in ("hand", "reach"):
+        assert saved["results"][kind].keys() == {"pr", "ss"}
+        ss = saved["results"][kind]["ss"]
+        assert "ta_minus_pr" in ss and "ta_minus_pr" not in saved["results"][kind]["pr"]
+        for k in ("ta", "cs", "as"):
+            assert 0.0 <= ss[k]["rate"] <= 1.0
+    assert saved["settings"]["betas"]["ss"] == SCENE.guide_ratio["ss"]
+    assert "| reach | SS |" in (tmp_path / "strokes.md").read_text()
+    with pytest.raises(SystemExit):
+        bss.main(["--tiny", "--methods", "pr,xx", "--out", str(tmp_path)])
