@@ -20,10 +20,17 @@ the batch's samples that go for the intended cube, the share of trials with at l
 sample, and where the executed sample goes when it misses (another cube, or none); and each
 method's TA minus PR's on the same trials and strokes (paired bootstrap, percentage points).
 
+``--clip off`` (or ``both``) also runs every method with the policy's x̂₀ clip switched off
+(``clip_sample = False``; the shipped DP clips x̂₀ to the normalised range [-1, 1], as LeRobot's
+default does). Guidance adds β∇ξ to ε inside each DDIM step (Algorithm 1, as published): the
+step's x̂₀ moves downhill by β∇ξ·√(1 − ᾱ)/√ᾱ, which at the first, noisiest steps is thousands of
+times ∇ξ and so is cut back by the clip, while the step's noise-direction term moves the sample
+uphill by β∇ξ·√(1 − ᾱ_prev), unclipped. The rows named ``METHOD/noclip`` show what the clip costs.
+
 Usage::
 
     python -m benchmarks.block_stacking_strokes [--methods pr,gd,ss] [--strokes hand,pinned,straight,reach]
-        [--n-trials 100] [--out results/block_stacking_strokes]
+        [--n-trials 100] [--clip on|off|both] [--out results/block_stacking_strokes]
 
 Writes ``strokes.json`` and ``strokes.md`` to ``--out``.
 """
@@ -44,7 +51,7 @@ from benchmarks.stats import paired_difference, wilson_interval
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.trials import Trial, pinned_stroke, reach_stroke, straight_stroke
 
-__all__ = ["STROKES", "batch_measures", "main", "restroke"]
+__all__ = ["STROKES", "batch_measures", "main", "restroke", "without_clip"]
 
 #: Stroke kinds: ``name -> stroke(trial) (L, 3)``.
 STROKES = {
@@ -92,6 +99,11 @@ def batch_measures(per: dict, intended: np.ndarray) -> dict:
             "chosen_none": float((chosen < 0).mean())}
 
 
+def without_clip(policy):
+    """The same DP with its x̂₀ clip switched off (``config.clip_sample = False``)."""
+    return dataclasses.replace(policy, config=dataclasses.replace(policy.config, clip_sample=False))
+
+
 def _rate(x) -> dict:
     x = np.asarray(x, bool)
     return {"rate": float(x.mean()), "ci95": list(wilson_interval(int(x.sum()), int(x.size)))}
@@ -103,7 +115,7 @@ def _table(report: dict) -> str:
              f"{s['steps']} DDIM steps, β {s['betas']}; device {report['device']}, {report['date'][:10]}. "
              "TA/CS/AS [95% Wilson]; 'batch → intended': share of all samples going for the intended cube; "
              "'any': trials with one at least; 'miss: other / none': where the executed sample goes when "
-             "it misses; ΔTA vs PR: paired, points [95%].", "",
+             "it misses; ΔTA vs PR: paired with the shipped (clipped) PR where it ran, else PR/noclip, points [95%].", "",
              "| Stroke | Method | TA | CS | AS | Min L2 (m) | batch → intended | any | miss: other / none | ΔTA vs PR |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     ci = lambda d: f"{d['rate']:.2f} [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}]"  # noqa: E731
@@ -130,6 +142,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--steps", type=int, default=10, help="DDIM steps")
     ap.add_argument("--chunk", type=int, default=25, help="trials per compiled call")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--clip", default="on", choices=("on", "off", "both"),
+                    help="the policy's x̂₀ clip as shipped (on), switched off (off: rows METHOD/noclip), or both")
     ap.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # CI: a tiny random policy
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
@@ -141,6 +155,7 @@ def main(argv=None) -> dict:
 
     t_start = time.perf_counter()
     policy = tiny_policies(SCENE, args.seed)["dp"] if args.tiny else load_policies({"dp": args.dp})["dp"]
+    variants = ([("", policy)] if args.clip != "off" else []) + ([("/noclip", without_clip(policy))] if args.clip != "on" else [])
     trials = SCENE.load_trials(args.trials)[:args.n_trials]
     intended = np.array([t.intended_block for t in trials])
     options = CI_COMPILER_OPTIONS if args.tiny else None
@@ -148,29 +163,31 @@ def main(argv=None) -> dict:
     for kind in kinds:
         stroked = restroke(trials, kind)
         programs, per_by_m = {}, {}
-        for m in methods:
-            base = sweep.base_method(SCENE, m)
-            if base not in programs:
-                programs[base] = Program(SCENE, policy, base, stroked, args.batch, args.steps, args.seed,
-                                         chunk=args.chunk, compiler_options=options)
-            prog = programs[base]
-            _, beta = sweep.resolve_method(SCENE, m, prog.n_visit)
-            betas[m] = beta if np.isscalar(beta) else [float(b) for b in np.ravel(beta)]
-            summary, per = SCENE.evaluate(base, prog(beta), stroked)
-            per_by_m[m] = per
-            results.setdefault(kind, {})[m] = {
-                "ta": _rate(per["aligned"]), "cs": _rate(per["success"]), "as": _rate(per["as"]),
-                "min_l2": summary["min_l2"], "collision": summary["collision"], **batch_measures(per, intended)}
-            print(f"{kind} {m}: TA {summary['ta']:.2f} CS {summary['cs']:.2f} AS {summary['as']:.2f} "
-                  f"min L2 {summary['min_l2']:.3f}", flush=True)
-        if "pr" in per_by_m:
+        for suffix, pol in variants:
             for m in methods:
-                if m != "pr":
-                    results[kind][m]["ta_minus_pr"] = paired_difference(
-                        np.asarray(per_by_m[m]["aligned"], np.float64), np.asarray(per_by_m["pr"]["aligned"], np.float64))
+                base, name = sweep.base_method(SCENE, m), m + suffix
+                if (base, suffix) not in programs:
+                    programs[base, suffix] = Program(SCENE, pol, base, stroked, args.batch, args.steps, args.seed,
+                                                     chunk=args.chunk, compiler_options=options)
+                prog = programs[base, suffix]
+                _, beta = sweep.resolve_method(SCENE, m, prog.n_visit)
+                betas[m] = beta if np.isscalar(beta) else [float(b) for b in np.ravel(beta)]
+                summary, per = SCENE.evaluate(base, prog(beta), stroked)
+                per_by_m[name] = per
+                results.setdefault(kind, {})[name] = {
+                    "ta": _rate(per["aligned"]), "cs": _rate(per["success"]), "as": _rate(per["as"]),
+                    "min_l2": summary["min_l2"], "collision": summary["collision"], **batch_measures(per, intended)}
+                print(f"{kind} {name}: TA {summary['ta']:.2f} CS {summary['cs']:.2f} AS {summary['as']:.2f} "
+                      f"min L2 {summary['min_l2']:.3f}", flush=True)
+        ref = next((n for n in ("pr", "pr/noclip") if n in per_by_m), None)
+        if ref is not None:
+            for name in per_by_m:
+                if name != ref:
+                    results[kind][name]["ta_minus_pr"] = paired_difference(
+                        np.asarray(per_by_m[name]["aligned"], np.float64), np.asarray(per_by_m[ref]["aligned"], np.float64))
     report = {**device_info(), "policy": "tiny" if args.tiny else str(args.dp),
               "settings": {"n_trials": len(trials), "batch": args.batch, "steps": args.steps, "seed": args.seed,
-                           "methods": methods, "strokes": kinds, "betas": betas},
+                           "methods": methods, "strokes": kinds, "betas": betas, "clip": args.clip},
               "results": results, "wall_s": round(time.perf_counter() - t_start, 3)}
     table = _table(report)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -64,6 +64,16 @@ def test_restroke_replaces_the_stroke_and_rejudges_cuts():
         bss.restroke(trials, "wobbly")
 
 
+def test_without_clip_switches_off_only_the_clip():
+    from benchmarks.runner import tiny_policies
+
+    pol = tiny_policies(SCENE, 0)["dp"]
+    nc = bss.without_clip(pol)
+    assert pol.config.clip_sample and not nc.config.clip_sample
+    assert nc.schedule.clip_sample is False and pol.schedule.clip_sample is True
+    assert nc.params is pol.params and nc.config.horizon == pol.config.horizon
+
+
 def test_batch_measures_on_hand_made_batches():
     target = np.array([[2, 2, -1, 0], [1, 1, 1, 1], [3, -1, -1, -1]])
     per = {"target": target, "chosen": np.array([2, 0, 1])}
@@ -76,13 +86,14 @@ def test_batch_measures_on_hand_made_batches():
 
 def test_cli_tiny_run_writes_a_report(tmp_path):
     rep = bss.main(["--tiny", "--n-trials", "3", "--batch", "4", "--steps", "2", "--chunk", "3",
-                    "--methods", "pr,ss", "--strokes", "hand,reach", "--out", str(tmp_path)])
+                    "--methods", "pr,ss", "--strokes", "hand,reach", "--clip", "both", "--out", str(tmp_path)])
     saved = json.loads((tmp_path / "strokes.json").read_text())
     assert saved["results"].keys() == {"hand", "reach"} == rep["results"].keys()
     for kind in ("hand", "reach"):
-        assert saved["results"][kind].keys() == {"pr", "ss"}
+        assert saved["results"][kind].keys() == {"pr", "ss", "pr/noclip", "ss/noclip"}
         ss = saved["results"][kind]["ss"]
         assert "ta_minus_pr" in ss and "ta_minus_pr" not in saved["results"][kind]["pr"]
+        assert "ta_minus_pr" in saved["results"][kind]["ss/noclip"]
         for k in ("ta", "cs", "as"):
             assert 0.0 <= ss[k]["rate"] <= 1.0
     assert saved["settings"]["betas"]["ss"] == SCENE.guide_ratio["ss"]
