@@ -10,7 +10,10 @@ steered with their stroke replaced by one of four kinds, from a hand's to the de
   (:func:`~envs.block_stacking.trials.straight_stroke`);
 * ``reach``: the demonstrated reach, over at travel height and straight down, one point per
   control step (:func:`~envs.block_stacking.trials.reach_stroke`): a stroke on the policy's
-  manifold.
+  manifold;
+* ``reach_hand``: that reach traced by hand, with the hand stroke's imprecision (ends off by
+  ~1 cm, a sideways bow, uneven speed, tremor: :func:`~envs.block_stacking.trials.draw_reach_stroke`):
+  the stroke of a user who draws the motion the samples showed them.
 
 Every method (names of the scene, variants included, at the scene's β) runs on every kind, as
 the steering benchmark runs it (:class:`benchmarks.runner.Program`, the sample closest to the
@@ -29,7 +32,7 @@ uphill by β∇ξ·√(1 − ᾱ_prev), unclipped. The rows named ``METHOD/nocli
 
 Usage::
 
-    python -m benchmarks.block_stacking_strokes [--methods pr,gd,ss] [--strokes hand,pinned,straight,reach]
+    python -m benchmarks.block_stacking_strokes [--methods pr,gd,ss] [--strokes hand,pinned,straight,reach,reach_hand]
         [--n-trials 100] [--clip on|off|both] [--out results/block_stacking_strokes]
 
 Writes ``strokes.json`` and ``strokes.md`` to ``--out``.
@@ -49,21 +52,23 @@ from benchmarks import sweep
 from benchmarks.runner import CI_COMPILER_OPTIONS, Program, device_info, load_policies, tiny_policies, write_text
 from benchmarks.stats import paired_difference, wilson_interval
 from envs.block_stacking.stacking import SCENE
-from envs.block_stacking.trials import Trial, pinned_stroke, reach_stroke, straight_stroke
+from envs.block_stacking.trials import Trial, draw_reach_stroke, pinned_stroke, reach_stroke, straight_stroke
 
 __all__ = ["STROKES", "batch_measures", "main", "restroke", "without_clip"]
 
-#: Stroke kinds: ``name -> stroke(trial) (L, 3)``.
+#: Stroke kinds: ``name -> stroke(trial, rng) (L, 3)``.
 STROKES = {
-    "hand": lambda t: np.asarray(t.sketch, np.float32),
-    "pinned": lambda t: pinned_stroke(t.sketch, t.gripper_pos, t.target),
-    "straight": lambda t: straight_stroke(t.gripper_pos, t.target),
-    "reach": lambda t: reach_stroke(t.gripper_pos, t.target, t.block_pos),
+    "hand": lambda t, rng: np.asarray(t.sketch, np.float32),
+    "pinned": lambda t, rng: pinned_stroke(t.sketch, t.gripper_pos, t.target),
+    "straight": lambda t, rng: straight_stroke(t.gripper_pos, t.target),
+    "reach": lambda t, rng: reach_stroke(t.gripper_pos, t.target, t.block_pos),
+    "reach_hand": lambda t, rng: draw_reach_stroke(rng, t.gripper_pos, t.target, t.block_pos),
 }
 
 
-def restroke(trials, kind: str) -> list[Trial]:
-    """The trials with their stroke replaced by :data:`STROKES` ``[kind]`` (``cuts`` re-judged).
+def restroke(trials, kind: str, seed: int = 0) -> list[Trial]:
+    """The trials with their stroke replaced by :data:`STROKES` ``[kind]`` (``cuts`` re-judged);
+    ``seed`` seeds the hand of the drawn kinds (one generator over the trials, in order).
 
     Raises:
       ValueError: for an unknown kind.
@@ -72,9 +77,9 @@ def restroke(trials, kind: str) -> list[Trial]:
 
     if kind not in STROKES:
         raise ValueError(f"unknown stroke kind {kind!r}; expected one of {sorted(STROKES)}")
-    out = []
+    rng, out = np.random.default_rng([seed, 2]), []
     for t in trials:
-        s = STROKES[kind](t)
+        s = STROKES[kind](t, rng)
         out.append(dataclasses.replace(t, sketch=s, cuts=sketch_cuts(s, t.block_pos, t.intended_block)))
     return out
 
@@ -161,7 +166,7 @@ def main(argv=None) -> dict:
     options = CI_COMPILER_OPTIONS if args.tiny else None
     results, betas = {}, {}
     for kind in kinds:
-        stroked = restroke(trials, kind)
+        stroked = restroke(trials, kind, args.seed)
         programs, per_by_m = {}, {}
         for suffix, pol in variants:
             for m in methods:

@@ -12,7 +12,7 @@ from envs.block_stacking.metrics import SKETCH_STEPS
 from envs.block_stacking.planner import plan_episodes, travel_height
 from envs.block_stacking.scene import CUBE_HALF
 from envs.block_stacking.stacking import SCENE
-from envs.block_stacking.trials import pinned_stroke, reach_stroke, straight_stroke
+from envs.block_stacking.trials import draw_reach_stroke, pinned_stroke, reach_stroke, straight_stroke
 
 
 def test_reach_stroke_is_the_planners_reach_when_the_move_goes_to_the_table():
@@ -52,6 +52,24 @@ def test_pinned_and_straight_strokes_end_on_the_points():
     np.testing.assert_allclose(s - a, np.outer(along, b - a), atol=1e-6)  # on the line
 
 
+def test_hand_traced_reach_follows_the_reach_within_a_hands_error():
+    blocks = np.array([[0.1, -0.1, CUBE_HALF], [0.0, 0.1, CUBE_HALF], [-0.1, 0.0, CUBE_HALF], [0.1, 0.1, CUBE_HALF]])
+    start = np.array([0.0, 0.0, 0.09])   # below the travel height (11.5 cm over the table)
+    exact = reach_stroke(start, blocks[0], blocks)
+    for seed in range(10):
+        s = draw_reach_stroke(np.random.default_rng(seed), start, blocks[0], blocks)
+        assert 16 <= len(s) <= 40
+        assert np.linalg.norm(s[0] - start) < 0.05 and np.linalg.norm(s[-1, :2] - blocks[0, :2]) < 0.04
+        assert 0.0 <= s[-1, 2] - blocks[0, 2] < 0.03
+        # every point lies near the exact reach (bow <= a few cm), and the transfer is high
+        d = np.linalg.norm(s[:, None] - exact[None], axis=-1).min(1)
+        assert d.max() < 0.15
+        assert s[:, 2].max() > exact[:, 2].max() - 0.02
+    a = draw_reach_stroke(np.random.default_rng(1), start, blocks[0], blocks)
+    b = draw_reach_stroke(np.random.default_rng(1), start, blocks[0], blocks)
+    np.testing.assert_array_equal(a, b)
+
+
 def test_restroke_replaces_the_stroke_and_rejudges_cuts():
     trials = SCENE.load_trials()[:5]
     for kind in bss.STROKES:
@@ -60,6 +78,9 @@ def test_restroke_replaces_the_stroke_and_rejudges_cuts():
         for t in out:
             np.testing.assert_allclose(t.sketch[-1], t.target, atol=0.03)
     assert all(not t.cuts for t in bss.restroke(trials, "reach"))  # over the stacks, then down
+    a, b = bss.restroke(trials, "reach_hand", seed=1), bss.restroke(trials, "reach_hand", seed=1)
+    assert all(np.array_equal(x.sketch, y.sketch) for x, y in zip(a, b))
+    assert not np.array_equal(a[0].sketch, bss.restroke(trials, "reach_hand", seed=2)[0].sketch)
     with pytest.raises(ValueError, match="unknown stroke kind"):
         bss.restroke(trials, "wobbly")
 

@@ -53,7 +53,7 @@ from envs.block_stacking.metrics import targeted_block
 from envs.block_stacking.scene import CUBE_HALF, NUM_BLOCKS
 from itps_jax.checkpoints import atomic_write_bytes
 
-__all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "Trial", "clear_blocks", "draw_stroke", "load_trials",
+__all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "Trial", "clear_blocks", "draw_reach_stroke", "draw_stroke", "load_trials",
            "pinned_stroke", "reach_stroke", "save_trials", "sketch_cuts", "straight_stroke", "synthesize_trials",
            "trial_states"]
 
@@ -147,13 +147,50 @@ def draw_stroke(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
         ctrl = 2 * mid - (a + b) / 2       # the curve's middle (s = 1/2) lands on ``mid``
     else:
         ctrl = 2 * np.asarray(through, np.float64) - (a + b) / 2
-    n = int(rng.integers(16, 41))
-    tau = np.sort(np.clip(np.linspace(0, 1, n) + rng.normal(0, 0.3 / n, n), 0, 1))
+    tau = _pen_times(rng)
     s = (tau ** 3 * (10 - 15 * tau + 6 * tau ** 2))[:, None]
     pts = (1 - s) ** 2 * a + 2 * s * (1 - s) * ctrl + s ** 2 * b
+    return (pts + _tremor(rng, len(tau))).astype(np.float32)
+
+
+def _pen_times(rng: np.random.Generator) -> np.ndarray:
+    """A hand's uneven pen: ``L`` in 16-40 sorted times in [0, 1], evenly spaced plus jitter."""
+    n = int(rng.integers(16, 41))
+    return np.sort(np.clip(np.linspace(0, 1, n) + rng.normal(0, 0.3 / n, n), 0, 1))
+
+
+def _tremor(rng: np.random.Generator, n: int) -> np.ndarray:
+    """A hand's 2 mm tremor, ``(n, 3)``, smoothed over three points."""
     tremor = rng.normal(0.0, 0.002, (n, 3))
-    tremor = np.apply_along_axis(lambda c: np.convolve(c, np.ones(3) / 3, mode="same"), 0, tremor)
-    return (pts + tremor).astype(np.float32)
+    return np.apply_along_axis(lambda c: np.convolve(c, np.ones(3) / 3, mode="same"), 0, tremor)
+
+
+def draw_reach_stroke(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
+                      block_pos: np.ndarray) -> np.ndarray:
+    """A hand-drawn trace of the demonstrated reach: :func:`reach_stroke` from ``start``, drawn
+    with :func:`draw_stroke`'s imprecision -- ends off by ~1 cm (the end a little high), the
+    transfer bowed sideways by ~4 cm and lifted by 0-3 cm at its middle, uneven pen speed, tremor.
+
+    The stroke of a user who draws the motion the policy's samples showed them, by hand.
+
+    Returns:
+        ``(L, 3)`` points, ``L`` in 16-40.
+    """
+    path = np.concatenate([np.asarray(start, np.float64)[None],
+                           reach_stroke(start, goal, block_pos).astype(np.float64)])      # (23, 3)
+    w = np.linspace(0.0, 1.0, len(path))[:, None]
+    a_off = rng.normal(0.0, 0.01, 3)
+    b_off = np.concatenate([rng.normal(0.0, 0.008, 2), [rng.uniform(0.0, 0.02)]])
+    d = (np.asarray(goal, np.float64) - np.asarray(start, np.float64))[:2]
+    side = np.array([-d[1], d[0]]) / max(np.linalg.norm(d), 1e-6)
+    bump = np.sin(np.pi * w)
+    path = path + (1 - w) * a_off + w * b_off
+    path[:, :2] += bump * side * rng.normal(0.0, 0.04)
+    path[:, 2:] += bump * rng.uniform(0.0, 0.03)
+    tau = _pen_times(rng)
+    u = np.linspace(0.0, 1.0, len(path))
+    pts = np.stack([np.interp(tau, u, path[:, k]) for k in range(3)], axis=-1)
+    return (pts + _tremor(rng, len(tau))).astype(np.float32)
 
 
 def pinned_stroke(sketch: np.ndarray, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
