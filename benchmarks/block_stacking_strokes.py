@@ -13,7 +13,11 @@ steered with their stroke replaced by one of four kinds, from a hand's to the de
   manifold;
 * ``reach_hand``: that reach traced by hand, with the hand stroke's imprecision (ends off by
   ~1 cm, a sideways bow, uneven speed, tremor: :func:`~envs.block_stacking.trials.draw_reach_stroke`):
-  the stroke of a user who draws the motion the samples showed them.
+  the stroke of a user who draws the motion the samples showed them;
+* ``lift_linear`` / ``lift_reach``: the hand stroke seen from above (its ``x, y``) and lifted
+  back to 3-D as a top-down drawing is: by height falling linearly in arc length to the grasp
+  (:func:`~envs.block_stacking.trials.lift_linear`), or at the demonstrated reach's height and
+  pace, over and then down (:func:`~envs.block_stacking.trials.lift_as_reach`).
 
 Every method (names of the scene, variants included, at the scene's β) runs on every kind, as
 the steering benchmark runs it (:class:`benchmarks.runner.Program`, the sample closest to the
@@ -32,7 +36,7 @@ uphill by β∇ξ·√(1 − ᾱ_prev), unclipped. The rows named ``METHOD/nocli
 
 Usage::
 
-    python -m benchmarks.block_stacking_strokes [--methods pr,gd,ss] [--strokes hand,pinned,straight,reach,reach_hand]
+    python -m benchmarks.block_stacking_strokes [--methods pr,gd,ss] [--strokes hand,pinned,...]
         [--n-trials 100] [--clip on|off|both] [--out results/block_stacking_strokes]
 
 Writes ``strokes.json`` and ``strokes.md`` to ``--out``.
@@ -52,7 +56,8 @@ from benchmarks import sweep
 from benchmarks.runner import CI_COMPILER_OPTIONS, Program, device_info, load_policies, tiny_policies, write_text
 from benchmarks.stats import paired_difference, wilson_interval
 from envs.block_stacking.stacking import SCENE
-from envs.block_stacking.trials import Trial, draw_reach_stroke, pinned_stroke, reach_stroke, straight_stroke
+from envs.block_stacking.trials import (Trial, draw_reach_stroke, lift_as_reach, lift_linear, pinned_stroke, reach_stroke,
+                                       straight_stroke)
 
 __all__ = ["STROKES", "batch_measures", "main", "restroke", "without_clip"]
 
@@ -63,6 +68,8 @@ STROKES = {
     "straight": lambda t, rng: straight_stroke(t.gripper_pos, t.target),
     "reach": lambda t, rng: reach_stroke(t.gripper_pos, t.target, t.block_pos),
     "reach_hand": lambda t, rng: draw_reach_stroke(rng, t.gripper_pos, t.target, t.block_pos),
+    "lift_linear": lambda t, rng: lift_linear(t.sketch[:, :2], float(t.gripper_pos[2]), t.block_pos),
+    "lift_reach": lambda t, rng: lift_as_reach(t.sketch[:, :2], float(t.gripper_pos[2]), t.block_pos),
 }
 
 

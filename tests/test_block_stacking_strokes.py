@@ -12,7 +12,8 @@ from envs.block_stacking.metrics import SKETCH_STEPS
 from envs.block_stacking.planner import plan_episodes, travel_height
 from envs.block_stacking.scene import CUBE_HALF
 from envs.block_stacking.stacking import SCENE
-from envs.block_stacking.trials import draw_reach_stroke, pinned_stroke, reach_stroke, straight_stroke
+from envs.block_stacking.trials import (cube_under, draw_reach_stroke, lift_as_reach, lift_linear, pinned_stroke,
+                                       reach_stroke, straight_stroke)
 
 
 def test_reach_stroke_is_the_planners_reach_when_the_move_goes_to_the_table():
@@ -68,6 +69,32 @@ def test_hand_traced_reach_follows_the_reach_within_a_hands_error():
     a = draw_reach_stroke(np.random.default_rng(1), start, blocks[0], blocks)
     b = draw_reach_stroke(np.random.default_rng(1), start, blocks[0], blocks)
     np.testing.assert_array_equal(a, b)
+
+
+def test_lifting_a_straight_drawing_as_the_reach_gives_the_reach():
+    blocks = np.array([[0.1, -0.1, CUBE_HALF], [0.1, -0.1, 3 * CUBE_HALF], [-0.1, 0.0, CUBE_HALF], [0.1, 0.1, CUBE_HALF]])
+    start = np.array([-0.05, 0.05, 0.18])
+    xy = np.linspace(start[:2], blocks[1, :2], 13)
+    lifted = lift_as_reach(xy, float(start[2]), blocks)
+    np.testing.assert_allclose(lifted, reach_stroke(start, blocks[1], blocks), atol=1e-6)   # top of the tower
+    # a bowed drawing keeps its path over the table, reaches travel height, ends on the cube under its end
+    bow = np.stack([np.linspace(0, 0.1, 30), -0.1 * np.linspace(0, 1, 30) + 0.05 * np.sin(np.linspace(0, np.pi, 30))], -1)
+    out = lift_as_reach(bow, 0.2, blocks)
+    assert out.shape == (SKETCH_STEPS, 3)
+    np.testing.assert_allclose(out[-1], blocks[1], atol=1e-6)
+    assert out[11, 2] == pytest.approx(travel_height(4 * CUBE_HALF))
+    d = np.linalg.norm(out[:12, None, :2] - bow[None], axis=-1).min(1)
+    assert d.max() < 0.005     # the transfer runs along the drawn path
+    # no cube under the end: down to a table cube's centre height
+    assert lift_as_reach(np.array([[0.0, 0.0], [-0.18, -0.18]]), 0.2, blocks)[-1, 2] == pytest.approx(CUBE_HALF)
+
+
+def test_linear_lift_and_cube_under():
+    blocks = np.array([[0.1, 0, CUBE_HALF], [0.1, 0, 3 * CUBE_HALF], [-0.1, 0, CUBE_HALF], [0, 0.1, CUBE_HALF]])
+    assert cube_under(np.array([0.1, 0.0]), blocks) == 1 and cube_under(np.array([0.19, -0.19]), blocks) == -1
+    pts = np.array([[0.0, 0.0], [0.03, 0.0], [0.1, 0.0]])
+    z = lift_linear(pts, 0.2, blocks)[:, 2]
+    np.testing.assert_allclose(z, 0.2 + np.array([0.0, 0.3, 1.0]) * (3 * CUBE_HALF - 0.2))
 
 
 def test_restroke_replaces_the_stroke_and_rejudges_cuts():

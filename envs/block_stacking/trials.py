@@ -53,9 +53,9 @@ from envs.block_stacking.metrics import targeted_block
 from envs.block_stacking.scene import CUBE_HALF, NUM_BLOCKS
 from itps_jax.checkpoints import atomic_write_bytes
 
-__all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "Trial", "clear_blocks", "draw_reach_stroke", "draw_stroke", "load_trials",
-           "pinned_stroke", "reach_stroke", "save_trials", "sketch_cuts", "straight_stroke", "synthesize_trials",
-           "trial_states"]
+__all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "Trial", "clear_blocks", "cube_under", "draw_reach_stroke",
+           "draw_stroke", "lift_as_reach", "lift_linear", "load_trials", "pinned_stroke", "reach_stroke",
+           "save_trials", "sketch_cuts", "straight_stroke", "synthesize_trials", "trial_states"]
 
 #: The shipped trials.
 DEFAULT_PATH = Path(__file__).parent / "data" / "trials.jsonl"
@@ -65,6 +65,8 @@ MISS_SHARE = 0.25
 P_CUT = 0.3
 # Margin (m) around a cube inside which a sketch point counts as cutting through it.
 _CUT_MARGIN = 0.005
+# A probe height above any tower: the target rule then picks the top cube under the probe.
+_ABOVE = 10.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,6 +241,71 @@ def reach_stroke(start: np.ndarray, goal: np.ndarray, block_pos: np.ndarray) -> 
     parts = [p + (q - p) * np.asarray(minimum_jerk(n), np.float64)[:, None]
              for (p, q), (_, n, _) in zip(ends, MOVE_SEGMENTS[0:3])]
     return np.concatenate(parts).astype(np.float32)
+
+
+def cube_under(xy: np.ndarray, block_pos: np.ndarray) -> int:
+    """The top cube under ``xy`` (2,) seen from above, or -1.
+
+    The benchmark's target rule (:func:`envs.block_stacking.metrics.targeted_block`) for a gripper
+    closing high above ``xy``: among the cubes within its radius in ``x, y``, the highest.
+
+    Example:
+      >>> cube_under(np.zeros(2), np.array([[0.0, 0, 0.025], [0, 0, 0.075], [0.2, 0, 0.025], [0, 0.2, 0.025]]))
+      1
+    """
+    probe = np.array([[[float(xy[0]), float(xy[1]), _ABOVE, 1.0]]])
+    return int(targeted_block(probe, np.asarray(block_pos, np.float64))[0])
+
+
+def _grasp_height(xy: np.ndarray, block_pos: np.ndarray) -> float:
+    """The centre height of the cube under ``xy``, or of a cube on the table where none is."""
+    k = cube_under(xy, block_pos)
+    return float(np.asarray(block_pos)[k, 2]) if k >= 0 else CUBE_HALF
+
+
+def _arc_fraction(p: np.ndarray) -> np.ndarray:
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=-1))])
+    return arc / arc[-1] if arc[-1] > 0 else np.linspace(0.0, 1.0, len(p))
+
+
+def lift_linear(points: np.ndarray, gripper_z: float, block_pos: np.ndarray) -> np.ndarray:
+    """A stroke drawn from above, ``(L, 2)``, lifted to ``(L, 3)`` by falling linearly in arc
+    length from ``gripper_z`` at its first point to the grasp height at its last (the centre of
+    the cube under it, :func:`cube_under`, or of a cube on the table where none is).
+
+    Example:
+      >>> blocks = np.array([[0.1, 0, 0.025], [0.1, 0, 0.075], [-0.1, 0, 0.025], [0, 0.1, 0.025]])
+      >>> lift_linear(np.array([[0.0, 0.0], [0.05, 0.0], [0.1, 0.0]]), 0.2, blocks)[:, 2].round(3).tolist()
+      [0.2, 0.138, 0.075]
+    """
+    p = np.asarray(points, np.float64)
+    z_end = _grasp_height(p[-1], block_pos)
+    return np.concatenate([p, (gripper_z + _arc_fraction(p) * (z_end - gripper_z))[:, None]], axis=-1)
+
+
+def lift_as_reach(points: np.ndarray, gripper_z: float, block_pos: np.ndarray) -> np.ndarray:
+    """A stroke drawn from above, ``(L, 2)``, lifted to the demonstrated reach's height and pace,
+    ``(SKETCH_STEPS, 3)``: the drawn path is travelled as :func:`reach_stroke` travels its
+    straight one -- at minimum-jerk pace in arc length over the transfer's control steps, rising
+    (or falling) from ``gripper_z`` to the travel height over the tallest stack -- then the
+    gripper goes straight down onto the grasp height at the path's end (the centre of the cube
+    under it, :func:`cube_under`, or of a cube on the table) and settles.
+
+    A straight path from the gripper to a cube gives :func:`reach_stroke` exactly.
+    """
+    from envs.block_stacking.planner import MOVE_SEGMENTS, minimum_jerk, travel_height
+
+    p = np.asarray(points, np.float64)
+    (_, n_over, _), (_, n_down, _), (_, n_settle, _) = MOVE_SEGMENTS[0:3]
+    travel = travel_height(float(np.max(np.asarray(block_pos)[:, 2])) + CUBE_HALF)
+    z_end = _grasp_height(p[-1], block_pos)
+    s = _arc_fraction(p)
+    u = np.asarray(minimum_jerk(n_over), np.float64)
+    over = np.stack([np.interp(u, s, p[:, 0]), np.interp(u, s, p[:, 1]), gripper_z + (travel - gripper_z) * u], -1)
+    d = np.asarray(minimum_jerk(n_down), np.float64)
+    down = np.concatenate([np.broadcast_to(p[-1], (n_down, 2)), (travel + (z_end - travel) * d)[:, None]], -1)
+    settle = np.broadcast_to(np.append(p[-1], z_end), (n_settle, 3))
+    return np.concatenate([over, down, settle])
 
 
 def trial_states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

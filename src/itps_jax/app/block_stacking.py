@@ -38,8 +38,8 @@ import itps_jax
 from envs.block_stacking import (BLOCK_COLORS, BLOCK_NAMES, CUBE_HALF, WORKSPACE, configuration_collides,
                                  finite_plans, metrics)
 from envs.block_stacking.stacking import SCENE
-from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, load_trials, save_trials,
-                                        sketch_cuts)
+from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, cube_under, lift_linear, load_trials,
+                                        save_trials, sketch_cuts)
 from envs.tabletop.gripper import Z_RANGE
 from itps_jax.app.scenes import InputError, Rollout, SceneAdapter, Scored
 
@@ -51,10 +51,10 @@ REACH = WORKSPACE + CUBE_HALF
 #: The top view spans ``[-VIEW_HALF, VIEW_HALF]`` (m) in ``x`` and ``y``.
 VIEW_HALF = 0.25
 _CM = 100.0
+#: The rule that lifts a stroke drawn from above to the 3-D stroke the policy is steered by.
+lift_stroke = lift_linear
 # Gripper heights a start may have: the z joint's lower limit to the policy's action range.
 _Z_LIMITS = (float(Z_RANGE[0]), float(SCENE.bounds[1][2]))
-# A probe height above any tower: the target rule then picks the top cube under the probe.
-_ABOVE = 10.0
 # Collision checks run on batches padded to a power of two, at least this, so that a few
 # programs serve every batch size; the page's default batch, so that checking a start and
 # scoring its batch share one program.
@@ -65,41 +65,6 @@ _MAX_CACHED = 32
 # Largest difference (m, or quaternion units) between a trial's cubes and a layout's for the
 # trial to be in that layout (the trial files round to 1e-6).
 _SAME_POSE = 1e-4
-
-
-def cube_under(xy: np.ndarray, block_pos: np.ndarray) -> int:
-    """The top cube under ``xy`` (2,) seen from above, or -1.
-
-    The benchmark's target rule (:func:`envs.block_stacking.metrics.targeted_block`) for a gripper
-    closing high above ``xy``: among the cubes within its radius in ``x, y``, the highest.
-
-    Example:
-      >>> cube_under(np.zeros(2), np.array([[0.0, 0, 0.025], [0, 0, 0.075], [0.2, 0, 0.025], [0, 0.2, 0.025]]))
-      1
-    """
-    probe = np.array([[[float(xy[0]), float(xy[1]), _ABOVE, 1.0]]])
-    return int(metrics.targeted_block(probe, np.asarray(block_pos, np.float64))[0])
-
-
-def lift_stroke(points: np.ndarray, gripper_z: float, block_pos: np.ndarray) -> np.ndarray:
-    """A stroke drawn from above, ``(L, 2)``, as the 3-D stroke ``(L, 3)`` the policy is steered by.
-
-    The one rule: the height falls linearly in the stroke's arc length from ``gripper_z`` at its
-    first point to the grasp height at its last, the centre height of the cube under the last
-    point (:func:`cube_under`; a cube's centre is its grasp point, the shipped trials' ``target``),
-    or the centre height of a cube on the table when no cube is under it.
-
-    Example:
-      >>> blocks = np.array([[0.1, 0, 0.025], [0.1, 0, 0.075], [-0.1, 0, 0.025], [0, 0.1, 0.025]])
-      >>> lift_stroke(np.array([[0.0, 0.0], [0.05, 0.0], [0.1, 0.0]]), 0.2, blocks)[:, 2].round(3).tolist()
-      [0.2, 0.138, 0.075]
-    """
-    p = np.asarray(points, np.float64)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=-1))])
-    s = arc / arc[-1] if arc[-1] > 0 else np.linspace(0.0, 1.0, len(p))
-    k = cube_under(p[-1], block_pos)
-    z_end = float(block_pos[k, 2]) if k >= 0 else CUBE_HALF
-    return np.concatenate([p, (gripper_z + s * (z_end - gripper_z))[:, None]], axis=-1)
 
 
 def _hex(rgba) -> str:
