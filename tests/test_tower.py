@@ -203,3 +203,22 @@ def _shifted(samples, obs):
     out = samples.copy()
     out[closed, :, 5:, 0] += 0.03
     return out
+
+
+def test_a_hand_tracing_the_demonstrated_motion_builds_the_towers_too():
+    """stroke="reach_hand": each stroke goes over at the travel height, then down onto its goal
+    (the held cube left out of the stacks' height); the scripted sampler's towers still stand."""
+    hold = lambda obs, key: np.repeat(np.asarray(obs)[:, -1:, :4], 30, axis=1)  # noqa: E731
+    out = tower_protocol(_scripted_samples, hold, n_action_steps=30, n_towers=2, seed=0, stroke="reach_hand")
+    assert out["rates"]["tower"] == 1.0 and (out["pick_outcome"] == "intended").all()
+    for kind in ("pick", "place"):
+        for i in range(2):
+            for m in range(MOVES):
+                s = out[f"{kind}_stroke"][i, m]
+                s = s[np.isfinite(s).all(-1)]
+                goal = out[f"{kind}_goal"][i, m]
+                assert 16 <= len(s) <= 40 and np.linalg.norm(s[-1, :2] - goal[:2]) < 0.04
+                # the transfer runs above the goal's height by the travel clearance, less a hand's error
+                assert s[:, 2].max() > goal[2] + CUBE_HALF + 0.02
+    with pytest.raises(ValueError, match="stroke must be one of"):
+        tower_protocol(_scripted_samples, hold, n_action_steps=30, n_towers=1, stroke="wobbly")

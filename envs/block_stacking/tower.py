@@ -26,7 +26,9 @@ run goes. The protocol here is ours:
       ``SETTLE_STEPS`` control steps so the cubes come to rest before the rules are read.
 
    The stages run whatever happened before (a missed pick still gets its place stroke), so a
-   tower's record always has three moves.
+   tower's record always has three moves. With ``stroke="reach_hand"`` the user instead traces
+   the demonstrated motion by hand (:func:`envs.block_stacking.trials.draw_reach_stroke`: over at
+   the travel height of the stacks other than the held cube, the goal's included, then down).
 3. **Scoring**, per tower and move: the cube held after the pick stage (the intended one,
    another, or none), whether the cube placed was released onto ``order[m]``
    (:func:`envs.block_stacking.success.on_top`), and whether the tower so far stands in the
@@ -71,12 +73,12 @@ from envs.block_stacking.scene import (CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS, bloc
                                        observation_vector, policy_env_dim, policy_inputs)
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.success import on_top, tower_standing
-from envs.block_stacking.trials import draw_stroke
+from envs.block_stacking.trials import draw_reach_stroke, draw_stroke
 from envs.tabletop import closed_loop, loop_start
 from itps_jax.checkpoints import atomic_write_bytes
 from itps_jax.steering import guide_schedule
 
-__all__ = ["MOVES", "PICK_OUTCOMES", "REPLAN_BUDGET", "SETTLE_STEPS", "pick_goal", "place_goal",
+__all__ = ["MOVES", "PICK_OUTCOMES", "REPLAN_BUDGET", "SETTLE_STEPS", "STROKES", "pick_goal", "place_goal",
            "run_towers", "tower_protocol", "tower_starts"]
 
 #: Moves of a four-cube tower.
@@ -87,6 +89,8 @@ REPLAN_BUDGET = 2
 SETTLE_STEPS = 5
 #: What the gripper holds after a pick stage, as recorded in ``pick_outcome``.
 PICK_OUTCOMES = ("intended", "other", "none")
+#: How the synthetic user draws: the shipped trials' hand, or a hand tracing the demonstrated motion.
+STROKES = ("hand", "reach_hand")
 #: Longest stroke :func:`envs.block_stacking.trials.draw_stroke` draws (records are padded to it).
 _MAX_STROKE = 40
 
@@ -190,7 +194,8 @@ def _padded(strokes: Sequence[np.ndarray]) -> np.ndarray:
 
 def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action_steps: int,
                    n_obs_steps: int = 2, n_towers: int = 10, seed: int = 0,
-                   replan_budget: int = REPLAN_BUDGET, nthread: Optional[int] = None) -> dict:
+                   replan_budget: int = REPLAN_BUDGET, nthread: Optional[int] = None,
+                   stroke: str = "hand") -> dict:
     """The full-tower protocol (module docstring) around any sampler of the block scene's actions.
 
     :func:`run_towers` passes a policy's compiled steering programs; a scripted sampler tests
@@ -207,10 +212,13 @@ def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action
         seed: seeds the layouts, the orders, the user's strokes and the samplers' keys.
         replan_budget: unconditional replans after each steered sample, at most.
         nthread: C MuJoCo rollout threads (default: the CPU count).
+        stroke: how the user draws, one of :data:`STROKES`.
 
     Returns:
         The per-tower and per-move records and ``rates`` of :func:`run_towers`.
     """
+    if stroke not in STROKES:
+        raise ValueError(f"stroke must be one of {STROKES}, got {stroke!r}")
     if n_towers < 1:
         raise ValueError(f"n_towers must be >= 1, got {n_towers}")
     if replan_budget < 0:
@@ -224,8 +232,16 @@ def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action
     base = jax.random.key(seed)
     idx = np.arange(n_towers)
 
+    def draw(state, i, rng, goal):
+        start = state.now["qpos"][i, :3]
+        if stroke == "hand":
+            return draw_stroke(rng, start, goal)
+        pos = _cubes(state.now["qpos"][i])[0]
+        others = np.delete(pos, state.now["held"][i], axis=0) if state.now["held"][i] >= 0 else pos
+        return draw_reach_stroke(rng, start, goal, np.vstack([others, goal]))
+
     def steered_stage(state, goal, key):
-        strokes = [draw_stroke(rng, state.now["qpos"][i, :3], goal[i]) for i, rng in enumerate(rngs)]
+        strokes = [draw(state, i, rng, goal[i]) for i, rng in enumerate(rngs)]
         obs = obs_fn(state.qpos, state.grip)
         samples = np.asarray(steered_fn(obs, strokes, key), np.float64)        # (N, B, T, 4)
         l2 = np.stack([metrics.sample_l2(samples[i], strokes[i]) for i in idx])
@@ -254,13 +270,13 @@ def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action
     for m in range(MOVES):
         k_pick, k_pick_rs, k_place, k_place_rs = (jax.random.fold_in(base, 4 * m + j) for j in range(4))
         goal = pick_goal(_cubes(state.now["qpos"])[0], order, m)
-        state, stroke, l2 = steered_stage(state, goal, k_pick)
+        state, drawn, l2 = steered_stage(state, goal, k_pick)
         state, n_rs = replans(state, lambda now: now["held"] >= 0, k_pick_rs)
         held = state.now["held"].copy()
-        put(pick_goal=goal, pick_stroke=stroke, pick_l2=l2, pick_replans=n_rs, held_after_pick=held)
+        put(pick_goal=goal, pick_stroke=drawn, pick_l2=l2, pick_replans=n_rs, held_after_pick=held)
 
         goal = place_goal(_cubes(state.now["qpos"])[0], order, m)
-        state, stroke, l2 = steered_stage(state, goal, k_place)
+        state, drawn, l2 = steered_stage(state, goal, k_place)
         state, n_rs = replans(state, lambda now: now["held"] < 0, k_place_rs)
         state, _ = closed_loop(model, state, lambda o, k: _hold(o, SETTLE_STEPS), num_replans=1,
                                n_action_steps=SETTLE_STEPS, **loop)
@@ -271,7 +287,7 @@ def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action
                                 jnp.asarray(pos[idx, order[:, m]]), jnp.asarray(quat[idx, order[:, m]])))
         standing = np.asarray(jax.vmap(tower_standing)(jnp.asarray(pos), jnp.asarray(quat),
                                                        jnp.asarray(order[:, :m + 2])), bool)
-        put(place_goal=goal, place_stroke=stroke, place_l2=l2, place_replans=n_rs, released=released,
+        put(place_goal=goal, place_stroke=drawn, place_l2=l2, place_replans=n_rs, released=released,
             placed_on_top=top & released & (held >= 0) & (held != order[:, m]), standing_after=standing)
 
     out = {k: np.stack(v, axis=1) for k, v in rec.items()}
@@ -293,7 +309,7 @@ def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action
 def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], None] = None,
                n_towers: int = 10, seed: int = 0, batch_size: int = 32,
                num_inference_steps: Optional[int] = 10, replan_budget: int = REPLAN_BUDGET,
-               nthread: Optional[int] = None) -> dict:
+               nthread: Optional[int] = None, stroke: str = "hand") -> dict:
     """Runs the full-tower protocol (module docstring) for ``n_towers`` towers with a policy.
 
     Args:
@@ -307,6 +323,7 @@ def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], N
         num_inference_steps: DDIM steps (ignored for ACT).
         replan_budget: unconditional replans after each steered sample, at most.
         nthread: C MuJoCo rollout threads (default: the CPU count).
+        stroke: how the synthetic user draws (:data:`STROKES`).
 
     Returns:
         Dict of numpy arrays, per tower ``(N, ...)`` and per move ``(N, 3, ...)``: ``order``
@@ -342,7 +359,7 @@ def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], N
 
     out = tower_protocol(steered_fn, unconditional_fn, n_action_steps=policy.config.n_action_steps,
                          n_obs_steps=policy.config.n_obs_steps, n_towers=n_towers, seed=seed,
-                         replan_budget=replan_budget, nthread=nthread)
+                         replan_budget=replan_budget, nthread=nthread, stroke=stroke)
     out["traces"] = {"steered": steered.traces - traces0[0], "unconditional": uncond.traces - traces0[1]}
     return out
 
@@ -383,6 +400,7 @@ def main(argv=None) -> None:
     ap.add_argument("--batch", type=int, default=32, help="steered samples per stroke")
     ap.add_argument("--steps", type=int, default=10, help="DDIM steps (num_inference_steps)")
     ap.add_argument("--replan-budget", type=int, default=REPLAN_BUDGET)
+    ap.add_argument("--stroke", default="hand", choices=STROKES, help="how the synthetic user draws")
     ap.add_argument("--out", type=Path, default=Path("results"))
     args = ap.parse_args(argv)
 
@@ -390,21 +408,21 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     out = run_towers(policy, args.method, args.guide_ratio, n_towers=args.n, seed=args.seed,
                      batch_size=args.batch, num_inference_steps=args.steps,
-                     replan_budget=args.replan_budget)
+                     replan_budget=args.replan_budget, stroke=args.stroke)
     wall = time.perf_counter() - t0
     dev = jax.devices()[0]
     summary = {
         "policy": str(args.policy), "method": args.method,
         "guide_ratio": args.guide_ratio, "n_towers": args.n, "seed": args.seed,
         "batch_size": args.batch, "num_inference_steps": args.steps,
-        "replan_budget": args.replan_budget, "settle_steps": SETTLE_STEPS,
+        "replan_budget": args.replan_budget, "settle_steps": SETTLE_STEPS, "stroke": args.stroke,
         "rates": out["rates"], "traces": out["traces"], "wall_s": round(wall, 2),
         "device": {"kind": dev.device_kind, "platform": dev.platform, "host_cpus": os.cpu_count(),
                    "jax": jax.__version__,
                    "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
         "towers": _json_ready(out),
     }
-    path = Path(args.out) / f"tower_{args.method}.json"
+    path = Path(args.out) / (f"tower_{args.method}.json" if args.stroke == "hand" else f"tower_{args.method}_{args.stroke}.json")
     atomic_write_bytes(path, (json.dumps(summary, indent=1) + "\n").encode())
     r = out["rates"]
     print(f"{args.method}: {int(out['tower_standing'].sum())} of {args.n} towers stand in order "
