@@ -11,6 +11,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 
 import itps_jax  # noqa: E402
 from envs.block_stacking import BLOCK_COLORS, CUBE_HALF, SCENE, metrics  # noqa: E402
+from envs.block_stacking.planner import travel_height  # noqa: E402
 from envs.block_stacking.trials import DEFAULT_PATH, load_trials  # noqa: E402
 from itps_jax.app import InputError, create_app, load_scene  # noqa: E402
 from itps_jax.app.block_stacking import REACH, cube_under, lift_stroke  # noqa: E402
@@ -93,13 +94,18 @@ def test_scene_describes_the_cubes_of_each_layout(client):
         assert r.status_code == 400 and r.json()["field"] == "layout", r.text
 
 
-def test_the_lift_rule_ends_at_the_grasp_height_of_the_cube_under_the_stroke():
+def test_the_lift_rule_travels_the_drawn_path_as_the_reach_and_ends_on_the_cube_under_it():
     gz = float(LAYOUT.gripper_pos[2])
     pts = np.asarray(stroke_to(BLUE[:2]))
     lifted = lift_stroke(pts, gz, LAYOUT.block_pos)
-    np.testing.assert_allclose(lifted[:, :2], pts)
-    assert lifted[0, 2] == pytest.approx(gz) and lifted[-1, 2] == pytest.approx(BLUE[2])   # blue tops its tower
-    np.testing.assert_allclose(np.diff(lifted[:, 2]), (BLUE[2] - gz) / (len(pts) - 1), atol=1e-9)  # even arc steps
+    assert lifted.shape == (metrics.SKETCH_STEPS, 3)
+    np.testing.assert_allclose(lifted[-1], BLUE, atol=1e-9)   # blue tops its tower: its centre
+    # over the drawn line at the travel height above the tallest stack, then straight down
+    line = pts[-1] - pts[0]
+    along = (lifted[:, :2] - pts[0]) @ line / (line @ line)
+    np.testing.assert_allclose(lifted[:, :2], pts[0] + np.outer(along, line), atol=1e-9)
+    travel = travel_height(float(LAYOUT.block_pos[:, 2].max()) + CUBE_HALF)
+    assert lifted[11, 2] == pytest.approx(travel) and np.allclose(lifted[12:, :2], BLUE[:2])
     no_cube = lift_stroke(np.array([[0.0, 0.0], [0.2, -0.2]]), gz, LAYOUT.block_pos)
     assert no_cube[-1, 2] == pytest.approx(CUBE_HALF)
     # The cube under each shipped stroke's end is the cube its synthetic user intended.
@@ -203,7 +209,13 @@ def test_recorded_strokes_are_saved_as_benchmark_trials_and_read_back_in_their_l
     np.testing.assert_allclose(saved[0].target, BLUE, atol=1e-6)
     back = client.post("/api/trials/load", json={"path": "picks.jsonl"}).json()["trials"]
     assert [b["layout"] for b in back] == [0, 1]
-    np.testing.assert_allclose(back[1]["sketch"], recorded[1]["sketch"], atol=1e-5)
+    # A trial read back shows its stroke's top view: along the drawn path, to its end; lifted
+    # again by the page's rule it is the saved stroke within a millimetre (the top view starts
+    # one control step along the path).
+    top, (a, b) = np.asarray(back[1]["sketch"]), np.asarray(recorded[1]["sketch"])
+    np.testing.assert_allclose(top[-1], b, atol=1e-5)
+    np.testing.assert_allclose(np.cross(top - a, b - a), 0.0, atol=1e-6)
+    np.testing.assert_allclose(lift_stroke(top, back[1]["start"][2], t1.block_pos), saved[1].sketch, atol=1e-3)
     # A stroke ending on the bare table names no cube to pick.
     bare = [{**recorded[0], "sketch": [[0.0, 0.0], [0.2, -0.2]]}]
     off = client.post("/api/trials/save", json={"name": "off", "trials": bare})

@@ -70,7 +70,10 @@ def test_a_stroke_to_a_cube_is_lifted_and_steers_the_pick(app_page, tmp_path):
     assert "error" not in status.get_attribute("class"), status.text
     info = d.execute_script("return itps.lastInfo")
     lifted = d.execute_script("return itps.lifted")
-    assert lifted[0][2] == pytest.approx(gripper[2], abs=1e-4) and lifted[-1][2] == pytest.approx(blue[2], abs=1e-4)
+    # lifted as the demonstrated reach (22 steps: over, then down onto the blue cube's centre)
+    # (x, y to the pixel the drag ended on)
+    assert len(lifted) == 22 and lifted[-1][:2] == pytest.approx(blue[:2], abs=2e-3)
+    assert lifted[-1][2] == pytest.approx(blue[2], abs=1e-4)
     assert info["method"] == "ss" and info["drawn"] == 32
     assert info["mean_cost"] < info["unconditional_cost"], info
     shot = tmp_path / "app_block_stacking_ss.png"

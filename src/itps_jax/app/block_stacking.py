@@ -7,10 +7,13 @@ centimetres) and the person steers the pick policy there:
 * **Start**: the gripper's ``(x, y, z)``. A click moves it in ``x, y`` at the layout's gripper
   height; it must lie in the workspace (:data:`REACH`) and must not put the gripper inside a cube
   by the scene's collision rule (:func:`envs.block_stacking.plan_collision`).
-* **Stroke**: drawn in ``(x, y)`` and lifted to 3-D by one rule (:func:`lift_stroke`): the height
-  falls linearly in arc length from the gripper's height to the grasp height of the cube under
-  the stroke's end, as the shipped trials' strokes run from the gripper to the intended cube's
-  centre. It is then the benchmark's interaction (:meth:`envs.block_stacking.SCENE.interaction`).
+* **Stroke**: drawn in ``(x, y)`` and lifted to 3-D by one rule (:data:`lift_stroke`,
+  :func:`envs.block_stacking.trials.lift_as_reach`): the drawn path is travelled at the
+  demonstrated reach's height and pace -- over at the travel height above the stacks, then
+  straight down onto the grasp height of the cube under the stroke's end. (Lifted instead by a
+  height falling linearly to the grasp, the shipped trials' strokes steer PR to the intended
+  cube in 0.61 of the trials, against 0.99 lifted as the reach: docs/block_stacking.md.) It is
+  then the benchmark's interaction (:meth:`envs.block_stacking.SCENE.interaction`).
 * **Score**: the benchmark's ranking distance (:func:`envs.block_stacking.metrics.sample_l2`) and
   the collision rule's per-step flags.
 * **Play**: the plan executed in C MuJoCo as the benchmark executes it
@@ -38,7 +41,7 @@ import itps_jax
 from envs.block_stacking import (BLOCK_COLORS, BLOCK_NAMES, CUBE_HALF, WORKSPACE, configuration_collides,
                                  finite_plans, metrics)
 from envs.block_stacking.stacking import SCENE
-from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, cube_under, lift_linear, load_trials,
+from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, cube_under, lift_as_reach, load_trials,
                                         save_trials, sketch_cuts)
 from envs.tabletop.gripper import Z_RANGE
 from itps_jax.app.scenes import InputError, Rollout, SceneAdapter, Scored
@@ -52,7 +55,7 @@ REACH = WORKSPACE + CUBE_HALF
 VIEW_HALF = 0.25
 _CM = 100.0
 #: The rule that lifts a stroke drawn from above to the 3-D stroke the policy is steered by.
-lift_stroke = lift_linear
+lift_stroke = lift_as_reach
 # Gripper heights a start may have: the z joint's lower limit to the policy's action range.
 _Z_LIMITS = (float(Z_RANGE[0]), float(SCENE.bounds[1][2]))
 # Collision checks run on batches padded to a power of two, at least this, so that a few
