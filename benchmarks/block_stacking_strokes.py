@@ -56,8 +56,8 @@ from benchmarks import sweep
 from benchmarks.runner import CI_COMPILER_OPTIONS, Program, device_info, load_policies, tiny_policies, write_text
 from benchmarks.stats import paired_difference, wilson_interval
 from envs.block_stacking.stacking import SCENE
-from envs.block_stacking.trials import (Trial, draw_reach_stroke, lift_as_reach, lift_linear, pinned_stroke, reach_stroke,
-                                       straight_stroke)
+from envs.block_stacking.trials import (Trial, draw_reach_stroke, lift_as_reach, lift_linear, pinned_stroke, reach_stacks,
+                                       reach_stroke, straight_stroke)
 
 __all__ = ["STROKES", "batch_measures", "main", "restroke", "without_clip"]
 
@@ -66,11 +66,17 @@ STROKES = {
     "hand": lambda t, rng: np.asarray(t.sketch, np.float32),
     "pinned": lambda t, rng: pinned_stroke(t.sketch, t.gripper_pos, t.target),
     "straight": lambda t, rng: straight_stroke(t.gripper_pos, t.target),
-    "reach": lambda t, rng: reach_stroke(t.gripper_pos, t.target, t.block_pos),
-    "reach_hand": lambda t, rng: draw_reach_stroke(rng, t.gripper_pos, t.target, t.block_pos),
+    "reach": lambda t, rng: reach_stroke(t.gripper_pos, t.target, _stacks(t)),
+    "reach_hand": lambda t, rng: draw_reach_stroke(rng, t.gripper_pos, t.target, _stacks(t)),
     "lift_linear": lambda t, rng: lift_linear(t.sketch[:, :2], float(t.gripper_pos[2]), t.block_pos),
     "lift_reach": lambda t, rng: lift_as_reach(t.sketch[:, :2], float(t.gripper_pos[2]), t.block_pos),
 }
+
+
+def _stacks(t: Trial) -> np.ndarray:
+    """What a reach in trial ``t`` travels over: all cubes for a pick; for a place, the standing
+    ones and the place point (:func:`envs.block_stacking.trials.reach_stacks`)."""
+    return t.block_pos if t.placement is None else reach_stacks(t.block_pos, t.held, t.target)
 
 
 def restroke(trials, kind: str, seed: int = 0) -> list[Trial]:
@@ -84,6 +90,8 @@ def restroke(trials, kind: str, seed: int = 0) -> list[Trial]:
 
     if kind not in STROKES:
         raise ValueError(f"unknown stroke kind {kind!r}; expected one of {sorted(STROKES)}")
+    if kind.startswith("lift_") and any(t.placement is not None for t in trials):
+        raise ValueError(f"stroke kind {kind!r} lifts a drawing onto a cube to pick; it has no rule for place trials")
     rng, out = np.random.default_rng([seed, 2]), []
     for t in trials:
         s = STROKES[kind](t, rng)

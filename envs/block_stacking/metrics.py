@@ -18,7 +18,14 @@ gripper above it); ``-1`` when none is.
 
 Success (:func:`pick_success`) is decided by physics: after the executed actions, the gripper
 holds (the grasp weld, :mod:`envs.tabletop.grasp`) the cube the sample went for, and every other
-cube is within ``DISTURB_TOL`` of where it started and upright. The metric functions are pure
+cube is within ``DISTURB_TOL`` of where it started and upright.
+
+A **place trial** (the gripper starts holding a cube; the user sketches to where it should go,
+on top of another cube) reads the same way with the release in place of the grasp: a sample
+goes for the cube it puts the held one on (:func:`placed_on`: under the point where it first
+commands an open, the cube whose top is nearest in ``z``), and succeeds (:func:`place_success`)
+when, after execution, the gripper holds nothing, the cube it held rests on top of that cube
+(:func:`envs.block_stacking.success.on_top`), and every other cube is undisturbed and upright. The metric functions are pure
 numpy over executed outcomes, so they are tested on hand-made arrays.
 
 Example:
@@ -31,6 +38,7 @@ from __future__ import annotations
 import numpy as np
 
 from envs.block_stacking.planner import MOVE_SEGMENTS
+from envs.block_stacking.scene import CUBE_HALF
 from itps_jax.objectives import mean_l2, sketch_targets
 
 __all__ = [
@@ -46,6 +54,9 @@ __all__ = [
     "outcome_rates",
     "outcomes",
     "pick_success",
+    "place_success",
+    "placed_on",
+    "release_point",
     "sample_l2",
     "stroke_steps",
     "targeted_block",
@@ -95,16 +106,42 @@ def closest_sample(l2: np.ndarray) -> np.ndarray:
     return np.argmin(l2, axis=-1)
 
 
+def _first_point(samples: np.ndarray, closed: bool) -> np.ndarray:
+    samples = np.asarray(samples, np.float64)
+    hit = (samples[..., 3] > 0.5) == closed
+    first = np.where(hit.any(-1), hit.argmax(-1), samples.shape[-2] - 1)
+    return np.take_along_axis(samples[..., :3], first[..., None, None], axis=-2)[..., 0, :]
+
+
 def close_point(samples: np.ndarray) -> np.ndarray:
     """Where each sample first closes the gripper (its last point if it never does): ``(..., 3)``.
 
     Args:
         samples: ``(..., T, 4)`` actions (xyz target, grip > 0.5 closes).
     """
-    samples = np.asarray(samples, np.float64)
-    closes = samples[..., 3] > 0.5
-    first = np.where(closes.any(-1), closes.argmax(-1), samples.shape[-2] - 1)
-    return np.take_along_axis(samples[..., :3], first[..., None, None], axis=-2)[..., 0, :]
+    return _first_point(samples, True)
+
+
+def release_point(samples: np.ndarray) -> np.ndarray:
+    """Where each sample first opens the gripper (its last point if it never does): ``(..., 3)``."""
+    return _first_point(samples, False)
+
+
+def placed_on(samples: np.ndarray, block_pos: np.ndarray, held: np.ndarray) -> np.ndarray:
+    """The cube each sample puts the held cube on (see the module docstring): ``(..., B)`` int, -1 for none.
+
+    Args:
+        samples: ``(..., B, T, 4)`` actions.
+        block_pos: ``(..., K, 3)`` cube centres (one layout per leading index).
+        held: ``(...)`` int, the held cube (never a destination).
+    """
+    point = release_point(samples)
+    blocks = np.asarray(block_pos, np.float64)[..., None, :, :]            # (..., 1, K, 3)
+    dxy = np.linalg.norm(point[..., None, :2] - blocks[..., :2], axis=-1)   # (..., B, K)
+    dz = np.abs(point[..., None, 2] - (blocks[..., 2] + 2 * CUBE_HALF))
+    not_held = np.arange(blocks.shape[-2]) != np.asarray(held)[..., None, None]
+    score = np.where((dxy <= TARGET_RADIUS) & not_held, dz, np.inf)
+    return np.where(np.isfinite(score).any(-1), score.argmin(-1), -1)
 
 
 def targeted_block(samples: np.ndarray, block_pos: np.ndarray) -> np.ndarray:
@@ -140,16 +177,44 @@ def pick_success(start_qpos: np.ndarray, end_qpos: np.ndarray, held: np.ndarray,
         target: ``(N,)`` the cube the executed sample went for (:func:`targeted_block`).
         num_blocks: cubes in the scene.
     """
-    start = np.asarray(start_qpos, np.float64)[:, 3:3 + 7 * num_blocks].reshape(-1, num_blocks, 7)
-    end = np.asarray(end_qpos, np.float64)[:, 3:3 + 7 * num_blocks].reshape(-1, num_blocks, 7)
+    start, end = _free(start_qpos, num_blocks), _free(end_qpos, num_blocks)
     held, target = np.asarray(held), np.asarray(target)
     others = np.arange(num_blocks)[None] != held[:, None]
+    return (held >= 0) & (held == target) & ~_disturbed(start, end, others)
+
+
+def _disturbed(start: np.ndarray, end: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """Whether any cube of ``others`` ``(N, K)`` moved beyond DISTURB_TOL or tipped: ``(N,)``."""
     moved = np.linalg.norm(end[..., :3] - start[..., :3], axis=-1) > DISTURB_TOL
     x, y = end[..., 4], end[..., 5]
-    z_axis_up = 1.0 - 2.0 * (x * x + y * y)     # world z of the cube's z axis (unit quaternion)
-    tipped = z_axis_up < UPRIGHT_COS
-    disturbed = ((moved | tipped) & others).any(-1)
-    return (held >= 0) & (held == target) & ~disturbed
+    tipped = 1.0 - 2.0 * (x * x + y * y) < UPRIGHT_COS     # world z of the cube's z axis (unit quaternion)
+    return ((moved | tipped) & others).any(-1)
+
+
+def _free(qpos: np.ndarray, num_blocks: int) -> np.ndarray:
+    return np.asarray(qpos, np.float64)[:, 3:3 + 7 * num_blocks].reshape(-1, num_blocks, 7)
+
+
+def place_success(start_qpos: np.ndarray, end_qpos: np.ndarray, held_end: np.ndarray, moved: np.ndarray,
+                  onto: np.ndarray, num_blocks: int = 4) -> np.ndarray:
+    """Whether each executed place succeeded by the physics' account, ``(N,)`` bool.
+
+    Args:
+        start_qpos, end_qpos: ``(N, nq)`` before and after execution.
+        held_end: ``(N,)`` the cube held at the end, -1 for none.
+        moved: ``(N,)`` the cube held at the start (the one being placed).
+        onto: ``(N,)`` the cube the executed sample put it on (:func:`placed_on`; -1 fails).
+        num_blocks: cubes in the scene.
+    """
+    from envs.block_stacking.success import on_top
+
+    start, end = _free(start_qpos, num_blocks), _free(end_qpos, num_blocks)
+    moved, onto, held_end = np.asarray(moved), np.asarray(onto), np.asarray(held_end)
+    idx = np.arange(len(end))
+    top, below = end[idx, moved], end[idx, np.maximum(onto, 0)]
+    stacked = np.asarray(on_top(top[:, :3], top[:, 3:], below[:, :3], below[:, 3:]), bool)
+    others = np.arange(num_blocks)[None] != moved[:, None]
+    return (held_end < 0) & (onto >= 0) & (onto != moved) & stacked & ~_disturbed(start, end, others)
 
 
 def outcome_rates(is_aligned: np.ndarray, success: np.ndarray) -> dict[str, float]:

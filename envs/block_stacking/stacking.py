@@ -101,7 +101,7 @@ class BlockStacking:
     @functools.cached_property
     def _collide_chunk(self):
         mx = self._mx
-        one = lambda state, plan: plan_collision(mx, state, plan)[0]  # noqa: E731
+        one = lambda state, plan, held: plan_collision(mx, state, plan, held)[0]  # noqa: E731
         return jax.jit(jax.vmap(one))
 
     def mjx_model(self):
@@ -123,20 +123,23 @@ class BlockStacking:
         per_step = plan_collision(mx, state, plan, held)[0]
         return per_step, per_step.any(-1)
 
-    def collided(self, samples: np.ndarray, states: np.ndarray) -> np.ndarray:
-        """Whether each sample collides: ``samples (N, B, T, 4)``, ``states (N, 31)`` -> ``(N, B)``."""
+    def collided(self, samples: np.ndarray, states: np.ndarray, held: Optional[np.ndarray] = None) -> np.ndarray:
+        """Whether each sample collides: ``samples (N, B, T, 4)``, ``states (N, 31)`` -> ``(N, B)``;
+        ``held (N,)`` the cube each trial's gripper holds at the start, carried along (default none)."""
         n, b, t, _ = samples.shape
         plans = finite_plans(samples).reshape(n * b, t, -1)
         st = np.repeat(np.asarray(states, np.float32), b, axis=0)
+        hd = np.repeat(np.full(n, -1, np.int32) if held is None else np.asarray(held, np.int32), b)
         out = np.zeros((n * b,), bool)
         for i in range(0, n * b, _COLLISION_CHUNK):
-            p, s = plans[i:i + _COLLISION_CHUNK], st[i:i + _COLLISION_CHUNK]
+            p, s, h = plans[i:i + _COLLISION_CHUNK], st[i:i + _COLLISION_CHUNK], hd[i:i + _COLLISION_CHUNK]
             k = len(p)
             pad = _COLLISION_CHUNK - k
             if pad:
                 p = np.concatenate([p, np.repeat(p[-1:], pad, 0)])
                 s = np.concatenate([s, np.repeat(s[-1:], pad, 0)])
-            out[i:i + k] = np.asarray(self._collide_chunk(jnp.asarray(s), jnp.asarray(p))).any(-1)[:k]
+                h = np.concatenate([h, np.repeat(h[-1:], pad, 0)])
+            out[i:i + k] = np.asarray(self._collide_chunk(jnp.asarray(s), jnp.asarray(p), jnp.asarray(h))).any(-1)[:k]
         return out.reshape(n, b)
 
     def execute(self, plans: np.ndarray, states: np.ndarray) -> dict:
@@ -224,19 +227,39 @@ class BlockStacking:
     def evaluate(self, method: str, outputs: Mapping[str, np.ndarray], trials: Sequence[Trial], seed: int = 0):
         """TA/CS/AS/AF/MS/MF and collision (:mod:`envs.block_stacking.metrics`): the sample
         closest to each sketch is executed in C MuJoCo from the trial's state. OP is scored on
-        the policy's own samples from the restart state."""
+        the policy's own samples from the restart state.
+
+        Pick trials score the grasp (:func:`~envs.block_stacking.metrics.targeted_block`,
+        :func:`~envs.block_stacking.metrics.pick_success`); place trials, whose gripper starts
+        holding a cube, the release (:func:`~envs.block_stacking.metrics.placed_on`,
+        :func:`~envs.block_stacking.metrics.place_success`).
+
+        Raises:
+          ValueError: for a trial set mixing pick and place trials.
+        """
+        place = {t.placement is not None for t in trials}
+        if len(place) != 1:
+            raise ValueError("a trial set is either pick trials or place trials: score them apart")
+        place = place.pop()
         samples = np.asarray(outputs["policy_actions"] if method == "op" else outputs["actions"])
         states = np.stack([t.qpos for t in trials]).astype(np.float32)
         blocks = np.stack([t.block_pos for t in trials])
+        held = np.array([t.held for t in trials])
+        if place and (held < 0).any():
+            raise ValueError(f"place trials {np.flatnonzero(held < 0).tolist()} do not start holding a cube")
         l2 = np.stack([metrics.sample_l2(s, t.sketch) for s, t in zip(samples, trials)])
         chosen = metrics.closest_sample(l2)
-        target = metrics.targeted_block(samples, blocks)                       # (N, B)
+        target = (metrics.placed_on(samples, blocks, held) if place
+                  else metrics.targeted_block(samples, blocks))                 # (N, B)
         idx = np.arange(len(trials))
         chosen_target = target[idx, chosen]
         is_aligned = metrics.aligned(chosen_target, np.array([t.intended_block for t in trials]))
         rec = self.execute(samples[idx, chosen], states)
-        success = metrics.pick_success(states, rec["qpos"][:, -1], rec["held"][:, -1], chosen_target)
-        collided = self.collided(samples, states)
+        if place:
+            success = metrics.place_success(states, rec["qpos"][:, -1], rec["held"][:, -1], held, chosen_target)
+        else:
+            success = metrics.pick_success(states, rec["qpos"][:, -1], rec["held"][:, -1], chosen_target)
+        collided = self.collided(samples, states, held)
         per = {"l2": l2, "chosen": chosen, "target": target, "aligned": is_aligned, "success": success,
                "collided": collided, "collision": collided.mean(-1),
                **metrics.outcomes(is_aligned, success)}

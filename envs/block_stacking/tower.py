@@ -73,7 +73,7 @@ from envs.block_stacking.scene import (CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS, bloc
                                        observation_vector, policy_env_dim, policy_inputs)
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.success import on_top, tower_standing
-from envs.block_stacking.trials import draw_reach_stroke, draw_stroke
+from envs.block_stacking.trials import draw_reach_stroke, draw_stroke, reach_stacks
 from envs.tabletop import closed_loop, loop_start
 from itps_jax.checkpoints import atomic_write_bytes
 from itps_jax.steering import guide_schedule
@@ -236,9 +236,8 @@ def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action
         start = state.now["qpos"][i, :3]
         if stroke == "hand":
             return draw_stroke(rng, start, goal)
-        pos = _cubes(state.now["qpos"][i])[0]
-        others = np.delete(pos, state.now["held"][i], axis=0) if state.now["held"][i] >= 0 else pos
-        return draw_reach_stroke(rng, start, goal, np.vstack([others, goal]))
+        stacks = reach_stacks(_cubes(state.now["qpos"][i])[0], int(state.now["held"][i]), goal)
+        return draw_reach_stroke(rng, start, goal, stacks)
 
     def steered_stage(state, goal, key):
         strokes = [draw(state, i, rng, goal[i]) for i, rng in enumerate(rngs)]

@@ -33,6 +33,9 @@ and, once a policy is trained, trials whose user first sees its 32 unconditional
 
     python -m envs.block_stacking.trials --n 100 --seed 0 --policy block_stacking_dp --out trials_dp.jsonl
 
+``--place`` draws place trials instead (:func:`synthesize_place_trials`: the gripper holds a cube,
+the user wants it put on another; ``envs/block_stacking/data/place_trials.jsonl`` holds 100).
+
 Example:
     >>> trials = synthesize_trials(4, seed=0)
     >>> trials[0].sketch.shape[1], trials[0].choice
@@ -54,8 +57,8 @@ from envs.block_stacking.scene import CUBE_HALF, NUM_BLOCKS
 from itps_jax.checkpoints import atomic_write_bytes
 
 __all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "Trial", "clear_blocks", "cube_under", "draw_reach_stroke",
-           "draw_stroke", "lift_as_reach", "lift_linear", "load_trials", "pinned_stroke", "reach_stroke",
-           "save_trials", "sketch_cuts", "straight_stroke", "synthesize_trials", "trial_states"]
+           "draw_stroke", "lift_as_reach", "lift_linear", "load_trials", "pinned_stroke", "place_states", "reach_stacks", "reach_stroke",
+           "save_trials", "synthesize_place_trials", "sketch_cuts", "straight_stroke", "synthesize_trials", "trial_states"]
 
 #: The shipped trials.
 DEFAULT_PATH = Path(__file__).parent / "data" / "trials.jsonl"
@@ -77,10 +80,13 @@ class Trial:
       qpos: ``(31,)`` gripper xyz, then each cube's centre and quaternion ``(w, x, y, z)``.
       grip: the gripper's last command (0 open).
       sketch: ``(L, 3)`` the user's stroke, in drawing order.
-      intended_block: the cube the user wants picked.
-      target: ``(3,)`` that cube's grasp point (its centre).
-      placement: ``(3,)`` where the user wants it put, or ``None`` for a pick trial.
-      choice: how the cube was chosen: ``"uniform_clear"`` or ``"missed_by_samples"``.
+      intended_block: the cube the user wants picked; in a place trial, the cube the user wants
+        the held cube put on.
+      target: ``(3,)`` that cube's grasp point (its centre); in a place trial, the place point.
+      placement: ``(3,)`` where the user wants the held cube put (a place trial: the gripper
+        starts closed on it, :attr:`held`), or ``None`` for a pick trial.
+      choice: how the cube was chosen: ``"uniform_clear"`` or ``"missed_by_samples"`` (or
+        ``"person"``, a trial recorded in the app).
       cuts: whether the stroke passes through another cube.
     """
 
@@ -107,6 +113,15 @@ class Trial:
     def block_quat(self) -> np.ndarray:
         """``(4, 4)`` the cubes' orientations."""
         return self.qpos[3:3 + 7 * NUM_BLOCKS].reshape(NUM_BLOCKS, 7)[:, 3:7]
+
+    @property
+    def held(self) -> int:
+        """The cube the gripper holds at the start (a place trial's), -1 for none: with the grip
+        closed, the cube whose centre is at the grasp point (within 1 mm)."""
+        if self.grip <= 0.5:
+            return -1
+        d = np.linalg.norm(self.block_pos - self.gripper_pos, axis=-1)
+        return int(d.argmin()) if d.min() < 1e-3 else -1
 
 
 def clear_blocks(block_pos: np.ndarray) -> np.ndarray:
@@ -215,6 +230,15 @@ def straight_stroke(start: np.ndarray, goal: np.ndarray, n: int = 30) -> np.ndar
     s = tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
     a, b = np.asarray(start, np.float64), np.asarray(goal, np.float64)
     return (a + (b - a) * s).astype(np.float32)
+
+
+def reach_stacks(block_pos: np.ndarray, held: int, goal: np.ndarray) -> np.ndarray:
+    """The cubes a reach to ``goal`` must travel over, for :func:`reach_stroke`'s travel height:
+    those standing (the held cube, ``held`` >= 0, left out), and the goal itself (a place puts the
+    held cube there, so the stack it tops grows by one)."""
+    p = np.asarray(block_pos, np.float64)
+    standing = np.delete(p, held, axis=0) if held >= 0 else p
+    return np.vstack([standing, np.asarray(goal, np.float64)[None]])
 
 
 def reach_stroke(start: np.ndarray, goal: np.ndarray, block_pos: np.ndarray) -> np.ndarray:
@@ -329,6 +353,77 @@ def trial_states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return qpos.astype(np.float32), np.zeros(n, np.float32)
 
 
+def place_states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``n`` scene states of a place, ``(qpos (n, 31), held (n,))``: a random layout after 0-2 of
+    the scripted planner's moves, then the next move's pick up to the end of its lift -- the
+    gripper at the travel height above where the cube was, closed on it (the cube's centre at
+    the grasp point, level), the other cubes where they are.
+    """
+    import jax
+
+    from envs.block_stacking.planner import MOVE_SEGMENTS, MOVE_STEPS, plan_episodes
+
+    plan = plan_episodes(jax.random.key(seed), n, 3)
+    moves = np.random.default_rng([seed, 3]).integers(0, 3, n)
+    idx = np.arange(n)
+    pos = np.asarray(plan["block_pos"])[idx, moves].copy()                     # (n, 4, 3) before the move
+    held = np.asarray(plan["src"])[idx, moves]
+    lift_end = sum(k for _, k, _ in MOVE_SEGMENTS[0:5]) - 1                    # last step of "lift"
+    grip_xyz = np.asarray(plan["actions"])[idx, moves * MOVE_STEPS + lift_end, :3]
+    pos[idx, held] = grip_xyz
+    quat = np.broadcast_to(np.array([1.0, 0.0, 0.0, 0.0]), (n, NUM_BLOCKS, 4))
+    qpos = np.concatenate([grip_xyz, np.concatenate([pos, quat], -1).reshape(n, -1)], axis=1)
+    return qpos.astype(np.float32), held.astype(np.int64)
+
+
+def synthesize_place_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = None) -> list[Trial]:
+    """``n`` place trials from the synthetic user: the gripper holds a cube (:func:`place_states`)
+    and the user wants it put on top of another clear cube.
+
+    As :func:`synthesize_trials`, with the release in place of the grasp: with ``samples_fn``
+    the user prefers a cube at most :data:`MISS_SHARE` of the unconditional samples put the held
+    cube on (:func:`envs.block_stacking.metrics.placed_on`), and draws a hand's stroke
+    (:func:`draw_stroke`, through another cube with probability :data:`P_CUT`) from the gripper
+    to the place point, one cube height above that cube's centre.
+    """
+    from envs.block_stacking.metrics import placed_on
+
+    qpos, held = place_states(n, seed)
+    rng = np.random.default_rng([seed, 4])
+    out = []
+    for q, h in zip(qpos, held):
+        blocks = q[3:3 + 7 * NUM_BLOCKS].reshape(NUM_BLOCKS, 7)[:, :3]
+        rest = np.delete(blocks, h, axis=0)
+        clear = np.array([k for k in np.flatnonzero(clear_blocks(blocks)) if k != h and _clear_of(k, blocks, h)])
+        if samples_fn is None:
+            dest, choice = int(rng.choice(clear)), "uniform_clear"
+        else:
+            on = placed_on(np.asarray(samples_fn(q, 1.0)), blocks, h)
+            share = np.array([(on == k).mean() for k in clear])
+            missed = clear[share <= MISS_SHARE]
+            pool = missed if missed.size else clear[share == share.min()]
+            dest, choice = int(rng.choice(pool)), "missed_by_samples"
+        goal = blocks[dest] + np.array([0.0, 0.0, 2 * CUBE_HALF], np.float32)
+        through = None
+        if rng.uniform() < P_CUT and len(rest) > 1:
+            mid = (q[0:3] + goal) / 2
+            others = [k for k in range(NUM_BLOCKS) if k not in (h, dest)]
+            through = blocks[min(others, key=lambda k: np.linalg.norm(blocks[k] - mid))]
+        sketch = draw_stroke(rng, q[0:3], goal, through)
+        cut_blocks = blocks.copy()
+        cut_blocks[h] = np.inf                                                    # the held cube moves with the stroke
+        out.append(Trial(qpos=q, grip=1.0, sketch=sketch, intended_block=dest, target=goal.astype(np.float32),
+                         placement=goal.astype(np.float32), choice=choice,
+                         cuts=sketch_cuts(sketch, cut_blocks, dest)))
+    return out
+
+
+def _clear_of(k: int, blocks: np.ndarray, held: int) -> bool:
+    """Whether cube ``k`` has nothing on top once the held cube is lifted off the table."""
+    others = np.delete(np.arange(NUM_BLOCKS), held)
+    return bool(clear_blocks(blocks[others])[list(others).index(k)])
+
+
 def synthesize_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = None) -> list[Trial]:
     """``n`` pick trials from the synthetic user (see the module docstring).
 
@@ -406,7 +501,7 @@ def load_trials(path=DEFAULT_PATH) -> list[Trial]:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m envs.block_stacking.trials",
-                                 description="Synthetic block-stacking pick trials (no policy needed).")
+                                 description="Synthetic block-stacking pick (or place) trials.")
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=DEFAULT_PATH)
@@ -414,6 +509,8 @@ def main(argv=None) -> None:
                     help="shipped name or folder of a policy whose unconditional samples the user sees first "
                          "(default: none, the intended cube is uniform among the clear ones)")
     ap.add_argument("--batch", type=int, default=32, help="unconditional samples the user sees")
+    ap.add_argument("--place", action="store_true",
+                    help="place trials (the gripper holds a cube; the user wants it put on another) instead of picks")
     args = ap.parse_args(argv)
     samples_fn = None
     if args.policy is not None:
@@ -421,7 +518,7 @@ def main(argv=None) -> None:
         from envs.block_stacking.stacking import SCENE
 
         samples_fn = SCENE.samples_fn(itps_jax.load_pretrained(args.policy), args.batch, args.seed)
-    trials = synthesize_trials(args.n, args.seed, samples_fn)
+    trials = (synthesize_place_trials if args.place else synthesize_trials)(args.n, args.seed, samples_fn)
     save_trials(args.out, trials)
     print(f"{len(trials)} trials -> {args.out} ({sum(t.cuts for t in trials)} strokes cut through a cube)")
 
