@@ -23,15 +23,16 @@ those trials are not public. :func:`synthesize_trials` stands in for the user:
 Trials are JSON lines, one object each: ``qpos`` (31,) the scene configuration
 (:mod:`envs.block_stacking.scene`), ``grip`` the gripper's last command, ``sketch`` (L, 3),
 ``intended_block`` (0-3, :data:`envs.block_stacking.BLOCK_NAMES`), ``target`` (3,) its grasp
-point, ``placement`` (3,) or ``null`` where the cube should go (``null``: a pick trial, which is
-what is shipped), ``choice`` and ``cuts``. ``envs/block_stacking/data/trials.jsonl`` holds 100
-pick trials drawn without a policy::
+point, ``placement`` (3,) or ``null`` where the cube should go (``null``: a pick trial),
+``choice`` and ``cuts``. Trials drawn without a policy (the intended cube uniform among the
+clear ones)::
 
-    python -m envs.block_stacking.trials --n 100 --seed 0 --out envs/block_stacking/data/trials.jsonl
+    python -m envs.block_stacking.trials --n 100 --seed 0 --out trials_uniform.jsonl
 
-and, once a policy is trained, trials whose user first sees its 32 unconditional samples::
+and trials whose user first sees a policy's 32 unconditional samples, as the shipped
+``envs/block_stacking/data/trials.jsonl`` (100 pick trials, against the shipped DP)::
 
-    python -m envs.block_stacking.trials --n 100 --seed 0 --policy block_stacking_dp --out trials_dp.jsonl
+    python -m envs.block_stacking.trials --n 100 --seed 0 --policy block_stacking_dp --out envs/block_stacking/data/trials.jsonl
 
 ``--place`` draws place trials instead (:func:`synthesize_place_trials`: the gripper holds a cube,
 the user wants it put on another; ``envs/block_stacking/data/place_trials.jsonl`` holds 100).
