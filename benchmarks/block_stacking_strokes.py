@@ -56,8 +56,8 @@ from benchmarks import sweep
 from benchmarks.runner import CI_COMPILER_OPTIONS, Program, device_info, load_policies, tiny_policies, write_text
 from benchmarks.stats import paired_difference, wilson_interval
 from envs.block_stacking.stacking import SCENE
-from envs.block_stacking.trials import (Trial, draw_reach_stroke, lift_as_reach, lift_linear, pinned_stroke, reach_stacks,
-                                       reach_stroke, straight_stroke)
+from envs.block_stacking.trials import (Trial, draw_reach_stroke, lift_as_reach, lift_linear, pinned_stroke,
+                                       reach_stacks, reach_stroke, straight_stroke)
 
 __all__ = ["STROKES", "batch_measures", "main", "restroke", "without_clip"]
 

@@ -25,8 +25,9 @@ on top of another cube) reads the same way with the release in place of the gras
 goes for the cube it puts the held one on (:func:`placed_on`: under the point where it first
 commands an open, the cube whose top is nearest in ``z``), and succeeds (:func:`place_success`)
 when, after execution, the gripper holds nothing, the cube it held rests on top of that cube
-(:func:`envs.block_stacking.success.on_top`), and every other cube is undisturbed and upright. The metric functions are pure
-numpy over executed outcomes, so they are tested on hand-made arrays.
+(:func:`envs.block_stacking.success.on_top`), and every other cube is undisturbed and upright.
+The metric functions are pure numpy over executed outcomes, so they are tested on hand-made
+arrays.
 
 Example:
     >>> outcome_rates(np.array([True, True, False, False]), np.array([True, False, True, False]))["as"]

@@ -10,9 +10,10 @@ pick-and-place policy steered by 3-D sketches toward the cube the user wants pic
   (:func:`envs.block_stacking.scene.policy_inputs`).
 * Trials and the synthetic user: :mod:`envs.block_stacking.trials` (pick trials, shipped as
   the default; place trials, ``--trials envs/block_stacking/data/place_trials.jsonl``, where the
-  gripper starts holding a cube); metrics: :mod:`envs.block_stacking.metrics`. A method's executed sample (the one closest to the sketch)
-  is run through C MuJoCo (:func:`envs.tabletop.rollout_actions_c`) from the trial's state, so CS
-  is a physical outcome; collisions are MJX's (:func:`envs.block_stacking.plan_collision`).
+  gripper starts holding a cube); metrics: :mod:`envs.block_stacking.metrics`. A method's
+  executed sample (the one closest to the sketch) is run through C MuJoCo
+  (:func:`envs.tabletop.rollout_actions_c`) from the trial's state, so CS is a physical
+  outcome; collisions are MJX's (:func:`envs.block_stacking.plan_collision`).
 
 Example:
     >>> from envs.scene import load_scene

@@ -421,7 +421,8 @@ def main(argv=None) -> None:
                    "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
         "towers": _json_ready(out),
     }
-    path = Path(args.out) / (f"tower_{args.method}.json" if args.stroke == "hand" else f"tower_{args.method}_{args.stroke}.json")
+    name = f"tower_{args.method}.json" if args.stroke == "hand" else f"tower_{args.method}_{args.stroke}.json"
+    path = Path(args.out) / name
     atomic_write_bytes(path, (json.dumps(summary, indent=1) + "\n").encode())
     r = out["rates"]
     print(f"{args.method}: {int(out['tower_standing'].sum())} of {args.n} towers stand in order "

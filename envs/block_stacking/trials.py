@@ -57,9 +57,11 @@ from envs.block_stacking.metrics import targeted_block
 from envs.block_stacking.scene import CUBE_HALF, NUM_BLOCKS
 from itps_jax.checkpoints import atomic_write_bytes
 
-__all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "Trial", "clear_blocks", "cube_under", "draw_reach_stroke",
-           "draw_stroke", "lift_as_reach", "lift_linear", "load_trials", "pinned_stroke", "place_states", "reach_stacks", "reach_stroke",
-           "save_trials", "synthesize_place_trials", "sketch_cuts", "straight_stroke", "synthesize_trials", "trial_states"]
+__all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "clear_blocks", "cube_under",
+           "draw_reach_stroke", "draw_stroke", "lift_as_reach", "lift_linear", "load_trials",
+           "pinned_stroke", "place_states", "reach_stacks", "reach_stroke", "save_trials",
+           "sketch_cuts", "straight_stroke", "synthesize_place_trials", "synthesize_trials",
+           "Trial", "trial_states"]
 
 #: The shipped trials.
 DEFAULT_PATH = Path(__file__).parent / "data" / "trials.jsonl"
