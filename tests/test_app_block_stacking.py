@@ -214,7 +214,8 @@ def test_recorded_strokes_are_saved_as_benchmark_trials_and_read_back_in_their_l
     # one control step along the path).
     top, (a, b) = np.asarray(back[1]["sketch"]), np.asarray(recorded[1]["sketch"])
     np.testing.assert_allclose(top[-1], b, atol=1e-5)
-    np.testing.assert_allclose(np.cross(top - a, b - a), 0.0, atol=1e-6)
+    d, ab = top - a, b - a
+    np.testing.assert_allclose(d[:, 0] * ab[1] - d[:, 1] * ab[0], 0.0, atol=1e-6)   # on the drawn line
     np.testing.assert_allclose(lift_stroke(top, back[1]["start"][2], t1.block_pos), saved[1].sketch, atol=1e-3)
     # A stroke ending on the bare table names no cube to pick.
     bare = [{**recorded[0], "sketch": [[0.0, 0.0], [0.2, -0.2]]}]
