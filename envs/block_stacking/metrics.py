@@ -40,6 +40,7 @@ import numpy as np
 
 from envs.block_stacking.planner import MOVE_SEGMENTS
 from envs.block_stacking.scene import CUBE_HALF
+from envs.block_stacking.success import on_top
 from itps_jax.objectives import mean_l2, sketch_targets
 
 __all__ = [
@@ -136,12 +137,20 @@ def placed_on(samples: np.ndarray, block_pos: np.ndarray, held: np.ndarray) -> n
         block_pos: ``(..., K, 3)`` cube centres (one layout per leading index).
         held: ``(...)`` int, the held cube (never a destination).
     """
-    point = release_point(samples)
+    return _cube_at(release_point(samples), block_pos, 2 * CUBE_HALF, held)
+
+
+def _cube_at(point: np.ndarray, block_pos: np.ndarray, z_offset: float = 0.0, exclude=None) -> np.ndarray:
+    """The cube "at" each point ``(..., B, 3)``: among the cubes (but ``exclude``, ``(...)`` int)
+    whose centre lies within TARGET_RADIUS of it in ``x, y``, the one whose centre raised by
+    ``z_offset`` is nearest in ``z``; -1 for none. ``(..., B)`` int."""
     blocks = np.asarray(block_pos, np.float64)[..., None, :, :]            # (..., 1, K, 3)
     dxy = np.linalg.norm(point[..., None, :2] - blocks[..., :2], axis=-1)   # (..., B, K)
-    dz = np.abs(point[..., None, 2] - (blocks[..., 2] + 2 * CUBE_HALF))
-    not_held = np.arange(blocks.shape[-2]) != np.asarray(held)[..., None, None]
-    score = np.where((dxy <= TARGET_RADIUS) & not_held, dz, np.inf)
+    dz = np.abs(point[..., None, 2] - (blocks[..., 2] + z_offset))
+    near = dxy <= TARGET_RADIUS
+    if exclude is not None:
+        near &= np.arange(blocks.shape[-2]) != np.asarray(exclude)[..., None, None]
+    score = np.where(near, dz, np.inf)
     return np.where(np.isfinite(score).any(-1), score.argmin(-1), -1)
 
 
@@ -152,12 +161,7 @@ def targeted_block(samples: np.ndarray, block_pos: np.ndarray) -> np.ndarray:
         samples: ``(..., B, T, 4)`` actions (xyz target, grip > 0.5 closes).
         block_pos: ``(..., K, 3)`` cube centres (one layout per leading index).
     """
-    point = close_point(samples)
-    blocks = np.asarray(block_pos, np.float64)[..., None, :, :]            # (..., 1, K, 3)
-    dxy = np.linalg.norm(point[..., None, :2] - blocks[..., :2], axis=-1)   # (..., B, K)
-    dz = np.abs(point[..., None, 2] - blocks[..., 2])
-    score = np.where(dxy <= TARGET_RADIUS, dz, np.inf)
-    return np.where(np.isfinite(score).any(-1), score.argmin(-1), -1)
+    return _cube_at(close_point(samples), block_pos)
 
 
 def aligned(chosen_target: np.ndarray, intended: np.ndarray) -> np.ndarray:
@@ -207,8 +211,6 @@ def place_success(start_qpos: np.ndarray, end_qpos: np.ndarray, held_end: np.nda
         onto: ``(N,)`` the cube the executed sample put it on (:func:`placed_on`; -1 fails).
         num_blocks: cubes in the scene.
     """
-    from envs.block_stacking.success import on_top
-
     start, end = _free(start_qpos, num_blocks), _free(end_qpos, num_blocks)
     moved, onto, held_end = np.asarray(moved), np.asarray(onto), np.asarray(held_end)
     idx = np.arange(len(end))
