@@ -244,6 +244,13 @@ def reach_stacks(block_pos: np.ndarray, held: int, goal: np.ndarray) -> np.ndarr
     return np.vstack([standing, np.asarray(goal, np.float64)[None]])
 
 
+def _travel_over(block_pos: np.ndarray) -> float:
+    """The planner's travel height over the tallest of these cubes' stacks (their centres, (K, 3))."""
+    from envs.block_stacking.planner import travel_height
+
+    return float(travel_height(float(np.max(np.asarray(block_pos)[:, 2])) + CUBE_HALF))
+
+
 def reach_stroke(start: np.ndarray, goal: np.ndarray, block_pos: np.ndarray) -> np.ndarray:
     """The demonstrated reach as a stroke: the scripted planner's first three segments of a move
     (:data:`envs.block_stacking.planner.MOVE_SEGMENTS`: over to above ``goal`` at the travel
@@ -259,11 +266,11 @@ def reach_stroke(start: np.ndarray, goal: np.ndarray, block_pos: np.ndarray) -> 
         goal: ``(3,)`` the grasp point (the cube's centre).
         block_pos: ``(K, 3)`` the cubes' centres (for the tallest stack's top).
     """
-    from envs.block_stacking.planner import MOVE_SEGMENTS, minimum_jerk, travel_height
+    from envs.block_stacking.planner import MOVE_SEGMENTS, minimum_jerk
 
     a, b = np.asarray(start, np.float64), np.asarray(goal, np.float64)
     above = b.copy()
-    above[2] = travel_height(float(np.max(np.asarray(block_pos)[:, 2])) + CUBE_HALF)
+    above[2] = _travel_over(block_pos)
     ends = ((a, above), (above, b), (b, b))
     parts = [p + (q - p) * np.asarray(minimum_jerk(n), np.float64)[:, None]
              for (p, q), (_, n, _) in zip(ends, MOVE_SEGMENTS[0:3])]
@@ -320,11 +327,11 @@ def lift_as_reach(points: np.ndarray, gripper_z: float, block_pos: np.ndarray) -
 
     A straight path from the gripper to a cube gives :func:`reach_stroke` exactly.
     """
-    from envs.block_stacking.planner import MOVE_SEGMENTS, minimum_jerk, travel_height
+    from envs.block_stacking.planner import MOVE_SEGMENTS, minimum_jerk
 
     p = np.asarray(points, np.float64)
     (_, n_over, _), (_, n_down, _), (_, n_settle, _) = MOVE_SEGMENTS[0:3]
-    travel = travel_height(float(np.max(np.asarray(block_pos)[:, 2])) + CUBE_HALF)
+    travel = _travel_over(block_pos)
     z_end = _grasp_height(p[-1], block_pos)
     s = _arc_fraction(p)
     u = np.asarray(minimum_jerk(n_over), np.float64)
@@ -396,8 +403,8 @@ def synthesize_place_trials(n: int, seed: int = 0, samples_fn: Optional[Callable
     out = []
     for q, h in zip(qpos, held):
         blocks = q[3:3 + 7 * NUM_BLOCKS].reshape(NUM_BLOCKS, 7)[:, :3]
-        rest = np.delete(blocks, h, axis=0)
-        clear = np.array([k for k in np.flatnonzero(clear_blocks(blocks)) if k != h and _clear_of(k, blocks, h)])
+        # Clear with the held cube where it is, over the cube it came off: that one is not offered.
+        clear = np.array([k for k in np.flatnonzero(clear_blocks(blocks)) if k != h])
         if samples_fn is None:
             dest, choice = int(rng.choice(clear)), "uniform_clear"
         else:
@@ -408,7 +415,7 @@ def synthesize_place_trials(n: int, seed: int = 0, samples_fn: Optional[Callable
             dest, choice = int(rng.choice(pool)), "missed_by_samples"
         goal = blocks[dest] + np.array([0.0, 0.0, 2 * CUBE_HALF], np.float32)
         through = None
-        if rng.uniform() < P_CUT and len(rest) > 1:
+        if rng.uniform() < P_CUT:
             mid = (q[0:3] + goal) / 2
             others = [k for k in range(NUM_BLOCKS) if k not in (h, dest)]
             through = blocks[min(others, key=lambda k: np.linalg.norm(blocks[k] - mid))]
@@ -419,12 +426,6 @@ def synthesize_place_trials(n: int, seed: int = 0, samples_fn: Optional[Callable
                          placement=goal.astype(np.float32), choice=choice,
                          cuts=sketch_cuts(sketch, cut_blocks, dest)))
     return out
-
-
-def _clear_of(k: int, blocks: np.ndarray, held: int) -> bool:
-    """Whether cube ``k`` has nothing on top once the held cube is lifted off the table."""
-    others = np.delete(np.arange(NUM_BLOCKS), held)
-    return bool(clear_blocks(blocks[others])[list(others).index(k)])
 
 
 def synthesize_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = None) -> list[Trial]:
