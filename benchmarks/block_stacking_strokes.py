@@ -179,16 +179,19 @@ def main(argv=None) -> dict:
     trials = SCENE.load_trials(args.trials)[:args.n_trials]
     intended = np.array([t.intended_block for t in trials])
     options = CI_COMPILER_OPTIONS if args.tiny else None
-    results, betas = {}, {}
+    results, betas, programs = {}, {}, {}
     for kind in kinds:
         stroked = restroke(trials, kind, args.seed)
-        programs, per_by_m = {}, {}
+        per_by_m, on_kind = {}, set()
         for suffix, pol in variants:
             for m in methods:
                 base, name = sweep.base_method(SCENE, m), m + suffix
-                if (base, suffix) not in programs:
+                if (base, suffix) not in programs:   # one compiled program per method and clip, for every kind
                     programs[base, suffix] = Program(SCENE, pol, base, stroked, args.batch, args.steps, args.seed,
                                                      chunk=args.chunk, compiler_options=options)
+                elif (base, suffix) not in on_kind:
+                    programs[base, suffix].retarget(stroked)
+                on_kind.add((base, suffix))
                 prog = programs[base, suffix]
                 _, beta = sweep.resolve_method(SCENE, m, prog.n_visit)
                 betas[m] = beta if np.isscalar(beta) else [float(b) for b in np.ravel(beta)]

@@ -190,9 +190,22 @@ class Program:
         t, r = self._by_trial, self._repl
         self._fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None)),
                            in_shardings=(r, t, t, t, r), out_shardings=t)
+        self._scene = scene
         self.inter, self.obs = trial_inputs(scene, policy, trials, method)
         self.keys = jax.random.split(jax.random.key(seed), self.n)
         self.executables, self.compile_s = {}, {}
+
+    def retarget(self, trials: Sequence) -> None:
+        """Puts another set of as many trials (the same trials with other interactions, say) in
+        place of the program's, keeping its compiled executables and per-trial keys: a call then
+        gives what a new Program on ``trials`` would, without compiling again.
+
+        Raises:
+          ValueError: for a different number of trials.
+        """
+        if len(trials) != self.n:
+            raise ValueError(f"retarget needs {self.n} trials, got {len(trials)}")
+        self.inter, self.obs = trial_inputs(self._scene, self.policy, trials, self.method)
 
     def guide_ratios(self, beta) -> np.ndarray:
         """β as the program takes it: ``(S,)`` float32 from a scalar (repeated) or an ``(S,)`` schedule.

@@ -101,6 +101,21 @@ def test_program_beta_schedule_changes_the_samples_and_checks_its_length(gd_prog
         prog([1.0, 2.0, 3.0])
 
 
+def test_program_retargeted_to_other_trials_gives_a_new_programs_samples_without_compiling(dp_policy):
+    scene = load_scene("maze2d")
+    trials = scene.load_trials()
+    make = lambda ts: runner.Program(scene, dp_policy, "gd", ts, batch_size=2, num_inference_steps=4, seed=3,  # noqa: E731
+                                     compiler_options=runner.CI_COMPILER_OPTIONS)
+    prog = make(trials[:2])
+    first = prog(20.0)["actions"]
+    prog.retarget(trials[2:4])
+    moved = prog(20.0)["actions"]
+    assert len(prog.executables) == 1 and not np.allclose(moved, first)
+    np.testing.assert_array_equal(moved, make(trials[2:4])(20.0)["actions"])
+    with pytest.raises(ValueError, match="retarget needs 2 trials"):
+        prog.retarget(trials[:3])
+
+
 # --- intervals and paired findings -----------------------------------------------------------
 
 def test_wilson_interval_hand_computed():
