@@ -120,10 +120,13 @@ class Steerer:
     def _unconditional_actions(self, req: SteerRequest) -> np.ndarray:
         key = self._unconditional_key(req)
         if key not in self._unconditional:
-            self._unconditional[key] = self._run("rs", req, None)[0]
-            while len(self._unconditional) > _MAX_UNCONDITIONAL:
-                self._unconditional.popitem(last=False)
+            self._remember_unconditional(req, self._run("rs", req, None)[0])
         return self._unconditional[key]
+
+    def _remember_unconditional(self, req: SteerRequest, actions: np.ndarray) -> None:
+        self._unconditional[self._unconditional_key(req)] = actions
+        while len(self._unconditional) > _MAX_UNCONDITIONAL:
+            self._unconditional.popitem(last=False)
 
     def _summary(self, scene, actions, kind, points) -> dict:
         s = scene.score(actions, kind, points)
@@ -147,8 +150,8 @@ class Steerer:
         results = {}
         for m in req.methods:
             actions, latency_ms, compile_s, beta = self._run(m, req, zs[m])
-            if m == "rs" and req.kind == "none":
-                self._unconditional[self._unconditional_key(req)] = actions
+            if m == "rs":   # RS ignores the interaction: its batch is the unconditional one
+                self._remember_unconditional(req, actions)
             results[m] = {"actions": _lists(actions), "latency_ms": latency_ms, "compile_s": compile_s,
                           "guide_ratio": beta if m in PAPER_BETA else None,
                           "mcmc_steps": req.mcmc_steps if m == "ss" else None,
