@@ -57,7 +57,7 @@ from benchmarks.runner import CI_COMPILER_OPTIONS, Program, device_info, load_po
 from benchmarks.stats import paired_difference, wilson_interval
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.trials import (Trial, draw_reach_stroke, lift_as_reach, lift_linear, pinned_stroke,
-                                       reach_stacks, reach_stroke, straight_stroke)
+                                       reach_stacks, reach_stroke, sketch_cuts, straight_stroke)
 
 __all__ = ["STROKES", "batch_measures", "main", "restroke", "without_clip"]
 
@@ -86,8 +86,6 @@ def restroke(trials, kind: str, seed: int = 0) -> list[Trial]:
     Raises:
       ValueError: for an unknown kind.
     """
-    from envs.block_stacking.trials import sketch_cuts
-
     if kind not in STROKES:
         raise ValueError(f"unknown stroke kind {kind!r}; expected one of {sorted(STROKES)}")
     if kind.startswith("lift_") and any(t.placement is not None for t in trials):
