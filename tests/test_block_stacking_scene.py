@@ -11,7 +11,7 @@ import pytest
 
 from envs.block_stacking import metrics
 from envs.block_stacking.planner import minimum_jerk
-from envs.block_stacking.trials import (Trial, clear_blocks, load_trials, save_trials, sketch_cuts,
+from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, load_trials, save_trials, sketch_cuts,
                                         synthesize_trials)
 from envs.scene import SCENES, Scene, load_scene
 
@@ -261,6 +261,28 @@ def test_op_observation_moves_the_gripper_and_keeps_the_trials_cubes(scene, tria
         np.testing.assert_allclose(out["observation.environment_state"], obs["observation.environment_state"], atol=1e-6)
     with pytest.raises(ValueError, match="needs the cubes"):
         scene.op_obs_fn(_Pol())(states)
+
+
+@pytest.mark.parametrize("pol", [_Pol(), _Pol28()])
+def test_op_observation_carries_a_held_cube_with_the_gripper(scene, pol):
+    place = scene.load_trials(DEFAULT_PATH.parent / "place_trials.jsonl")[0]
+    assert place.held >= 0 and place.grip > 0.5
+    obs = scene.observation(place, pol)
+    to = np.array([0.08, -0.1, 0.2], np.float32)
+    states = jnp.asarray([[0.0, 0.0, 0.3, 1.0], [*to, 1.0]])
+    for fn, args in ((scene.op_obs_fn(pol), (states, obs)), (scene.op_obs_fn(pol, trial=place), (states,))):
+        env = np.asarray(fn(*args)["observation.environment_state"])
+        before = np.asarray(obs["observation.environment_state"][-1])
+        centres, was = env[:, :12].reshape(2, 4, 3), before[:12].reshape(4, 3)
+        np.testing.assert_allclose(centres[:, place.held], np.tile(to, (2, 1)), atol=1e-6)
+        others = np.arange(4) != place.held
+        np.testing.assert_allclose(centres[:, others], np.broadcast_to(was[others], (2, 3, 3)), atol=1e-6)
+        np.testing.assert_allclose(env[:, 12:], np.broadcast_to(before[12:], env[:, 12:].shape), atol=1e-6)
+    # The same state with the grip open holds nothing: every cube stays.
+    opened = {k: np.array(v) for k, v in obs.items()}
+    opened["observation.state"][:, 3] = 0.0
+    env = np.asarray(scene.op_obs_fn(pol)(states, opened)["observation.environment_state"])
+    np.testing.assert_allclose(env, np.broadcast_to(before, env.shape), atol=1e-6)
 
 
 # --- physics: scripted picks executed in C MuJoCo, scored end to end ---------------------------

@@ -39,7 +39,7 @@ from envs.block_stacking.scene import (CUBE_CENTRE_DIMS, ENV_KEY, STATE_KEY, blo
                                        observation_vector, policy_env_dim, policy_inputs, put_model)
 from envs.block_stacking.trials import DEFAULT_PATH, Trial, load_trials, synthesize_trials
 from envs.scene import Variant
-from envs.tabletop import rollout_actions_c
+from envs.tabletop import GRASP_TOL_XY, GRASP_TOL_Z, rollout_actions_c
 
 __all__ = ["BlockStacking", "SCENE", "STATE_KEY", "ENV_KEY"]
 
@@ -192,7 +192,12 @@ class BlockStacking:
 
     def op_obs_fn(self, policy, trial: Optional[Trial] = None):
         """OP's observation after a correction: the gripper moved to the correction's last xyz
-        (its grip unchanged), the cubes where the observation before the correction had them.
+        (its grip unchanged), the cubes where the observation before the correction had them,
+        except a cube the closed gripper holds, which moves with it.
+
+        The held cube is read from the observation (:func:`_held_in_observation`): with the grip
+        closed, the cube whose centre lies at the grasp point within the grasp tolerance (the
+        grasp weld holds a held cube there, :mod:`envs.tabletop.grasp`).
 
         Returns ``obs_fn(states (n_obs, 4), obs=None) -> {key: (n_obs, dim)}``, traced, closing
         over nothing traced; ``itps_jax.steer`` passes each sample's observation as ``obs``.
@@ -214,14 +219,15 @@ class BlockStacking:
             else:
                 raise ValueError("block stacking's OP observation needs the cubes: call obs_fn(states, obs) "
                                  "or build it with op_obs_fn(policy, trial=...)")
-            out = {}
-            for k in keys:
-                v = last[k]
-                if k == STATE_KEY:
-                    v = jnp.broadcast_to(v, (n,) + v.shape).at[:, 0:3].set(jnp.broadcast_to(states[-1, 0:3], (n, 3)))
-                else:
-                    v = jnp.broadcast_to(v, (n,) + v.shape)
-                out[k] = v
+            now, to = last[STATE_KEY], states[-1, 0:3]
+            out = {k: jnp.broadcast_to(last[k], (n,) + last[k].shape) for k in keys}
+            out[STATE_KEY] = jnp.broadcast_to(now.at[0:3].set(to), (n,) + now.shape)
+            if ENV_KEY in keys:
+                env = last[ENV_KEY]
+                centres = env[:CUBE_CENTRE_DIMS].reshape(-1, 3)
+                held = _held_in_observation(now, env)
+                centres = centres + jnp.where(held[:, None], to - now[0:3], 0.0)
+                out[ENV_KEY] = jnp.broadcast_to(env.at[:CUBE_CENTRE_DIMS].set(centres.reshape(-1)), (n,) + env.shape)
             return out
 
         return obs_fn
@@ -293,6 +299,25 @@ class BlockStacking:
         if (~ok).any():
             for p in samples[~ok]:
                 ax.plot(*p[:, :3].T, color="0.7", lw=0.5)
+
+
+def _held_in_observation(state, env_state) -> jax.Array:
+    """Which cube a block-stacking observation shows held: ``(NUM_BLOCKS,)`` bool, at most one.
+
+    Args:
+        state: ``(4,)`` the gripper's xyz and grip (``observation.state``).
+        env_state: the cubes' centres first (``observation.environment_state``, 12 or 28 values).
+
+    The grip is closed and the cube's centre lies at the grasp point within the grasp rule's
+    tolerance (:data:`envs.tabletop.GRASP_TOL_XY`, :data:`~envs.tabletop.GRASP_TOL_Z`); of several,
+    the nearest. Traced.
+    """
+    state, env_state = jnp.asarray(state), jnp.asarray(env_state)
+    centres = env_state[:CUBE_CENTRE_DIMS].reshape(-1, 3)
+    off = jnp.abs(centres - state[0:3])
+    near = (off[:, 0] <= GRASP_TOL_XY) & (off[:, 1] <= GRASP_TOL_XY) & (off[:, 2] <= GRASP_TOL_Z)
+    dist = jnp.where(near, jnp.linalg.norm(centres - state[0:3], axis=-1), jnp.inf)
+    return near & (jnp.arange(centres.shape[0]) == jnp.argmin(dist)) & (state[3] > 0.5)
 
 
 def _observation_now(trial: Trial, env_dim: int) -> dict:
