@@ -20,6 +20,11 @@ the shipped trials), the policy draws ``--batch`` unconditional samples (RS, 10 
   :func:`envs.block_stacking.metrics.pick_success`): it succeeds if the gripper then holds the
   cube the sample went for and every other cube stayed where it was, upright. Reported over all
   samples and for the first sample of each state (one unconditional execution per state).
+* **Why executions fail** (:func:`failure_causes`): each sample's outcome is exactly one of
+  success, no cube (it closes on nothing), grasp missed (it goes for a cube but the grasp rule
+  does not engage), another cube held, or a cube disturbed (the right cube held, another moved or
+  tipped); and how far the plan's close point lies from the centre of the cube it goes for,
+  beside the grasp rule's tolerance (:mod:`envs.tabletop.grasp`).
 
 Usage::
 
@@ -46,8 +51,9 @@ from envs.block_stacking import metrics
 from envs.block_stacking.scene import GRIPPER_HOME
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.trials import clear_blocks, synthesize_trials
+from envs.tabletop import GRASP_TOL_XY, GRASP_TOL_Z
 
-__all__ = ["STATE_SEED_OFFSET", "coverage", "layout_reliance", "main"]
+__all__ = ["STATE_SEED_OFFSET", "coverage", "failure_causes", "layout_reliance", "main"]
 
 #: The report's states are drawn with ``seed + STATE_SEED_OFFSET``, apart from the shipped trials (seed 0).
 STATE_SEED_OFFSET = 1000
@@ -71,6 +77,53 @@ def coverage(target: np.ndarray, block_pos: np.ndarray) -> dict[str, np.ndarray]
     hit_clear = np.take_along_axis(clear, np.maximum(target, 0), axis=1)
     return {"distinct": distinct, "clear": clear.sum(1),
             "covered": ((target >= 0) & ~hit_clear).sum(1), "none": (target < 0).sum(1)}
+
+
+def failure_causes(samples: np.ndarray, block_pos: np.ndarray, target: np.ndarray, held: np.ndarray,
+                   success: np.ndarray) -> dict:
+    """What became of each executed sample, and how precisely its plan closes.
+
+    Args:
+        samples: ``(N, B, T, 4)`` actions per state.
+        block_pos: ``(N, K, 3)`` cube centres per state.
+        target: ``(N, B)`` the cube each sample goes for (-1: none).
+        held: ``(N, B)`` the cube held after execution (-1: none).
+        success: ``(N, B)`` :func:`envs.block_stacking.metrics.pick_success`.
+
+    Returns:
+        Shares of all samples that sum to 1: ``success``, ``no_cube``, ``grasp_missed`` (a cube
+        targeted, none held), ``held_other`` and ``disturbed`` (the target held, yet the pick
+        failed). Over the samples that go for a cube, the close point's offset from that cube's
+        centre: median and 90th percentile of the larger horizontal axis (``xy_median_m``,
+        ``xy_p90_m``) and of ``z`` (``z_median_m``, ``z_p90_m``), the share within the grasp
+        tolerance on every axis (``close_within_tol``), and of the missed grasps, the share whose
+        plan closed within it (``missed_within_tol``: lost in execution, not in the plan); these
+        are None when no sample goes for a cube (``missed_within_tol`` when none missed).
+    """
+    target, held, success = (np.asarray(x).reshape(-1) for x in (target, held, success))
+    block_pos = np.asarray(block_pos, np.float64)
+    n, b = np.asarray(samples).shape[:2]
+    aimed = target >= 0
+    missed = aimed & (held < 0)
+    other = aimed & (held >= 0) & (held != target)
+    shares = {"success": success, "no_cube": ~aimed, "grasp_missed": missed, "held_other": other,
+              "disturbed": aimed & (held == target) & ~success}
+    out = {k: float(np.mean(v)) for k, v in shares.items()}
+    point = metrics.close_point(samples).reshape(n * b, 3)
+    cube = np.repeat(block_pos, b, axis=0)[np.arange(n * b), np.maximum(target, 0)]
+    off = np.abs(point - cube)
+    xy, z = off[:, :2].max(-1), off[:, 2]
+    within = (xy <= GRASP_TOL_XY) & (z <= GRASP_TOL_Z)
+    some = bool(aimed.any())
+    out.update({
+        "xy_median_m": float(np.median(xy[aimed])) if some else None,
+        "xy_p90_m": float(np.quantile(xy[aimed], 0.9)) if some else None,
+        "z_median_m": float(np.median(z[aimed])) if some else None,
+        "z_p90_m": float(np.quantile(z[aimed], 0.9)) if some else None,
+        "close_within_tol": float(within[aimed].mean()) if some else None,
+        "missed_within_tol": float(within[missed].mean()) if missed.any() else None,
+    })
+    return out
 
 
 def layout_reliance(samples: np.ndarray, block_pos: np.ndarray) -> dict[str, float] | None:
@@ -167,6 +220,7 @@ def main(argv=None) -> dict:
     success = metrics.pick_success(rep_states, rec["qpos"][:, -1], rec["held"][:, -1],
                                    target.reshape(-1)).reshape(n, b)
     picked = (rec["held"][:, -1] >= 0).reshape(n, b)
+    causes = failure_causes(samples, blocks, target, rec["held"][:, -1].reshape(n, b), success)
     home = np.all(np.abs(states[:, :3] - np.asarray(GRIPPER_HOME, np.float32)) < 1e-6, axis=1)   # (N,)
     t_exec = time.perf_counter()
 
@@ -185,6 +239,7 @@ def main(argv=None) -> dict:
         "success_all_samples": _rate(success),
         "success_first_sample": _rate(success[:, 0]),
         "holds_a_cube": _rate(picked),
+        "failure_causes": causes,
     }
     info = device_info()
     ms = results["multimodal_share"]
@@ -209,6 +264,17 @@ def main(argv=None) -> dict:
         if rel is not None:
             lines.append(f"| Close point to the nearest cube, {label}: own layout / another state's (median, m) | "
                          f"{rel['own_median_m']:.3f} / {rel['other_median_m']:.3f} | - |")
+    c = causes
+    lines += ["", f"Outcomes of every sample: success {c['success']:.3f}, no cube {c['no_cube']:.3f}, "
+              f"grasp missed {c['grasp_missed']:.3f}, another cube held {c['held_other']:.3f}, "
+              f"a cube disturbed {c['disturbed']:.3f}."]
+    if c["xy_median_m"] is not None:
+        missed = "-" if c["missed_within_tol"] is None else f"{c['missed_within_tol']:.3f}"
+        lines.append(f"Close point off the cube's centre (samples going for a cube): horizontal median "
+                     f"{c['xy_median_m'] * 100:.2f} cm, 90% {c['xy_p90_m'] * 100:.2f} cm; vertical median "
+                     f"{c['z_median_m'] * 100:.2f} cm, 90% {c['z_p90_m'] * 100:.2f} cm; within the grasp "
+                     f"tolerance ({GRASP_TOL_XY * 100:.0f} cm, {GRASP_TOL_Z * 100:.0f} cm) {c['close_within_tol']:.3f}; "
+                     f"missed grasps whose plan closed within it {missed}.")
     hist = ", ".join(f"{k}: {v}" for k, v in results["distinct_histogram"].items())
     lines += ["", f"States by distinct cubes their samples go for: {hist}."]
     table = "\n".join(lines) + "\n"

@@ -46,6 +46,29 @@ def test_layout_reliance_tells_reading_the_cubes_from_ignoring_them():
     assert bp.layout_reliance(reads[:1], blocks[:1]) is None
 
 
+def test_failure_causes_split_every_sample_once_and_measure_the_close_offset():
+    blocks = _layout()[None]
+    # Four samples that close (grip 1 from step 3) at: cube 0's centre; 2 cm beside cube 3;
+    # 5 mm above cube 2; nowhere near a cube.
+    points = np.array([blocks[0, 0], blocks[0, 3] + [0.02, 0.0, 0.0], blocks[0, 2] + [0.0, 0.0, 0.005],
+                       [0.3, 0.3, 0.1]])
+    samples = np.zeros((1, 4, 6, 4))
+    samples[..., :3] = points[None, :, None, :]
+    samples[..., 3:, 3] = 1.0
+    target = np.array([[0, 3, 2, -1]])
+    held = np.array([[0, -1, 2, -1]])
+    success = np.array([[True, False, False, False]])      # sample 2 held its cube but moved another
+    c = bp.failure_causes(samples, blocks, target, held, success)
+    assert c["success"] == 0.25 and c["no_cube"] == 0.25 and c["grasp_missed"] == 0.25
+    assert c["disturbed"] == 0.25 and c["held_other"] == 0.0
+    assert abs(sum(c[k] for k in ("success", "no_cube", "grasp_missed", "held_other", "disturbed")) - 1) < 1e-12
+    np.testing.assert_allclose([c["xy_median_m"], c["z_median_m"]], [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(c["xy_p90_m"], 0.016, atol=1e-9)     # of 0, 0.02, 0: the 90th percentile
+    assert abs(c["close_within_tol"] - 2 / 3) < 1e-12 and c["missed_within_tol"] == 0.0
+    none = bp.failure_causes(samples, blocks, np.full((1, 4), -1), np.full((1, 4), -1), np.zeros((1, 4), bool))
+    assert none["no_cube"] == 1.0 and none["xy_median_m"] is None and none["missed_within_tol"] is None
+
+
 def test_report_end_to_end_tiny(tmp_path):
     out = tmp_path / "pol"
     report = bp.main(["--tiny", "--n-states", "3", "--batch", "4", "--out", str(out)])
@@ -65,4 +88,7 @@ def test_report_end_to_end_tiny(tmp_path):
     assert set(r["layout_reliance"]) == {"own_median_m", "other_median_m", "own_within_radius", "other_within_radius"}
     assert json.loads((out / "policy.json").read_text())["results"] == r
     assert "Execution succeeds" in (out / "policy.md").read_text()
+    c = r["failure_causes"]
+    assert abs(sum(c[k] for k in ("success", "no_cube", "grasp_missed", "held_other", "disturbed")) - 1) < 1e-9
+    assert c["success"] == r["success_all_samples"]["rate"]
     assert (out / "samples.png").read_bytes()[:4] == b"\x89PNG"
