@@ -72,7 +72,12 @@ def test_release_metrics_on_hand_made_cases():
     assert not ok(end_with(c3=on_two), held_end=3)                                  # still held
     assert not ok(end_with(c3=on_two + [0.03, 0, 0]))                               # 3 cm off its top
     assert not ok(end_with(c3=on_two, c0=[0.12, 0.0, CUBE_HALF]))                   # knocked another cube
-    assert not ok(end_with(c3=on_two), onto=-1)                                     # released onto nothing
+    assert not ok(end_with(c3=on_two), onto=-1)                # released over the table, ended on a cube
+    bare = np.array([0.0, -0.15, CUBE_HALF])
+    assert ok(end_with(c3=bare), onto=-1)                                           # put on the table
+    assert not ok(end_with(c3=bare + [0, 0, 0.03]), onto=-1)                        # not resting on it
+    assert not ok(end_with(c3=bare, c2=[-0.1, 0.03, CUBE_HALF]), onto=-1)           # knocked another cube
+    assert not ok(end_with(c3=bare), held_end=3, onto=-1)                           # still held
 
 
 def test_a_scripted_place_succeeds_in_the_physics_and_3cm_off_fails(scripted):
@@ -88,6 +93,8 @@ def test_a_scripted_place_succeeds_in_the_physics_and_3cm_off_fails(scripted):
         rec = SCENE.execute(plans, qpos)
         ok = metrics.place_success(qpos, rec["qpos"][:, -1], rec["held"][:, -1], held, np.where(stack, dst, -1))
         assert ok[stack].tolist() == [want] * int(stack.sum()), shift
+        if shift == 0.0:      # the planner's places on the table succeed too
+            assert (~stack).any() and ok[~stack].all()
     # the held cube travels with the gripper in the collision check: the planner's place is clean
     assert not SCENE.collided(acts[:, None], qpos, held).any()
     assert SCENE.collided(acts[:, None], qpos).any()       # left behind, it would be in the gripper's way

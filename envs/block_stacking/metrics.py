@@ -23,9 +23,12 @@ cube is within ``DISTURB_TOL`` of where it started and upright.
 A **place trial** (the gripper starts holding a cube; the user sketches to where it should go,
 on top of another cube) reads the same way with the release in place of the grasp: a sample
 goes for the cube it puts the held one on (:func:`placed_on`: under the point where it first
-commands an open, the cube whose top is nearest in ``z``), and succeeds (:func:`place_success`)
-when, after execution, the gripper holds nothing, the cube it held rests on top of that cube
-(:func:`envs.block_stacking.success.on_top`), and every other cube is undisturbed and upright.
+commands an open, the cube whose top is nearest in ``z``; ``-1``, the table, when no cube is
+under it), and succeeds (:func:`place_success`) when, after execution, the gripper holds
+nothing, the cube it held rests where the sample put it (on top of that cube,
+:func:`envs.block_stacking.success.on_top`, or upright on the table,
+:func:`~envs.block_stacking.success.on_table`: the demonstrations put cubes on both), and every
+other cube is undisturbed and upright.
 The metric functions are pure numpy over executed outcomes, so they are tested on hand-made
 arrays.
 
@@ -40,7 +43,7 @@ import numpy as np
 
 from envs.block_stacking.planner import MOVE_SEGMENTS
 from envs.block_stacking.scene import CUBE_HALF
-from envs.block_stacking.success import on_top
+from envs.block_stacking.success import on_table, on_top
 from itps_jax.objectives import mean_l2, sketch_targets
 
 __all__ = [
@@ -208,16 +211,22 @@ def place_success(start_qpos: np.ndarray, end_qpos: np.ndarray, held_end: np.nda
         start_qpos, end_qpos: ``(N, nq)`` before and after execution.
         held_end: ``(N,)`` the cube held at the end, -1 for none.
         moved: ``(N,)`` the cube held at the start (the one being placed).
-        onto: ``(N,)`` the cube the executed sample put it on (:func:`placed_on`; -1 fails).
+        onto: ``(N,)`` the cube the executed sample put it on (:func:`placed_on`; -1: the table).
         num_blocks: cubes in the scene.
+
+    A place onto a cube succeeds when the placed cube ends on top of it; a place onto the table
+    (``onto == -1``), when it ends upright on the table. Either way the gripper must have let go
+    and every other cube must be undisturbed and upright.
     """
     start, end = _free(start_qpos, num_blocks), _free(end_qpos, num_blocks)
     moved, onto, held_end = np.asarray(moved), np.asarray(onto), np.asarray(held_end)
     idx = np.arange(len(end))
     top, below = end[idx, moved], end[idx, np.maximum(onto, 0)]
     stacked = np.asarray(on_top(top[:, :3], top[:, 3:], below[:, :3], below[:, 3:]), bool)
+    tabled = np.asarray(on_table(top[:, :3], top[:, 3:]), bool)
+    rests = np.where(onto >= 0, (onto != moved) & stacked, tabled)
     others = np.arange(num_blocks)[None] != moved[:, None]
-    return (held_end < 0) & (onto >= 0) & (onto != moved) & stacked & ~_disturbed(start, end, others)
+    return (held_end < 0) & rests & ~_disturbed(start, end, others)
 
 
 def outcome_rates(is_aligned: np.ndarray, success: np.ndarray) -> dict[str, float]:
