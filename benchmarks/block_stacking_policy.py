@@ -51,7 +51,7 @@ from envs.block_stacking import metrics
 from envs.block_stacking.scene import GRIPPER_HOME
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.trials import clear_blocks, synthesize_trials
-from envs.tabletop import GRASP_TOL_XY, GRASP_TOL_Z
+from envs.tabletop import GRASP_TOL_XY, GRASP_TOL_Z, at_grasp_point
 
 __all__ = ["STATE_SEED_OFFSET", "coverage", "failure_causes", "layout_reliance", "main"]
 
@@ -112,17 +112,13 @@ def failure_causes(samples: np.ndarray, block_pos: np.ndarray, target: np.ndarra
     point = metrics.close_point(samples).reshape(n * b, 3)
     cube = np.repeat(block_pos, b, axis=0)[np.arange(n * b), np.maximum(target, 0)]
     off = np.abs(point - cube)
-    xy, z = off[:, :2].max(-1), off[:, 2]
-    within = (xy <= GRASP_TOL_XY) & (z <= GRASP_TOL_Z)
-    some = bool(aimed.any())
-    out.update({
-        "xy_median_m": float(np.median(xy[aimed])) if some else None,
-        "xy_p90_m": float(np.quantile(xy[aimed], 0.9)) if some else None,
-        "z_median_m": float(np.median(z[aimed])) if some else None,
-        "z_p90_m": float(np.quantile(z[aimed], 0.9)) if some else None,
-        "close_within_tol": float(within[aimed].mean()) if some else None,
-        "missed_within_tol": float(within[missed].mean()) if missed.any() else None,
-    })
+    xy, z = off[:, :2].max(-1)[aimed], off[aimed, 2]
+    within = at_grasp_point(point, cube)
+    for name, x in (("xy", xy), ("z", z)):
+        out[f"{name}_median_m"] = float(np.median(x)) if x.size else None
+        out[f"{name}_p90_m"] = float(np.quantile(x, 0.9)) if x.size else None
+    out["close_within_tol"] = float(within[aimed].mean()) if aimed.any() else None
+    out["missed_within_tol"] = float(within[missed].mean()) if missed.any() else None
     return out
 
 

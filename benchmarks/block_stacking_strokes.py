@@ -180,16 +180,15 @@ def main(argv=None) -> dict:
     results, betas, programs = {}, {}, {}
     for kind in kinds:
         stroked = restroke(trials, kind, args.seed)
-        per_by_m, on_kind = {}, set()
+        for prog in programs.values():   # one compiled program per method and clip, for every kind
+            prog.retarget(stroked)
+        per_by_m = {}
         for suffix, pol in variants:
             for m in methods:
                 base, name = sweep.base_method(SCENE, m), m + suffix
-                if (base, suffix) not in programs:   # one compiled program per method and clip, for every kind
+                if (base, suffix) not in programs:
                     programs[base, suffix] = Program(SCENE, pol, base, stroked, args.batch, args.steps, args.seed,
                                                      chunk=args.chunk, compiler_options=options)
-                elif (base, suffix) not in on_kind:
-                    programs[base, suffix].retarget(stroked)
-                on_kind.add((base, suffix))
                 prog = programs[base, suffix]
                 _, beta = sweep.resolve_method(SCENE, m, prog.n_visit)
                 betas[m] = beta if np.isscalar(beta) else [float(b) for b in np.ravel(beta)]

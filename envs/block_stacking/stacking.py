@@ -39,7 +39,7 @@ from envs.block_stacking.scene import (CUBE_CENTRE_DIMS, ENV_KEY, STATE_KEY, blo
                                        observation_vector, policy_env_dim, policy_inputs, put_model)
 from envs.block_stacking.trials import DEFAULT_PATH, Trial, load_trials, synthesize_trials
 from envs.scene import Variant
-from envs.tabletop import GRASP_TOL_XY, GRASP_TOL_Z, rollout_actions_c
+from envs.tabletop import at_grasp_point, nearest_of, rollout_actions_c
 
 __all__ = ["BlockStacking", "SCENE", "STATE_KEY", "ENV_KEY"]
 
@@ -220,15 +220,12 @@ class BlockStacking:
                 raise ValueError("block stacking's OP observation needs the cubes: call obs_fn(states, obs) "
                                  "or build it with op_obs_fn(policy, trial=...)")
             now, to = last[STATE_KEY], states[-1, 0:3]
-            out = {k: jnp.broadcast_to(last[k], (n,) + last[k].shape) for k in keys}
-            out[STATE_KEY] = jnp.broadcast_to(now.at[0:3].set(to), (n,) + now.shape)
+            after = {**{k: last[k] for k in keys}, STATE_KEY: now.at[0:3].set(to)}
             if ENV_KEY in keys:
                 env = last[ENV_KEY]
-                centres = env[:CUBE_CENTRE_DIMS].reshape(-1, 3)
-                held = _held_in_observation(now, env)
-                centres = centres + jnp.where(held[:, None], to - now[0:3], 0.0)
-                out[ENV_KEY] = jnp.broadcast_to(env.at[:CUBE_CENTRE_DIMS].set(centres.reshape(-1)), (n,) + env.shape)
-            return out
+                carried = jnp.where(_held_in_observation(now, env)[:, None], to - now[0:3], 0.0)
+                after[ENV_KEY] = env.at[:CUBE_CENTRE_DIMS].add(carried.reshape(-1))
+            return {k: jnp.broadcast_to(v, (n,) + v.shape) for k, v in after.items()}
 
         return obs_fn
 
@@ -309,15 +306,12 @@ def _held_in_observation(state, env_state) -> jax.Array:
         env_state: the cubes' centres first (``observation.environment_state``, 12 or 28 values).
 
     The grip is closed and the cube's centre lies at the grasp point within the grasp rule's
-    tolerance (:data:`envs.tabletop.GRASP_TOL_XY`, :data:`~envs.tabletop.GRASP_TOL_Z`); of several,
-    the nearest. Traced.
+    tolerance (:func:`envs.tabletop.at_grasp_point`); of several, the nearest
+    (:func:`envs.tabletop.nearest_of`, as the grasp rule chooses). Traced.
     """
     state, env_state = jnp.asarray(state), jnp.asarray(env_state)
     centres = env_state[:CUBE_CENTRE_DIMS].reshape(-1, 3)
-    off = jnp.abs(centres - state[0:3])
-    near = (off[:, 0] <= GRASP_TOL_XY) & (off[:, 1] <= GRASP_TOL_XY) & (off[:, 2] <= GRASP_TOL_Z)
-    dist = jnp.where(near, jnp.linalg.norm(centres - state[0:3], axis=-1), jnp.inf)
-    return near & (jnp.arange(centres.shape[0]) == jnp.argmin(dist)) & (state[3] > 0.5)
+    return nearest_of(state[0:3], centres, at_grasp_point(state[0:3], centres)) & (state[3] > 0.5)
 
 
 def _observation_now(trial: Trial, env_dim: int) -> dict:

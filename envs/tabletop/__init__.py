@@ -51,8 +51,8 @@ from envs.tabletop.c_rollout import rest_state, rollout_actions_c, state_slices 
 from envs.tabletop.closed_loop import LoopState, closed_loop, loop_start, take_scenes  # noqa: E402
 from envs.tabletop.control import control_step, execute, rollout_actions  # noqa: E402
 from envs.tabletop.grasp import (GRASP_TOL_ANGLE, GRASP_TOL_XY, GRASP_TOL_Z,  # noqa: E402
-                                 GraspSpec, apply_grip, graspable, grasp_spec, held_object,
-                                 quat_to_mat)
+                                 GraspSpec, apply_grip, at_grasp_point, graspable, grasp_spec,
+                                 held_object, nearest_of, quat_to_mat)
 from envs.tabletop.gripper import (CUBE_HALF, GRIPPER_BODY, GRIPPER_GEOMS,  # noqa: E402
                                    GRIPPER_JOINTS, KP, KV, gripper_actuators_mjcf,
                                    gripper_body_mjcf, weld_mjcf)
@@ -70,6 +70,7 @@ __all__ = [
     "KV",
     "LoopState",
     "apply_grip",
+    "at_grasp_point",
     "closed_loop",
     "control_step",
     "execute",
@@ -78,6 +79,7 @@ __all__ = [
     "gripper_actuators_mjcf",
     "gripper_body_mjcf",
     "held_object",
+    "nearest_of",
     "loop_start",
     "quat_to_mat",
     "rest_state",

@@ -38,9 +38,11 @@ __all__ = [
     "GRASP_TOL_Z",
     "GraspSpec",
     "apply_grip",
+    "at_grasp_point",
     "graspable",
     "grasp_spec",
     "held_object",
+    "nearest_of",
     "quat_to_mat",
 ]
 
@@ -100,6 +102,21 @@ def quat_to_mat(q: jax.Array) -> jax.Array:
     ], -2)
 
 
+def at_grasp_point(gripper_pos, obj_pos):
+    """Which object centres ``(..., 3)`` lie at the grasp point ``(3,)``: within ``GRASP_TOL_XY``
+    in ``x`` and in ``y`` and within ``GRASP_TOL_Z`` in ``z``. ``(...)`` bool, of the inputs'
+    array kind (NumPy in, NumPy out; traced in, traced out)."""
+    off = abs(obj_pos - gripper_pos)
+    return (off[..., 0] <= GRASP_TOL_XY) & (off[..., 1] <= GRASP_TOL_XY) & (off[..., 2] <= GRASP_TOL_Z)
+
+
+def nearest_of(gripper_pos: jax.Array, obj_pos: jax.Array, ok: jax.Array) -> jax.Array:
+    """Of the objects ``ok`` ``(K,)`` marks, the one whose centre ``(K, 3)`` is nearest the grasp
+    point: ``(K,)`` bool, one True at most (none when nothing is marked). Traced."""
+    dist = jnp.where(ok, jnp.linalg.norm(obj_pos - gripper_pos, axis=-1), jnp.inf)
+    return ok & (jnp.arange(ok.shape[0]) == jnp.argmin(dist))
+
+
 def graspable(gripper_pos: jax.Array, obj_pos: jax.Array, obj_quat: jax.Array) -> jax.Array:
     """Which objects a close command at ``gripper_pos`` (3,) could grasp: (K,) bool.
 
@@ -108,8 +125,7 @@ def graspable(gripper_pos: jax.Array, obj_pos: jax.Array, obj_quat: jax.Array) -
         obj_pos: (K, 3) object centres.
         obj_quat: (K, 4) object orientations ``(w, x, y, z)``.
     """
-    off = jnp.abs(obj_pos - gripper_pos)
-    near = (off[:, 0] <= GRASP_TOL_XY) & (off[:, 1] <= GRASP_TOL_XY) & (off[:, 2] <= GRASP_TOL_Z)
+    near = at_grasp_point(gripper_pos, obj_pos)
     rot = quat_to_mat(obj_quat)                      # columns are the cube's axes in the world
     cos_tol = np.cos(GRASP_TOL_ANGLE)
     # World z and world x each need a cube axis (either sign) within the tolerance.
@@ -142,9 +158,7 @@ def apply_grip(spec: GraspSpec, dx: mjx.Data, grip: jax.Array) -> mjx.Data:
     g = spec.gripper_qpos
     gripper_pos = dx.qpos[g:g + 3]
     obj_pos, obj_quat = _objects(spec, dx.qpos)
-    ok = graspable(gripper_pos, obj_pos, obj_quat)
-    dist = jnp.where(ok, jnp.linalg.norm(obj_pos - gripper_pos, axis=-1), jnp.inf)
-    new = ok.any() & (jnp.arange(len(welds)) == jnp.argmin(dist))
+    new = nearest_of(gripper_pos, obj_pos, graspable(gripper_pos, obj_pos, obj_quat))
     rising = closed & ~was_closed
     active = jnp.where(rising, new, jnp.where(closed, active, False))
     return dx.replace(
