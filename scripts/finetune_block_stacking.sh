@@ -10,7 +10,7 @@
 # INIT must observe what training_arrays gives (the cubes' centres: fold a DP that observes their
 # quaternions first, scripts/fold_block_stacking_inputs.py). Sized for one NVIDIA H100 or H200
 # within a 10-minute limit: about 40 s per 4096 episodes of demonstrations, then STEPS at
-# ~290 steps/s.
+# ~290 steps/s. FT_SEED (default 1) seeds the fine-tune's batches and noise.
 set -euo pipefail
 
 if [ $# -ne 2 ]; then
@@ -39,7 +39,7 @@ make_demos "$OUT" 0          # seed 0, as the first run
 stamp "2/3 fine-tuning from $INIT: $STEPS steps x $BATCH, lr $LR cosine to 0, at most $TRAIN_SECONDS s"
 # shellcheck disable=SC2086  # EXTRA holds extra flags, split on purpose
 timeout $(( TRAIN_SECONDS + 150 )) python -m itps_jax.train --policy dp --scene block_stacking \
-  --data "$OUT/demos.npz" --out "$OUT/run_ft" --overwrite --init-from "$INIT" --seed 1 \
+  --data "$OUT/demos.npz" --out "$OUT/run_ft" --overwrite --init-from "$INIT" --seed ${FT_SEED:-1} \
   --steps "$STEPS" --batch "$BATCH" --lr "$LR" --max-seconds "$TRAIN_SECONDS" --log-every 100 \
   --ckpt-every 10000 --no-progress \
   --down-dims 32,64,128 --step-embed 64 --kernel 5 --n-groups 8 \
