@@ -29,6 +29,7 @@ BATCH=${BATCH:-256}
 EPISODES=${EPISODES:-4096}
 GEN_BATCH=${GEN_BATCH:-4096}
 ENGINE=${ENGINE:-mjx}
+FT_SEED=${FT_SEED:-1}
 EXTRA=${EXTRA:-}
 
 mkdir -p "$OUT"
@@ -39,7 +40,7 @@ make_demos "$OUT" 0          # seed 0, as the first run
 stamp "2/3 fine-tuning from $INIT: $STEPS steps x $BATCH, lr $LR cosine to 0, at most $TRAIN_SECONDS s"
 # shellcheck disable=SC2086  # EXTRA holds extra flags, split on purpose
 timeout $(( TRAIN_SECONDS + 150 )) python -m itps_jax.train --policy dp --scene block_stacking \
-  --data "$OUT/demos.npz" --out "$OUT/run_ft" --overwrite --init-from "$INIT" --seed ${FT_SEED:-1} \
+  --data "$OUT/demos.npz" --out "$OUT/run_ft" --overwrite --init-from "$INIT" --seed "$FT_SEED" \
   --steps "$STEPS" --batch "$BATCH" --lr "$LR" --max-seconds "$TRAIN_SECONDS" --log-every 100 \
   --ckpt-every 10000 --no-progress \
   --down-dims 32,64,128 --step-embed 64 --kernel 5 --n-groups 8 \
