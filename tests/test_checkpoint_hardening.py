@@ -4,9 +4,12 @@ import dataclasses
 import json
 import os
 import shutil
+import stat
 import struct
+import threading
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
@@ -16,6 +19,7 @@ import itps_jax.checkpoints as ckpt
 
 REF = Path(__file__).parent / "data" / "reference"
 LR = Path(__file__).parent / "data" / "lerobot"
+SHIPPED = Path(it.__file__).parent / "weights"
 
 
 def _copy(src: Path, dst: Path) -> Path:
@@ -34,6 +38,11 @@ def _edit_config(folder: Path, **changes):
 
 
 _DELETE = object()
+
+
+def _assert_same_policy(a, b):
+    for x, y in zip(jax.tree_util.tree_leaves((a.params, a.stats)), jax.tree_util.tree_leaves((b.params, b.stats))):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 # --- configs: type and bounds checked at load, the field named ------------------------------
@@ -167,13 +176,31 @@ def test_missing_statistic_is_refused_not_passed_through(tmp_path):
 
 # --- names and paths -------------------------------------------------------------------------
 
-def test_working_directory_folder_does_not_shadow_shipped_policy(tmp_path, monkeypatch):
+def test_bare_name_that_is_also_a_local_folder_is_refused_as_ambiguous(tmp_path, monkeypatch):
+    # Either choice would silently give someone the wrong weights: the shipped policy to whoever
+    # saved "./maze2d_dp", or a stray local folder to whoever asked for the shipped one.
     shutil.copytree(REF / "act_small", tmp_path / "maze2d_dp")
     monkeypatch.chdir(tmp_path)
-    assert isinstance(it.load_pretrained("maze2d_dp"), it.DiffusionPolicy)  # the shipped one
-    # The local folder is one explicit path away.
+    with pytest.raises(ValueError, match=r"'maze2d_dp' is ambiguous.*\./maze2d_dp"):
+        it.load_pretrained("maze2d_dp")
+    # Each is one explicit path away.
     assert isinstance(it.load_pretrained("./maze2d_dp"), it.ACTPolicy)
     assert isinstance(it.load_pretrained(Path("maze2d_dp")), it.ACTPolicy)
+    assert isinstance(it.load_pretrained(SHIPPED / "maze2d_dp"), it.DiffusionPolicy)
+
+
+def test_save_refuses_a_bare_shipped_name(tmp_path, monkeypatch):
+    # save_pretrained(p, "block_stacking_dp") would write ./block_stacking_dp, which the same
+    # string cannot load back: a bare name is a shipped policy.
+    policy = it.load_pretrained(REF / "dp_small")
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ValueError, match=r"'block_stacking_dp' is a shipped policy's name.*\./block_stacking_dp"):
+        it.save_pretrained(policy, "block_stacking_dp")
+    assert not list(tmp_path.iterdir())
+    it.save_pretrained(policy, "./block_stacking_dp")
+    back = it.load_pretrained("./block_stacking_dp")
+    assert back.config == policy.config
+    _assert_same_policy(back, policy)
 
 
 def test_name_cannot_escape_the_weights_folder(tmp_path, monkeypatch):
@@ -264,3 +291,123 @@ def test_non_finite_weights_are_refused_at_load(tmp_path):
     save_file(weights, folder / "model.safetensors", metadata={"format": "pt"})
     with pytest.raises(ValueError, match="NaN or inf"):
         it.load_pretrained(folder)
+
+
+def test_float64_weight_beyond_float32_range_is_refused(tmp_path):
+    # 1e300 is finite as stored (F64) and inf in float32, the dtype the network computes with.
+    folder = _copy(REF / "dp_small", tmp_path / "p")
+    weights = load_file(folder / "model.safetensors")
+    name = "diffusion.unet.final_conv.1.bias"
+    weights[name] = weights[name].astype(np.float64)
+    weights[name][0] = 1e300
+    save_file(weights, folder / "model.safetensors", metadata={"format": "pt"})
+    with pytest.raises(ValueError, match=r"final_conv\.1\.bias.*float32"):
+        it.load_pretrained(folder)
+
+
+# --- files that are not regular files --------------------------------------------------------
+
+def _load_within(folder: Path, seconds: float = 20.0):
+    """Loads ``folder`` in a thread; fails (rather than hangs) if the load blocks."""
+    result = {}
+
+    def target():
+        try:
+            result["policy"] = it.load_pretrained(folder)
+        except BaseException as e:  # noqa: BLE001  (handed to the test thread)
+            result["error"] = e
+
+    t = threading.Thread(target=target, daemon=True)
+    t.start()
+    t.join(seconds)
+    if t.is_alive():
+        for fifo in (f for f in folder.iterdir() if f.is_fifo()):
+            fd = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)  # a writer's EOF frees the blocked reader
+            os.close(fd)
+        t.join(seconds)
+        pytest.fail(f"load_pretrained({folder}) blocked for {seconds} s")
+    if "error" in result:
+        raise result["error"]
+    return result["policy"]
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="named pipes are POSIX")
+@pytest.mark.parametrize("name", [
+    "policy_postprocessor_step_0_unnormalizer_processor.safetensors",  # a state_file: read blocks
+    "policy_preprocessor.json",
+    "itps_jax.json",  # optional, so a pipe there was skipped without a word
+])
+def test_named_pipe_in_folder_is_refused_not_waited_on(tmp_path, name):
+    folder = _copy(LR / "dp_default", tmp_path / "p")
+    (folder / name).unlink(missing_ok=True)
+    os.mkfifo(folder / name)
+    with pytest.raises(ValueError, match=rf"{name}.*not a regular file"):
+        _load_within(folder)
+
+
+# --- all-or-nothing saves --------------------------------------------------------------------
+
+def _other_policy(policy):
+    """``policy`` with every weight and statistic changed, so a mix of the two shows."""
+    bump = lambda x: x * 0.5 + 0.25  # noqa: E731
+    return dataclasses.replace(policy, params=jax.tree_util.tree_map(bump, policy.params),
+                               stats=jax.tree_util.tree_map(bump, policy.stats))
+
+
+@pytest.mark.parametrize("layout", ["lerobot", "fork"])
+def test_interrupted_save_leaves_the_old_checkpoint(tmp_path, monkeypatch, layout):
+    old = it.load_pretrained(REF / "dp_small")
+    dest = tmp_path / "out"
+    it.save_pretrained(old, dest, layout=layout)
+    before = {f.name: f.read_bytes() for f in dest.iterdir()}
+    calls = []
+    write = ckpt.atomic_write_bytes
+
+    def full_disk(path, data):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(28, "No space left on device", str(path))
+        write(path, data)
+
+    monkeypatch.setattr(ckpt, "atomic_write_bytes", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        it.save_pretrained(_other_policy(old), dest, layout=layout)
+    assert {f.name: f.read_bytes() for f in dest.iterdir()} == before
+    _assert_same_policy(it.load_pretrained(dest), old)
+    assert [f.name for f in tmp_path.iterdir()] == ["out"]
+
+
+def test_save_over_a_folder_replaces_its_checkpoint_and_keeps_other_files(tmp_path):
+    policy = it.load_pretrained(REF / "dp_small")
+    dest = tmp_path / "out"
+    it.save_pretrained(policy, dest)  # LeRobot layout: processor files and itps_jax.json
+    (dest / "README.md").write_text("notes\n")
+    new = _other_policy(policy)
+    it.save_pretrained(new, dest, layout="fork")
+    # No processor file of the earlier save is left to be read with the new weights.
+    assert sorted(f.name for f in dest.iterdir()) == ["README.md", "config.json", "model.safetensors"]
+    assert (dest / "README.md").read_text() == "notes\n"
+    _assert_same_policy(it.load_pretrained(dest), new)
+    assert [f.name for f in tmp_path.iterdir()] == ["out"]
+
+
+def test_save_expands_home_as_load_does(tmp_path, monkeypatch):
+    # Without it "~/p" is written to ./~/p and load_pretrained("~/p") reads whatever is in $HOME/p.
+    policy = it.load_pretrained(REF / "dp_small")
+    (tmp_path / "home").mkdir()
+    (tmp_path / "work").mkdir()
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.chdir(tmp_path / "work")
+    it.save_pretrained(policy, "~/p")
+    assert (tmp_path / "home" / "p" / "config.json").is_file() and not list((tmp_path / "work").iterdir())
+    _assert_same_policy(it.load_pretrained("~/p"), policy)
+
+
+def test_replacing_a_private_folder_keeps_its_mode(tmp_path):
+    policy = it.load_pretrained(REF / "dp_small")
+    dest = tmp_path / "out"
+    dest.mkdir(mode=0o700)
+    os.chmod(dest, 0o700)
+    it.save_pretrained(policy, dest)
+    it.save_pretrained(_other_policy(policy), dest)
+    assert stat.S_IMODE(dest.stat().st_mode) == 0o700

@@ -9,10 +9,12 @@ shipped maze weights): ``config.json`` with ``input_shapes``; ``model.safetensor
 network and the buffers ``normalize_inputs.buffer_<key>.<stat>`` and
 ``unnormalize_outputs.buffer_action.<stat>`` (dots in keys written as underscores).
 
-Every file is checked before it is trusted: safetensors headers (length, dtypes, shapes,
-offsets) before the tensors are read, processor steps against the config, statistics for shape
-and finiteness. What cannot be reproduced faithfully is refused with the key named. Nothing
-here unpickles.
+Every file is checked before it is trusted: that it is a regular file (a named pipe would block
+the load for ever), safetensors headers (length, dtypes, shapes, offsets) before the tensors are
+read, weights for finiteness in float32 (what the network computes with), processor steps against
+the config, statistics for shape and finiteness. What cannot be reproduced faithfully is refused
+with the key named. Nothing here unpickles. A save is all or nothing: the new folder is written
+whole beside the old one and swapped in.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ import dataclasses
 import json
 import os
 import secrets
+import shutil
+import stat
 import struct
 from pathlib import Path
 from typing import Union
@@ -46,6 +50,8 @@ CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 PREPROCESSOR_NAME = "policy_preprocessor.json"
 POSTPROCESSOR_NAME = "policy_postprocessor.json"
+PRE_STATE_NAME = "policy_preprocessor_step_3_normalizer_processor.safetensors"
+POST_STATE_NAME = "policy_postprocessor_step_0_unnormalizer_processor.safetensors"
 # Fields of ours that LeRobot's config parser would refuse, kept beside config.json; its presence
 # also says the folder was written by itps_jax.
 OWN_NAME = "itps_jax.json"
@@ -85,10 +91,19 @@ def _is_path(path_or_name) -> bool:
 
 def _resolve(path_or_name) -> Path:
     # A bare name is only ever a shipped policy, so a folder in the working directory cannot
-    # shadow one, and a name is never joined to the weights folder (no "../" escapes).
+    # shadow one, and a name is never joined to the weights folder (no "../" escapes). A bare
+    # name that is also a folder here is refused: preferring either would hand the wrong weights
+    # to whoever meant the other.
     if not _is_path(path_or_name):
         if path_or_name in shipped_policies():
-            return _WEIGHTS_DIR / path_or_name
+            shipped, local = _WEIGHTS_DIR / path_or_name, Path(path_or_name)
+            if local.is_dir() and not os.path.samefile(local, shipped):
+                raise ValueError(
+                    f"{path_or_name!r} is ambiguous: a shipped policy's name and a folder here "
+                    f"({local.resolve()}). Pass './{path_or_name}' for the folder or "
+                    f"Path({str(shipped)!r}) for the shipped policy."
+                )
+            return shipped
         raise FileNotFoundError(
             f"No shipped policy named {path_or_name!r} (shipped: {shipped_policies() or 'none'}). "
             f"For a folder, pass a path: Path({path_or_name!r}) or './{path_or_name}'."
@@ -101,38 +116,107 @@ def _resolve(path_or_name) -> Path:
     raise FileNotFoundError(f"No pretrained_model folder at {str(p)!r} (and no shipped policy: this is a path).")
 
 
+def _kind(mode: int) -> str:
+    for test, kind in ((stat.S_ISFIFO, "a named pipe (FIFO)"), (stat.S_ISDIR, "a folder"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return f"of file type {stat.S_IFMT(mode):#o}"
+
+
+def _check_regular(path: Path, mode: int) -> None:
+    if not stat.S_ISREG(mode):
+        raise ValueError(f"{path} is not a regular file but {_kind(mode)}; a checkpoint's files must be regular files.")
+
+
+def _is_regular_file(path: Path) -> bool:
+    """False if ``path`` does not exist, True if it is a regular file (or a link to one).
+
+    Raises:
+      ValueError: ``path`` exists and is something else (a FIFO, a device, a folder).
+    """
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        return False
+    _check_regular(path, mode)
+    return True
+
+
+def _open_regular(path: Path):
+    """Opens ``path`` for binary reading, refused unless it is a regular file.
+
+    A named pipe would block the open or the read for ever and a device can stream without end.
+    The type is checked before the open (so no device is opened) and again on the open file (so
+    nothing swapped in between is read); ``O_NONBLOCK`` keeps the open itself from waiting.
+    """
+    _check_regular(path, os.stat(path).st_mode)
+    nonblock = getattr(os, "O_NONBLOCK", 0)
+    fd = os.open(path, os.O_RDONLY | nonblock | getattr(os, "O_BINARY", 0))
+    try:
+        _check_regular(path, os.fstat(fd).st_mode)
+        if nonblock:
+            os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
 def read_safetensors(path: Path, max_values: int | None = None) -> dict[str, np.ndarray]:
     """Reads a safetensors file after checking its header against the file and the network.
 
-    The header's length, every tensor's dtype, shape and byte range, the file size and, with
-    ``max_values``, the total number of values are checked first; only then is the file read.
-    (Each tensor's shape is checked against the network by the parameter converters.)
+    That it is a regular file, the header's length, every tensor's dtype, shape and byte range,
+    the file size and, with ``max_values``, the total number of values are checked first; only
+    then is the file read. Every tensor must then be finite in float32, the dtype itps_jax
+    computes with (a float64 1e300 is finite as stored and inf once cast). (Each tensor's shape
+    is checked against the network by the parameter converters.) The tensors keep their stored
+    dtype.
 
     Args:
       path: the file.
       max_values: optional bound on the number of values all tensors hold together.
 
     Raises:
-      ValueError: naming the file and the first problem.
+      ValueError: naming the file and the first problem (and the tensors at fault).
     """
     path = Path(path)
-    size = path.stat().st_size
-    if size > _MAX_FILE:
-        raise ValueError(f"{path} is {size} bytes, over the {_MAX_FILE}-byte limit for a policy's weights.")
-    with open(path, "rb") as f:
-        head = f.read(8)
-        if len(head) < 8:
-            raise ValueError(f"{path} is not a readable safetensors file (truncated or corrupt?): {size} bytes.")
-        (n,) = struct.unpack("<Q", head)
-        if n > min(_MAX_HEADER, size - 8):
-            raise ValueError(
-                f"{path} is not a readable safetensors file (truncated or corrupt?): header length {n} "
-                f"exceeds {'the file' if n > size - 8 else f'the {_MAX_HEADER}-byte limit'}."
-            )
-        try:
-            header = json.loads(f.read(n))
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise ValueError(f"{path} is not a readable safetensors file (truncated or corrupt?): header: {e}") from None
+    with _open_regular(path) as f:
+        size = os.fstat(f.fileno()).st_size
+        if size > _MAX_FILE:
+            raise ValueError(f"{path} is {size} bytes, over the {_MAX_FILE}-byte limit for a policy's weights.")
+        tensors = _read_checked_safetensors(f, path, size, max_values)
+    stored = [k for k, v in tensors.items() if not np.all(np.isfinite(v))]
+    if stored:  # a NaN/inf weight would only show later, as diverged plans
+        more = " ..." if len(stored) > 5 else ""
+        raise ValueError(f"{path}: tensors {stored[:5]}{more} hold non-finite values (NaN or inf).")
+    with np.errstate(over="ignore"):
+        cast = [k for k, v in tensors.items() if not np.all(np.isfinite(v.astype(np.float32)))]
+    if cast:
+        raise ValueError(
+            f"{path}: tensors {cast[:5]}{' ...' if len(cast) > 5 else ''} hold values beyond float32's range "
+            f"(|x| > {float(np.finfo(np.float32).max):.3g}): inf once cast to float32, the dtype itps_jax "
+            "computes with."
+        )
+    return tensors
+
+
+def _read_checked_safetensors(f, path: Path, size: int, max_values: int | None) -> dict[str, np.ndarray]:
+    """The tensors of the open file ``f`` of ``size`` bytes, its header checked before the data is read."""
+    head = f.read(8)
+    if len(head) < 8:
+        raise ValueError(f"{path} is not a readable safetensors file (truncated or corrupt?): {size} bytes.")
+    (n,) = struct.unpack("<Q", head)
+    if n > min(_MAX_HEADER, size - 8):
+        raise ValueError(
+            f"{path} is not a readable safetensors file (truncated or corrupt?): header length {n} "
+            f"exceeds {'the file' if n > size - 8 else f'the {_MAX_HEADER}-byte limit'}."
+        )
+    try:
+        header = json.loads(f.read(n))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} is not a readable safetensors file (truncated or corrupt?): header: {e}") from None
     if not isinstance(header, dict):
         raise ValueError(f"{path}: safetensors header is not a JSON object.")
     end = values = 0
@@ -160,14 +244,15 @@ def read_safetensors(path: Path, max_values: int | None = None) -> dict[str, np.
             f"{path} is not a readable safetensors file (truncated or corrupt?): the header describes "
             f"{8 + n + end} bytes, the file has {size}."
         )
+    # Through the descriptor the header came from: a file renamed over it after the checks is not read.
+    f.seek(0)
+    data = f.read(size + 1)
+    if len(data) != size:
+        raise ValueError(f"{path} changed while it was read ({size} bytes, then {len(data)}).")
     try:
-        tensors = st_load(path.read_bytes())
+        return st_load(data)
     except Exception as e:  # safetensors raises its own error type for corrupt data
         raise ValueError(f"{path} is not a readable safetensors file (truncated or corrupt?): {e}") from None
-    bad = [k for k, v in tensors.items() if not np.all(np.isfinite(v))]
-    if bad:  # a NaN/inf weight would only show later, as diverged plans
-        raise ValueError(f"{path}: tensors {bad[:5]}{' ...' if len(bad) > 5 else ''} hold non-finite values (NaN or inf).")
-    return tensors
 
 
 def _check_stat(name: str, value, dim: int, where: str) -> jax.Array:
@@ -213,8 +298,10 @@ def _read_fork_stats(state: dict, config, w_path: Path) -> dict:
 
 
 def _read_json(path: Path):
+    with _open_regular(path) as f:
+        data = f.read()
     try:
-        return json.loads(path.read_text())
+        return json.loads(data.decode())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path} is not valid JSON: {e}") from None
 
@@ -222,7 +309,7 @@ def _read_json(path: Path):
 def _pipeline_step(folder: Path, pipeline: str, registry_name: str, config) -> tuple[dict, dict]:
     """The (un)normaliser step of a processor pipeline: its config and its statistics."""
     path = folder / pipeline
-    if not path.is_file():
+    if not _is_regular_file(path):
         raise FileNotFoundError(
             f"{folder} has a LeRobot 0.4 config.json but no {pipeline}, which holds the normalisation "
             "statistics in that layout."
@@ -281,6 +368,8 @@ def _pipeline_step(folder: Path, pipeline: str, registry_name: str, config) -> t
         return cfg, {}
     if not isinstance(state_file, str) or Path(state_file).name != state_file or state_file.startswith("."):
         raise ValueError(f"{path}: state_file {state_file!r} must be a file name in the same folder.")
+    if not _is_regular_file(folder / state_file):
+        raise FileNotFoundError(f"{path}: state_file {state_file!r} is not in {folder}.")
     flat = read_safetensors(folder / state_file)
     stats: dict = {}
     for flat_key, value in flat.items():
@@ -332,7 +421,9 @@ def load_pretrained(path_or_name, *, latent_sampling: str | None = None) -> Poli
     Args:
       path_or_name: a shipped policy's name such as ``"maze2d_dp"`` (a bare string is only
         ever that), or a folder given as a path: a ``pathlib.Path``, or a string that contains
-        a separator or starts with ``.`` or ``~`` (``"./maze2d_dp"``).
+        a separator or starts with ``.`` or ``~`` (``"./maze2d_dp"``). A bare name that is also
+        a folder in the working directory is refused as ambiguous: pass ``"./maze2d_dp"`` for
+        the folder, or the shipped folder's full path.
       latent_sampling: ACT only: ``"normal"`` or ``"zeros"`` for the latent at inference.
         None takes the folder's: what ``itps_jax.json`` records, else the layout's authors'
         choice (``"normal"`` for the ITPS fork, which samples a diverse batch; ``"zeros"`` for
@@ -342,7 +433,8 @@ def load_pretrained(path_or_name, *, latent_sampling: str | None = None) -> Poli
       A :class:`DiffusionPolicy` or :class:`ACTPolicy`.
 
     Raises:
-      FileNotFoundError, ValueError: naming the file, key or field that is wrong.
+      FileNotFoundError, ValueError: naming the file, key or field that is wrong (a file that
+        is not a regular file, such as a named pipe, is a ValueError).
 
     Example:
       >>> policy = load_pretrained("maze2d_dp")  # doctest: +SKIP
@@ -350,13 +442,13 @@ def load_pretrained(path_or_name, *, latent_sampling: str | None = None) -> Poli
     folder = _resolve(path_or_name)
     cfg_path, w_path = folder / CONFIG_NAME, folder / WEIGHTS_NAME
     for f in (cfg_path, w_path):
-        if not f.is_file():
+        if not _is_regular_file(f):
             raise FileNotFoundError(f"{folder} has no {f.name}.")
     raw = _read_json(cfg_path)
     try:
         layout = detect_layout(raw) if isinstance(raw, dict) else "fork"
         config = config_from_dict(raw, layout)
-        own = _read_json(folder / OWN_NAME) if layout == "lerobot" and (folder / OWN_NAME).is_file() else None
+        own = _read_json(folder / OWN_NAME) if layout == "lerobot" and _is_regular_file(folder / OWN_NAME) else None
         if own is not None and (not isinstance(own, dict) or set(own) - {"written_by", "latent_sampling"}):
             raise ValueError(f"{OWN_NAME} may hold only 'written_by' and 'latent_sampling', got {own!r}.")
         own = own or {}
@@ -445,8 +537,7 @@ def _processor_files(policy: Policy) -> dict[str, bytes]:
     flat = lambda keys: {f"{k}.{s}": np.asarray(v, np.float32)  # noqa: E731
                          for k in keys for s, v in policy.stats[k].items()}
     pre_state, post_state = flat((*c.input_keys, ACTION_KEY)), flat((ACTION_KEY,))
-    pre_file = "policy_preprocessor_step_3_normalizer_processor.safetensors"
-    post_file = "policy_postprocessor_step_0_unnormalizer_processor.safetensors"
+    pre_file, post_file = PRE_STATE_NAME, POST_STATE_NAME
     normalizer = {"registry_name": "normalizer_processor",
                   "config": step_cfg({**lr["input_features"], **lr["output_features"]})}
     unnormalizer = {"registry_name": "unnormalizer_processor", "config": step_cfg(lr["output_features"])}
@@ -469,12 +560,118 @@ def _processor_files(policy: Policy) -> dict[str, bytes]:
     return files
 
 
+# Every name a save writes, in either layout: what replacing a folder replaces. Other files in
+# it are carried over to the new one.
+_SAVED_NAMES = frozenset({CONFIG_NAME, WEIGHTS_NAME, OWN_NAME, PREPROCESSOR_NAME, POSTPROCESSOR_NAME,
+                          PRE_STATE_NAME, POST_STATE_NAME})
+
+
+def _fsync_dir(path: Path) -> None:
+    if os.name != "posix":  # folders cannot be opened for fsync elsewhere
+        return
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _carried(dest: Path) -> list[os.DirEntry]:
+    """The entries of an existing ``dest`` that a save does not write, to keep in the new folder.
+
+    Raises:
+      ValueError: one of them is a folder or a special file, which the swap would have to copy.
+    """
+    keep = []
+    with os.scandir(dest) as entries:
+        for e in entries:
+            if e.name in _SAVED_NAMES or (e.name.startswith(".") and e.name.endswith(".tmp") and e.is_file()):
+                continue  # the new checkpoint's, or what a killed atomic_write_bytes left
+            if not (e.is_symlink() or e.is_file(follow_symlinks=False)):
+                raise ValueError(
+                    f"{dest} holds {e.name!r}, which is not a regular file; save_pretrained replaces the whole "
+                    "folder and would have to copy it. Move it out or save to another folder."
+                )
+            keep.append(e)
+    return keep
+
+
+def _write_folder(dest: Path, files: dict[str, bytes]) -> None:
+    """Makes ``dest`` a folder holding ``files``, all or nothing.
+
+    The new folder is written whole beside ``dest`` (each file by :func:`atomic_write_bytes`,
+    fsynced, then the folder), then swapped in: the old folder renamed aside, the new one renamed
+    in, the old one deleted. A reader sees the old checkpoint or the new one (or, between the two
+    renames, no folder), never a mix of both; an error on the way leaves ``dest`` as it was. Other
+    files of the old folder are carried over (hard links, or copies where links fail).
+    """
+    dest = dest.resolve()  # the real folder: a link to it is swapped where it points
+    cwd = Path.cwd().resolve()
+    if dest == Path(dest.anchor) or dest == cwd or dest in cwd.parents:
+        raise ValueError(
+            f"save_pretrained replaces the folder it writes; {dest} is the root or holds the working directory.")
+    old_mode = None
+    if dest.exists():
+        if not dest.is_dir():
+            raise NotADirectoryError(f"{dest} exists and is not a folder.")
+        if not os.access(dest, os.W_OK | os.X_OK):
+            raise PermissionError(
+                f"{dest} is not writable; save_pretrained does not replace a folder it could not write into.")
+        old_mode = stat.S_IMODE(dest.stat().st_mode)
+        carried = _carried(dest)
+    else:
+        carried = []
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    token = secrets.token_hex(6)
+    tmp, aside = dest.parent / f".{dest.name}.{token}.tmp", dest.parent / f".{dest.name}.{token}.old"
+    tmp.mkdir()
+    try:
+        for name, data in files.items():
+            atomic_write_bytes(tmp / name, data)
+        for e in carried:
+            if e.is_symlink():
+                os.symlink(os.readlink(e.path), tmp / e.name)
+                continue
+            try:
+                os.link(e.path, tmp / e.name)
+            except OSError:
+                shutil.copy2(e.path, tmp / e.name)
+        if old_mode is not None:
+            os.chmod(tmp, old_mode)  # after the writes, so a read-only folder stays writable until then
+        _fsync_dir(tmp)
+        try:
+            os.rename(dest, aside)
+        except FileNotFoundError:
+            aside = None
+        try:
+            os.rename(tmp, dest)
+        except BaseException:
+            if aside is not None:
+                os.rename(aside, dest)
+            raise
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _fsync_dir(dest.parent)
+    if aside is not None:
+        shutil.rmtree(aside)
+
+
 def save_pretrained(policy: Policy, path, dtype=np.float32, *, layout: str = "lerobot") -> Path:
     """Writes a ``pretrained_model`` folder that LeRobot reads back.
 
+    The save is all or nothing: the new folder is written whole beside ``path`` and swapped in,
+    so an error or a full disk part way leaves ``path`` as it was, and readers never see a mix
+    of the old and the new checkpoint. Files in ``path`` that a save does not write are kept;
+    checkpoint files of an earlier save (in the other layout) are not.
+
     Args:
       policy: the policy to save.
-      path: the folder to write (created if needed).
+      path: the folder to write (created if needed, replaced if it exists). A bare string
+        that is a shipped policy's name (``"maze2d_dp"``) is refused, since
+        :func:`load_pretrained` reads that string as the shipped policy; write
+        ``"./maze2d_dp"`` or ``Path("maze2d_dp")``. ``~`` is expanded, as
+        :func:`load_pretrained` expands it.
       dtype: storage dtype of the network weights (``np.float16`` halves the file; statistics
         stay float32). :func:`load_pretrained` reads either.
       layout: ``"lerobot"`` (LeRobot 0.4: ``config.json``, network-only ``model.safetensors``,
@@ -483,14 +680,20 @@ def save_pretrained(policy: Policy, path, dtype=np.float32, *, layout: str = "le
         ``model.safetensors`` with normalisation buffers).
 
     Raises:
-      ValueError: when the layout cannot express the policy (named in the message).
+      ValueError: when the layout cannot express the policy (named in the message), when
+        ``path`` is a bare shipped name, or when the folder holds a subfolder or special file.
 
     Example:
       >>> save_pretrained(policy, "out/pretrained_model")  # doctest: +SKIP
     """
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}.")
-    path = Path(path)
+    if isinstance(path, str) and not _is_path(path) and path in shipped_policies():
+        raise ValueError(
+            f"{path!r} is a shipped policy's name: load_pretrained({path!r}) would load the shipped policy, "
+            f"not this folder. Pass './{path}' or Path({path!r}) to write a folder by that name."
+        )
+    path = Path(path).expanduser()
     config_dict = config_to_dict(policy.config, layout)  # raises before anything is written
     if layout == "fork":
         files = {WEIGHTS_NAME: st_save(policy_state_dict(policy, dtype), metadata={"format": "pt"})}
@@ -501,7 +704,6 @@ def save_pretrained(policy: Policy, path, dtype=np.float32, *, layout: str = "le
         if isinstance(policy.config, ACTConfig):
             own["latent_sampling"] = policy.config.latent_sampling
         files[OWN_NAME] = _json_bytes(own)
-    files[CONFIG_NAME] = _json_bytes(config_dict)  # last: a folder with a config is complete
-    for name, data in files.items():
-        atomic_write_bytes(path / name, data)
+    files[CONFIG_NAME] = _json_bytes(config_dict)
+    _write_folder(path, files)
     return path
