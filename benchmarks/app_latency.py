@@ -47,9 +47,9 @@ def main(argv=None) -> dict:
 
     from fastapi.testclient import TestClient
 
-    from itps_jax.app import create_app, load_scene
+    from itps_jax.app import create_app, load_view
 
-    scene = load_scene("maze2d")
+    scene = load_view("maze2d")
     scene.policy = dataclasses.replace(scene.policy, compute_dtype=args.dtype, unet_impl=args.unet_impl)
     rounds, server = [], []
     with tempfile.TemporaryDirectory() as tmp, TestClient(create_app(scene, [Path(tmp)], log=lambda m: None)) as c:

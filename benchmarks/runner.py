@@ -3,7 +3,7 @@ the device record and atomic result files.
 
 :class:`Program` is one policy x method compiled once, ``jit(vmap(build_steer(...)))`` over a
 fixed trial set, with the trial axis sharded over the visible devices. Its inputs come from the
-scene (:class:`envs.scene.Scene`): each trial's interaction, observation and OP's observation
+scene (:class:`itps_jax.scenes.Scene`): each trial's interaction, observation and OP's observation
 function.
 """
 
@@ -143,7 +143,7 @@ class Program:
 
     β is a traced argument, always one value per visited denoising step (``(S,)`` float32; a
     scalar is repeated), so a scalar β, a schedule such as β off for the later steps
-    (:class:`envs.scene.Variant`) and a re-run all reuse the one executable compiled per chunk
+    (:class:`itps_jax.scenes.Variant`) and a re-run all reuse the one executable compiled per chunk
     size. Per-trial keys
     are ``split(key(seed), N)`` whatever the method, so RS and PR see the same draws (as the
     reference, which seeds every inference alike) and a β sweep changes only β.

@@ -4,7 +4,7 @@ trials, scored by the scene's metrics, beside the paper's numbers, with a β swe
 Each role's policy (``scene.policies``) x method (``scene.methods``) samples a batch of 32 per
 trial with 10 DDIM steps, GD and SS at the scene's β (``scene.guide_ratio``); a method name may
 be one of the scene's variants (``scene.variants``: a base method with its own β or β schedule,
-:class:`envs.scene.Variant`), which runs its base method's compiled program. All trials of a
+:class:`itps_jax.scenes.Variant`), which runs its base method's compiled program. All trials of a
 method run in one compiled program (:class:`benchmarks.runner.Program`), split into ``--chunk``
 trials per call. Fractions of trials (``scene.proportion_metrics``) get 95% Wilson intervals and
 the scene's ``paired_findings`` paired differences on the same trials.
@@ -35,7 +35,7 @@ from benchmarks import plots
 from benchmarks.runner import (CI_COMPILER_OPTIONS, Program, default_chunk, device_info, load_policies,
                                tiny_policies, write_text)
 from benchmarks.stats import paired_difference, wilson_interval
-from envs.scene import load_scene
+from itps_jax.scenes import load_scene
 
 __all__ = [
     "DEFAULT_BETA", "BETA_GRID", "base_method", "resolve_method", "proportion_intervals", "collision_by_group",
@@ -332,9 +332,9 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
 if __name__ == "__main__":
     import sys
 
-    from envs.scene import SCENES
+    from itps_jax.scenes import scene_names
 
-    if len(sys.argv) < 2 or sys.argv[1] not in SCENES:
-        sys.exit(f"usage: python -m benchmarks.sweep SCENE [options]; SCENE is one of {list(SCENES)} "
+    if len(sys.argv) < 2 or sys.argv[1] not in scene_names():
+        sys.exit(f"usage: python -m benchmarks.sweep SCENE [options]; SCENE is one of {list(scene_names())} "
                  "(python -m benchmarks.sweep SCENE --help lists the options)")
     main(sys.argv[1], sys.argv[2:])

@@ -13,8 +13,8 @@ import itps_jax  # noqa: E402
 from envs.block_stacking import BLOCK_COLORS, CUBE_HALF, SCENE, metrics  # noqa: E402
 from envs.block_stacking.planner import travel_height  # noqa: E402
 from envs.block_stacking.trials import DEFAULT_PATH, load_trials  # noqa: E402
-from itps_jax.app import InputError, create_app, load_scene  # noqa: E402
-from itps_jax.app.block_stacking import REACH, cube_under, lift_stroke  # noqa: E402
+from itps_jax.app import InputError, create_app, load_view  # noqa: E402
+from envs.block_stacking.view import REACH, cube_under, lift_stroke  # noqa: E402
 
 TRIALS = load_trials()
 # Layout 0: two towers, red under yellow and green under blue; the gripper above yellow.
@@ -47,7 +47,7 @@ def tiny_policy(seed: int = 0):
 
 @pytest.fixture(scope="module")
 def scene():
-    return load_scene("block_stacking", policy=tiny_policy())
+    return load_view("block_stacking", policy=tiny_policy())
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +125,7 @@ def test_a_sketch_steers_the_batch_toward_it(client, scene):
         np.testing.assert_allclose(r["cost"], metrics.sample_l2(a, lifted), atol=1e-3)
         assert r["mean_cost"] < out["unconditional"]["mean_cost"], method
     best = a[r["best"]]
-    hits = np.asarray(jax.jit(lambda p: SCENE.collision(SCENE.mjx_model(), p, state=jnp.asarray(LAYOUT.qpos))[0])(
+    hits = np.asarray(jax.jit(lambda p: SCENE.collision(SCENE.mjx_model(), jnp.asarray(LAYOUT.qpos), p)[0])(
         jnp.asarray(best, jnp.float32)))
     assert r["collision_steps"][r["best"]] == np.flatnonzero(hits).tolist()
 
@@ -185,7 +185,7 @@ def test_play_executes_the_plan_and_reports_the_pick(client):
 
 
 def test_a_scene_without_layouts_refuses_a_layout_number():
-    maze = load_scene("maze2d", policy=tiny_policy())
+    maze = load_view("maze2d", policy=tiny_policy())
     assert maze.at_layout(None) is maze
     with pytest.raises(InputError) as e:
         maze.at_layout(0)

@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 import itps_jax  # noqa: E402
 from envs.maze2d import MAZE2D_LARGE, metrics  # noqa: E402
 from envs.maze2d import trials as maze_trials  # noqa: E402
-from itps_jax.app import LatestWins, Superseded, create_app, load_scene  # noqa: E402
+from itps_jax.app import LatestWins, Superseded, create_app, load_view  # noqa: E402
 
 KEYS = ("observation.state", "observation.environment_state", "action")
 START = [3.0, 1.0]  # a free cell at the west end of a corridor running east along row 3
@@ -39,7 +39,7 @@ def tiny_policy(seed: int = 0):
 
 @pytest.fixture(scope="module")
 def scene():
-    return load_scene("maze2d", policy=tiny_policy())
+    return load_view("maze2d", policy=tiny_policy())
 
 
 @pytest.fixture(scope="module")

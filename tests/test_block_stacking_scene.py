@@ -13,7 +13,7 @@ from envs.block_stacking import metrics
 from envs.block_stacking.planner import minimum_jerk
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, load_trials, save_trials, sketch_cuts,
                                         synthesize_trials)
-from envs.scene import SCENES, Scene, load_scene
+from itps_jax.scenes import Scene, load_scene, scene_names
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,7 @@ def trials(scene):
 # --- contract and trials ---------------------------------------------------------------------
 
 def test_scene_satisfies_the_contract(scene):
-    assert "block_stacking" in SCENES and isinstance(scene, Scene)
+    assert "block_stacking" in scene_names() and isinstance(scene, Scene)
     assert (scene.action_dim, scene.interaction_dim) == (4, 3)
     assert scene.policies == {"dp": "block_stacking_dp"}
     lo, hi = scene.bounds
@@ -338,12 +338,12 @@ def test_collision_wraps_plan_collision_with_the_trials_state(scene, trials):
     import jax
 
     mx = scene.mjx_model()
-    check = jax.jit(lambda p, q: scene.collision(mx, p, state=q))
+    check = jax.jit(lambda p, q: scene.collision(mx, q, p))
     per_step, hit = check(plan, jnp.asarray(t.qpos))
     assert per_step.shape == (32,) and bool(hit) and not per_step[:12].any()   # over the cube, then into it
     assert not bool(check(jnp.asarray(_pick(t, t.intended_block)), jnp.asarray(t.qpos))[1])
     with pytest.raises(ValueError, match="state"):
-        scene.collision(scene.mjx_model(), plan)
+        scene.collision(scene.mjx_model(), None, plan)
 
 
 def test_draw_puts_a_3d_scene_on_a_2d_axis(scene, trials, tmp_path):

@@ -13,7 +13,7 @@ import pytest
 import itps_jax
 from envs.block_stacking.demos import DECISION_WEIGHT, decision_frames, load_demos, training_arrays
 from envs.block_stacking.planner import MOVE_SEGMENTS, MOVE_STEPS
-from envs.scene import load_scene
+from itps_jax.scenes import load_scene
 from itps_jax.train import main
 
 DEMOS = Path(__file__).resolve().parents[1] / "envs" / "block_stacking" / "data" / "demos_small.npz"

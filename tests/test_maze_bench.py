@@ -229,7 +229,7 @@ def test_paired_difference():
     assert 0.0 <= r["ci95"][0] <= 0.075 <= r["ci95"][1] <= 0.2
     # Identical per-trial rates: no difference and a zero-width interval.
     assert paired_difference(a, a) == {"mean": 0.0, "ci95": [0.0, 0.0], "n_trials": 4}
-    from envs.scene import load_scene
+    from itps_jax.scenes import load_scene
 
     per = {"dp": {m: {"collision": a if m == "ss" else b} for m in ("ss", "bi", "rs")}}
     pairs = load_scene("maze2d").paired_findings

@@ -13,7 +13,7 @@ import itps_jax
 from benchmarks import runner
 from benchmarks.stats import wilson_interval
 from benchmarks.sweep import paired_findings, proportion_intervals, resolve_method
-from envs.scene import Variant, load_scene
+from itps_jax.scenes import Variant, load_scene
 from itps_jax.steering import DEFAULT_GUIDE_RATIO
 
 

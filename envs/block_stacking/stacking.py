@@ -1,4 +1,4 @@
-"""Block stacking behind the scene contract (:class:`envs.scene.Scene`): ``envs.block_stacking.SCENE``.
+"""Block stacking behind the scene contract (:class:`itps_jax.scenes.Scene`): ``envs.block_stacking.SCENE``.
 
 The paper's second experiment (§IV-B, Table "Block Stacking Results"): a multimodal
 pick-and-place policy steered by 3-D sketches toward the cube the user wants picked next.
@@ -16,7 +16,7 @@ pick-and-place policy steered by 3-D sketches toward the cube the user wants pic
   outcome; collisions are MJX's (:func:`envs.block_stacking.plan_collision`).
 
 Example:
-    >>> from envs.scene import load_scene
+    >>> from itps_jax.scenes import load_scene
     >>> scene = load_scene("block_stacking")
     >>> scene.action_dim, scene.interaction_dim, len(scene.load_trials())
     (4, 3, 100)
@@ -36,9 +36,10 @@ import itps_jax
 from envs.block_stacking import metrics
 from envs.block_stacking.collision import finite_plans, plan_collision
 from envs.block_stacking.scene import (CUBE_CENTRE_DIMS, ENV_KEY, STATE_KEY, block_grasp_spec, make_model,
-                                       observation_vector, policy_env_dim, policy_inputs, put_model)
-from envs.block_stacking.trials import DEFAULT_PATH, Trial, load_trials, synthesize_trials
-from envs.scene import Variant
+                                       policy_env_dim, put_model)
+from envs.block_stacking.trials import (DEFAULT_PATH, Trial, load_trials, observation_now, policy_samples_fn,
+                                       synthesize_trials, trial_observation)
+from itps_jax.scenes import Variant
 from envs.tabletop import at_grasp_point, nearest_of, rollout_actions_c
 
 __all__ = ["BlockStacking", "SCENE", "STATE_KEY", "ENV_KEY"]
@@ -52,7 +53,7 @@ def _paper(ta, cs, as_, af, ms, mf):
 
 
 class BlockStacking:
-    """The block-stacking scene; see :class:`envs.scene.Scene` for what each member means."""
+    """The block-stacking scene; see :class:`itps_jax.scenes.Scene` for what each member means."""
 
     name = "block_stacking"
     action_dim = 4
@@ -109,12 +110,12 @@ class BlockStacking:
     def mjx_model(self):
         return self._mx
 
-    def collision(self, mx, plan, state=None, held=-1):
+    def collision(self, mx, state, plan, held=-1):
         """:func:`envs.block_stacking.plan_collision` of one plan ``(T, 4)`` in a trial's state.
 
-        The contract's ``collision(mx, plan)`` has no state; a block-stacking plan only collides
-        relative to where the cubes are, so the trial's ``qpos`` (31,) comes as ``state`` (and
-        the held cube as ``held``): vmap with ``in_axes=(None, 0, 0)`` over plans and states.
+        A block-stacking plan only collides relative to where the cubes are: ``state`` is the
+        trial's ``qpos`` (31,) (and ``held`` the held cube); vmap with ``in_axes=(None, 0, 0)``
+        over states and plans.
 
         Raises:
           ValueError: without ``state``.
@@ -159,19 +160,8 @@ class BlockStacking:
                                  nthread=min(os.cpu_count() or 1, 8))
 
     def samples_fn(self, policy, batch_size: int = 32, seed: int = 0, num_inference_steps: int = 10):
-        """The synthetic user's view of a policy: ``(qpos, grip) -> (B, T, 4)`` unconditional samples
-        (RS) from that state, for :func:`envs.block_stacking.trials.synthesize_trials`."""
-        key = jax.random.key(seed)
-        steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None
-
-        def fn(qpos, grip):
-            t = Trial(np.asarray(qpos, np.float32), float(grip), np.zeros((2, 3), np.float32), -1,
-                      np.zeros(3, np.float32), None, "", False)
-            out = itps_jax.steer(policy, None, method="rs", obs=self.observation(t, policy), key=key,
-                                 batch_size=batch_size, num_inference_steps=steps)
-            return np.asarray(out.actions)
-
-        return fn
+        """The synthetic user's view of a policy (:func:`envs.block_stacking.trials.policy_samples_fn`)."""
+        return policy_samples_fn(policy, batch_size, seed, num_inference_steps)
 
     def load_trials(self, path=None) -> list[Trial]:
         return load_trials(DEFAULT_PATH if path is None else path)
@@ -186,9 +176,8 @@ class BlockStacking:
                                steps=metrics.stroke_steps(policy.config.n_action_steps))
 
     def observation(self, trial: Trial, policy) -> dict:
-        """The trial's state, held for n_obs_steps (the scene is at rest)."""
-        now = _observation_now(trial, policy_env_dim(policy))
-        return {k: np.repeat(now[k][None], policy.config.n_obs_steps, axis=0) for k in policy.config.input_keys}
+        """The trial's state, held for n_obs_steps (:func:`envs.block_stacking.trials.trial_observation`)."""
+        return trial_observation(trial, policy)
 
     def op_obs_fn(self, policy, trial: Optional[Trial] = None):
         """OP's observation after a correction: the gripper moved to the correction's last xyz
@@ -208,7 +197,7 @@ class BlockStacking:
         """
         keys = tuple(policy.config.input_keys)
         fixed = (None if trial is None
-                 else {k: jnp.asarray(v) for k, v in _observation_now(trial, policy_env_dim(policy)).items()})
+                 else {k: jnp.asarray(v) for k, v in observation_now(trial, policy_env_dim(policy)).items()})
 
         def obs_fn(states, obs=None):
             n = states.shape[0]
@@ -280,6 +269,20 @@ class BlockStacking:
         cuts = np.array([t.cuts for t in trials], bool)
         return {"cuts_cube": cuts, "clean": ~cuts}
 
+    def view(self, policy=None, **options):
+        """The steering page's view (:class:`envs.block_stacking.view.BlockStackingView`) over
+        ``policy`` (default: the shipped ``block_stacking_dp``); ``options``: ``trials_path``, ``layout``."""
+        from envs.block_stacking.view import BlockStackingView
+
+        return BlockStackingView(policy, **options)
+
+    def training_arrays(self, demos):
+        """The trainer's arrays from saved demonstrations (:func:`envs.block_stacking.demos.training_arrays`,
+        the cubes' centres as the environment state)."""
+        from envs.block_stacking.demos import training_arrays
+
+        return training_arrays(demos)
+
     def draw(self, ax, trial, samples, collided, widths, method: str = "rs") -> None:
         """Table, cubes, samples (blue → red over time; colliding ones thin and pale) and the
         sketch in black, in 3-D (on a 2-D axis, in a 3-D inset that fills it)."""
@@ -312,11 +315,6 @@ def _held_in_observation(state, env_state) -> jax.Array:
     state, env_state = jnp.asarray(state), jnp.asarray(env_state)
     centres = env_state[:CUBE_CENTRE_DIMS].reshape(-1, 3)
     return nearest_of(state[0:3], centres, at_grasp_point(state[0:3], centres)) & (state[3] > 0.5)
-
-
-def _observation_now(trial: Trial, env_dim: int) -> dict:
-    """One observation step of a trial's state, ``{key: (dim,)}`` float32."""
-    return policy_inputs(observation_vector(np.asarray(trial.qpos, np.float32), np.float32(trial.grip), np), env_dim)
 
 
 SCENE = BlockStacking()

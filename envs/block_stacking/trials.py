@@ -54,14 +54,14 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from envs.block_stacking.metrics import targeted_block
-from envs.block_stacking.scene import CUBE_HALF, NUM_BLOCKS
+from envs.block_stacking.scene import CUBE_HALF, NUM_BLOCKS, observation_vector, policy_env_dim, policy_inputs
 from itps_jax.checkpoints import atomic_write_bytes
 
 __all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "clear_blocks", "cube_under",
            "draw_reach_stroke", "draw_stroke", "lift_as_reach", "lift_linear", "load_trials",
-           "pinned_stroke", "place_states", "reach_stacks", "reach_stroke", "save_trials",
-           "sketch_cuts", "straight_stroke", "synthesize_place_trials", "synthesize_trials",
-           "Trial", "trial_states"]
+           "observation_now", "pinned_stroke", "place_states", "policy_samples_fn", "reach_stacks",
+           "reach_stroke", "save_trials", "sketch_cuts", "straight_stroke", "synthesize_place_trials",
+           "synthesize_trials", "Trial", "trial_observation", "trial_states"]
 
 #: The shipped trials.
 DEFAULT_PATH = Path(__file__).parent / "data" / "trials.jsonl"
@@ -503,6 +503,39 @@ def load_trials(path=DEFAULT_PATH) -> list[Trial]:
     return trials
 
 
+def observation_now(trial: Trial, env_dim: int) -> dict:
+    """One observation step of a trial's state, ``{key: (dim,)}`` float32
+    (:func:`envs.block_stacking.scene.policy_inputs`: ``env_dim`` 12 or 28)."""
+    return policy_inputs(observation_vector(np.asarray(trial.qpos, np.float32), np.float32(trial.grip), np), env_dim)
+
+
+def trial_observation(trial: Trial, policy) -> dict:
+    """A policy's observation of the trial's state, held for n_obs_steps (the scene is at rest):
+    ``{key: (n_obs_steps, dim)}`` float32."""
+    now = observation_now(trial, policy_env_dim(policy))
+    return {k: np.repeat(now[k][None], policy.config.n_obs_steps, axis=0) for k in policy.config.input_keys}
+
+
+def policy_samples_fn(policy, batch_size: int = 32, seed: int = 0, num_inference_steps: int = 10) -> Callable:
+    """The synthetic user's view of a policy: ``(qpos, grip) -> (B, T, 4)`` unconditional samples
+    (RS) from that state, for :func:`synthesize_trials` and :func:`synthesize_place_trials`."""
+    import jax
+
+    import itps_jax
+
+    key = jax.random.key(seed)
+    steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None
+
+    def fn(qpos, grip):
+        t = Trial(np.asarray(qpos, np.float32), float(grip), np.zeros((2, 3), np.float32), -1,
+                  np.zeros(3, np.float32), None, "", False)
+        out = itps_jax.steer(policy, None, method="rs", obs=trial_observation(t, policy), key=key,
+                             batch_size=batch_size, num_inference_steps=steps)
+        return np.asarray(out.actions)
+
+    return fn
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m envs.block_stacking.trials",
                                  description="Synthetic block-stacking pick (or place) trials.")
@@ -519,9 +552,8 @@ def main(argv=None) -> None:
     samples_fn = None
     if args.policy is not None:
         import itps_jax
-        from envs.block_stacking.stacking import SCENE
 
-        samples_fn = SCENE.samples_fn(itps_jax.load_pretrained(args.policy), args.batch, args.seed)
+        samples_fn = policy_samples_fn(itps_jax.load_pretrained(args.policy), args.batch, args.seed)
     trials = (synthesize_place_trials if args.place else synthesize_trials)(args.n, args.seed, samples_fn)
     save_trials(args.out, trials)
     print(f"{len(trials)} trials -> {args.out} ({sum(t.cuts for t in trials)} strokes cut through a cube)")

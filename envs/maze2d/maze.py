@@ -1,4 +1,4 @@
-"""Maze2D behind the scene contract (:class:`envs.scene.Scene`): ``envs.maze2d.SCENE``.
+"""Maze2D behind the scene contract (:class:`itps_jax.scenes.Scene`): ``envs.maze2d.SCENE``.
 
 The paper's first experiment (§IV-A, Table "Maze2D Results"): a point agent in D4RL's
 maze2d-large, steered by 2-D sketches. The state is the observation (``observation.state`` and
@@ -30,7 +30,7 @@ __all__ = ["Maze2D", "SCENE"]
 
 
 class Maze2D:
-    """The maze scene; see :class:`envs.scene.Scene` for what each member means."""
+    """The maze scene; see :class:`itps_jax.scenes.Scene` for what each member means."""
 
     name = "maze2d"
     action_dim = 2
@@ -71,9 +71,10 @@ class Maze2D:
     def mjx_model(self):
         return self._mx
 
-    def collision(self, mx, plan):
-        """The paper's grid rule on one plan ``(T, 2)`` (the MJX model is not needed for it;
-        :func:`envs.maze2d.mjx_collision` is the physical sphere-vs-wall check)."""
+    def collision(self, mx, state, plan):
+        """The paper's grid rule on one plan ``(T, 2)``; the walls never move, so ``state`` is
+        not read (pass None), nor is the MJX model (:func:`envs.maze2d.mjx_collision` is the
+        physical sphere-vs-wall check)."""
         per_step = grid_rule(plan, jnp.asarray(MAZE2D_LARGE), jnp)
         return per_step, per_step.any(-1)
 
@@ -115,6 +116,19 @@ class Maze2D:
     def trial_groups(self, trials: Sequence[Trial]) -> dict[str, np.ndarray]:
         crossing = np.array([sketch_collides(t.sketch) for t in trials], bool)
         return {"crossing": crossing, "free": ~crossing}
+
+    def view(self, policy=None, **options):
+        """The steering page's view (:class:`envs.maze2d.view.Maze2DView`) over ``policy``
+        (default: the shipped ``maze2d_dp``); ``options``: ``grid``."""
+        from envs.maze2d.view import Maze2DView
+
+        return Maze2DView(policy, **options)
+
+    def training_arrays(self, demos):
+        """The trainer's arrays from saved maze demonstrations (:func:`envs.maze2d.demos.training_arrays`)."""
+        from envs.maze2d.demos import training_arrays
+
+        return training_arrays(demos)
 
     def draw_background(self, ax) -> None:
         """The maze: walls dark, free cells light, rows downwards as in the reference GUI."""

@@ -1,5 +1,6 @@
 """A local web app for steering a policy by hand: ``python -m itps_jax.app --scene maze2d``
-(or ``--scene block_stacking``: the pick policy, seen from above, in the shipped trials' layouts).
+(or any registered scene, e.g. ``--scene block_stacking``: the pick policy, seen from above, in
+the shipped trials' layouts; scenes are found through :mod:`itps_jax.scenes`).
 
 A person sets the agent's start, sees the policy's unconditional samples, then draws a sketch,
 clicks a point or drags a correction and sees the steered batch for one method or all six side
@@ -8,7 +9,7 @@ is plain HTML, JavaScript and CSS shipped with the package.
 """
 
 from itps_jax.app.engine import Steerer, SteerRequest
-from itps_jax.app.scenes import SCENES, InputError, Rollout, SceneAdapter, Scored, load_scene
+from itps_jax.app.view import InputError, Rollout, Scored, View, load_view
 from itps_jax.app.server import create_app, parse_steer, resolve_trials_path
 from itps_jax.app.worker import LatestWins, Superseded
 
@@ -16,14 +17,13 @@ __all__ = [
     "InputError",
     "LatestWins",
     "Rollout",
-    "SCENES",
-    "SceneAdapter",
     "Scored",
     "SteerRequest",
     "Steerer",
     "Superseded",
+    "View",
     "create_app",
-    "load_scene",
+    "load_view",
     "parse_steer",
     "resolve_trials_path",
 ]

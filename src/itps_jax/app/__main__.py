@@ -1,4 +1,5 @@
-"""``python -m itps_jax.app --scene maze2d|block_stacking [--port N] [--host H] [--trials-dir DIR]``."""
+"""``python -m itps_jax.app --scene NAME [--port N] [--host H] [--trials-dir DIR]``: NAME is a registered
+scene (:func:`itps_jax.scenes.scene_names`)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import socket
 import sys
 from pathlib import Path
 
-from itps_jax.app.scenes import SCENES
+from itps_jax.scenes import scene_names
 
 #: Where trials are saved when no ``--trials-dir`` is given.
 DEFAULT_TRIALS_DIR = Path.home() / ".itps_jax" / "trials"
@@ -19,7 +20,7 @@ def main(argv=None) -> int:
     """Starts the app and serves until interrupted."""
     ap = argparse.ArgumentParser(prog="python -m itps_jax.app",
                                  description="Steer a policy by hand in the browser.")
-    ap.add_argument("--scene", choices=sorted(SCENES), default="maze2d")
+    ap.add_argument("--scene", choices=scene_names(), default="maze2d")
     ap.add_argument("--policy", default=None,
                     help="a shipped policy name or pretrained_model folder (default: the scene's DP)")
     ap.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: localhost only)")
@@ -41,13 +42,13 @@ def main(argv=None) -> int:
         print("The app needs FastAPI and uvicorn: pip install 'itps_jax[app]'", file=sys.stderr)
         return 2
     import itps_jax
-    from itps_jax.app.scenes import load_scene
+    from itps_jax.app.view import load_view
     from itps_jax.app.server import create_app
     from itps_jax.policies.unet import IMPLS
 
     print(f"loading the {args.scene} scene and its policy ...", flush=True)
     policy = itps_jax.load_pretrained(args.policy) if args.policy else None
-    scene = load_scene(args.scene, policy=policy)
+    scene = load_view(args.scene, policy=policy)
     if (args.dtype, args.unet_impl) != ("float32", "reference"):
         if not isinstance(scene.policy, itps_jax.DiffusionPolicy):
             ap.error("--dtype and --unet-impl apply to a diffusion policy only")

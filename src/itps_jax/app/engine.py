@@ -17,7 +17,7 @@ import numpy as np
 
 import itps_jax
 from itps_jax.steering import DEFAULT_GUIDE_RATIO
-from itps_jax.app.scenes import InputError, SceneAdapter
+from itps_jax.app.view import InputError, View
 
 __all__ = ["SteerRequest", "Steerer", "PAPER_BETA", "MAX_PROGRAMS"]
 
@@ -40,7 +40,7 @@ class SteerRequest(NamedTuple):
       mcmc_steps: M for SS.
       batch_size: B.
       seed: the sampling key's seed (every method sees the same key).
-      layout: the scene's layout number (None: its default; :meth:`SceneAdapter.at_layout`).
+      layout: the scene's layout number (None: its default; :meth:`View.at_layout`).
     """
 
     start: np.ndarray
@@ -62,11 +62,11 @@ class Steerer:
     """Runs steering requests for one scene's policy.
 
     Args:
-      scene: the scene adapter (its ``policy`` is steered).
+      scene: the scene's view (its ``policy`` is steered).
       log: where compile progress goes (default ``print``, flushed).
     """
 
-    def __init__(self, scene: SceneAdapter, log: Optional[Callable[[str], None]] = None):
+    def __init__(self, scene: View, log: Optional[Callable[[str], None]] = None):
         self.scene, self.policy = scene, scene.policy
         self.log = log or (lambda msg: print(msg, flush=True))
         diffusion = isinstance(self.policy, itps_jax.DiffusionPolicy)

@@ -31,7 +31,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from itps_jax.app.engine import SteerRequest, Steerer
-from itps_jax.app.scenes import KINDS, InputError, SceneAdapter
+from itps_jax.app.view import KINDS, InputError, View
 from itps_jax.app.worker import LatestWins, Superseded
 
 __all__ = ["create_app", "parse_steer", "resolve_trials_path", "MAX_POINTS", "MAX_BATCH", "MAX_MCMC",
@@ -90,7 +90,7 @@ _HINT = {"sketch": "a sketch needs at least 2 points: drag to draw one (a click 
          "none": "unconditional sampling takes no points; set kind to sketch, point or correction."}
 
 
-def parse_steer(body, scene: SceneAdapter, methods: Sequence[str]) -> SteerRequest:
+def parse_steer(body, scene: View, methods: Sequence[str]) -> SteerRequest:
     """Validates a ``/api/steer`` body into a :class:`SteerRequest`; raises :class:`InputError`."""
     if not isinstance(body, dict):
         raise InputError("body", f"the request body must be a JSON object, got {_type(body)}.")
@@ -170,7 +170,7 @@ async def _json_body(request: Request):
         raise InputError("body", f"the request body is not JSON ({e}).") from None
 
 
-def _trial_list(value, scene: SceneAdapter) -> list:
+def _trial_list(value, scene: View) -> list:
     if not isinstance(value, list) or not value:
         raise InputError("trials", f"trials must be a non-empty list of {{start, sketch}}, got {_type(value)}.")
     if len(value) > MAX_TRIALS:
@@ -191,12 +191,12 @@ def _trial_list(value, scene: SceneAdapter) -> list:
     return out
 
 
-def create_app(scene: SceneAdapter, trials_dirs: Sequence[Path], precompile: Sequence[str] = (),
+def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[str] = (),
                batch_size: int = 32, log: Optional[Callable[[str], None]] = None) -> FastAPI:
     """The app for one scene.
 
     Args:
-      scene: the scene adapter, holding the policy.
+      scene: the scene's view, holding the policy.
       trials_dirs: folders trial files may be read from; new files go to the first (created).
       precompile: methods compiled at startup, on the worker, before any request (``"all"``
         for every method); the rest compile on first use.
@@ -204,7 +204,7 @@ def create_app(scene: SceneAdapter, trials_dirs: Sequence[Path], precompile: Seq
       log: progress messages (default ``print``).
 
     Example:
-      >>> app = create_app(load_scene("maze2d"), [Path("trials")])  # doctest: +SKIP
+      >>> app = create_app(load_view("maze2d"), [Path("trials")])  # doctest: +SKIP
     """
     dirs = [Path(d) for d in trials_dirs]
     if not dirs:

@@ -20,8 +20,8 @@ Modules, one job each:
 * :mod:`~itps_jax.train.cli`: the command line.
 
 Example:
-  >>> from envs.maze2d.demos import load_demos, training_arrays
-  >>> data = training_arrays(load_demos("demos.npz"))  # doctest: +SKIP
+  >>> from itps_jax.scenes import load_scene
+  >>> data = load_scene("maze2d").training_arrays(load_demos("demos.npz"))  # doctest: +SKIP  # doctest: +SKIP
   >>> cfg = TrainConfig(policy=fit_to_data(dp_config(), data), steps=200)  # doctest: +SKIP
   >>> policy = train(cfg, data, "runs/dp")  # doctest: +SKIP
 """

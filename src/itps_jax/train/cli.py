@@ -2,15 +2,14 @@
 
 ``--data`` is an ``.npz`` in the trainer's layout (``observation.state``, optional
 ``observation.environment_state``, ``action``, ``episode_ends``; see :mod:`itps_jax.train.data`)
-or a scene's own demonstration file, which ``envs.<--scene>.demos.training_arrays`` converts
-(the maze's by default). The policy's input and output shapes are taken from the data.
+or a scene's own demonstration file, which the scene registered as ``--scene`` converts to those
+named arrays (:meth:`itps_jax.scenes.Scene.training_arrays`; the maze's by default). The policy's input and output shapes are taken from the data.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import os
 import shlex
 import stat
@@ -22,6 +21,7 @@ import jax
 import numpy as np
 
 from itps_jax.policies.configs import STATE_KEY
+from itps_jax.scenes import load_scene
 from itps_jax.schedules import PREDICTION_TYPES
 from itps_jax.train.checkpoint import write_atomic
 from itps_jax.train.config import TrainConfig, act_config, dp_config
@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="npz with observation.state, [observation.environment_state], action and "
                         "episode_ends, or a scene's demonstration file (see --scene)")
     p.add_argument("--scene", default="maze2d",
-                   help="scene whose envs.<scene>.demos.training_arrays converts --data when it is not in "
+                   help="registered scene whose training_arrays converts --data when it is not in "
                         "the trainer's layout (default: maze2d)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     run = p.add_argument_group("run")
@@ -144,15 +144,15 @@ def load_training_data(path, scene: str = "maze2d") -> dict[str, np.ndarray]:
     """An ``.npz`` of demonstrations in the trainer's layout.
 
     A file already in that layout (it has ``observation.state``) is returned as read; any other
-    is converted by ``envs.<scene>.demos.training_arrays``.
+    is converted by the registered scene ``scene`` (:meth:`itps_jax.scenes.Scene.training_arrays`).
+
+    Raises:
+      ValueError: no scene is registered as ``scene``.
     """
     data = load_demos(path)
     if STATE_KEY in data:
         return data
-    if not scene.isidentifier():
-        raise ValueError(f"--scene must be a scene folder name under envs/, got {scene!r}.")
-    module = importlib.import_module(f"envs.{scene}.demos")
-    return module.training_arrays(data)
+    return load_scene(scene).training_arrays(data)
 
 
 def check_compile_cache(path) -> Path:

@@ -11,8 +11,8 @@ A dataset is a mapping of arrays with one row per frame:
   window is equally likely. A scene uses it to draw the rare frames where the demonstrator
   decides (and its own motion does not yet tell) more often than their share of the data.
 
-A scene converts its own demonstration layout into this one (the maze with
-:func:`envs.maze2d.demos.training_arrays`); the policy's input and output shapes follow from it
+A scene converts its own demonstration layout into this one
+(:meth:`itps_jax.scenes.Scene.training_arrays`); the policy's input and output shapes follow from it
 (:func:`fit_to_data`) and the normalisation statistics are computed per key.
 
 Samples are windows that lie wholly inside one episode:

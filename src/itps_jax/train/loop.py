@@ -202,8 +202,8 @@ def train(cfg: TrainConfig, data: Mapping[str, np.ndarray], out,
       same weights are written in float16 to ``out/pretrained_model``.
 
     Example:
-      >>> from envs.maze2d.demos import load_demos, training_arrays
-      >>> data = training_arrays(load_demos("demos.npz"))
+      >>> from itps_jax.scenes import load_scene
+      >>> data = load_scene("maze2d").training_arrays(load_demos("demos.npz"))  # doctest: +SKIP
       >>> policy = fit_to_data(dp_config(down_dims=(16, 32), horizon=16, n_action_steps=15), data)
       >>> policy = train(TrainConfig(policy=policy, steps=200, batch=64), data, "runs/dp")  # doctest: +SKIP
     """

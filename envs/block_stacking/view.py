@@ -1,4 +1,4 @@
-"""The block-stacking scene for the app: every call into ``envs.block_stacking`` lives here.
+"""Block stacking's view for the steering page (:class:`itps_jax.app.View`): ``SCENE.view()``.
 
 A layout is one of the shipped trials' scene states (:mod:`envs.block_stacking.trials`): four
 cubes and the gripper. The page shows it from above (``x`` to the right, ``y`` up, in
@@ -44,9 +44,9 @@ from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, cube_under, lift_as_reach, load_trials,
                                         save_trials, sketch_cuts)
 from envs.tabletop.gripper import Z_RANGE
-from itps_jax.app.scenes import InputError, Rollout, SceneAdapter, Scored
+from itps_jax.app.view import InputError, Rollout, Scored, View
 
-__all__ = ["BlockStackingAdapter", "REACH", "VIEW_HALF", "cube_under", "lift_stroke"]
+__all__ = ["BlockStackingView", "REACH", "VIEW_HALF", "cube_under", "lift_stroke"]
 
 #: Largest ``|x|``, ``|y|`` (m) of a start or a stroke point: the cubes' workspace and the half
 #: cube by which a cube at its edge reaches beyond it.
@@ -80,7 +80,7 @@ def _padded(a: np.ndarray) -> tuple[np.ndarray, int]:
     return np.concatenate([a, np.repeat(a[-1:], size - n, axis=0)]), n
 
 
-class BlockStackingAdapter(SceneAdapter):
+class BlockStackingView(View):
     """Block stacking and its pick policy, in one of the shipped trials' layouts.
 
     Args:
@@ -118,7 +118,7 @@ class BlockStackingAdapter(SceneAdapter):
     def point_dim(self) -> int:
         return 2
 
-    def at_layout(self, layout) -> "BlockStackingAdapter":
+    def at_layout(self, layout) -> "BlockStackingView":
         if layout is None:
             return self
         n = len(self.layouts)
@@ -172,7 +172,7 @@ class BlockStackingAdapter(SceneAdapter):
         """The collision rule's per-step flags of ``(B, T, 4)`` plans in this layout: ``(B, T)``."""
         if self._shared["collide"] is None:
             mx = SCENE.mjx_model()
-            one = lambda state, plan: SCENE.collision(mx, plan, state=state)[0]  # noqa: E731
+            one = lambda state, plan: SCENE.collision(mx, state, plan)[0]  # noqa: E731
             self._shared["collide"] = jax.jit(jax.vmap(one, in_axes=(None, 0)))
         plans = np.ascontiguousarray(finite_plans(plans))  # as the benchmark checks a diverged sample
         cache = self._shared["hits"]

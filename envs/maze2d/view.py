@@ -1,4 +1,4 @@
-"""The maze2d scene for the app: every call into ``envs.maze2d`` lives here.
+"""The maze's view for the steering page (:class:`itps_jax.app.View`): ``SCENE.view()``.
 
 Scene units are the maze's (``x`` = grid row, ``y`` = grid column, cell centres at integers);
 the page draws cells as unit squares with ``y`` to the right and ``x`` down, as the published
@@ -20,9 +20,9 @@ from envs.maze2d import MAZE2D_LARGE, grid_rule, put_model, reset_data, step
 from envs.maze2d import SCENE, metrics
 from itps_jax.objectives import mean_l2, resample_sketch
 from envs.maze2d import trials as maze_trials
-from itps_jax.app.scenes import InputError, Rollout, SceneAdapter, Scored
+from itps_jax.app.view import InputError, Rollout, Scored, View
 
-__all__ = ["Maze2DAdapter"]
+__all__ = ["Maze2DView"]
 
 # Waypoint tracking: a PD force on D4RL's point mass (gear 100, ~4.2 kg). kp = 2 gives a
 # stiffness of 200 N per maze unit and kd = 0.57 about critical damping with the joint damping
@@ -30,7 +30,7 @@ __all__ = ["Maze2DAdapter"]
 _KP, _KD, _SUBSTEPS = 2.0, 0.57, 10
 
 
-class Maze2DAdapter(SceneAdapter):
+class Maze2DView(View):
     """Maze2D-large and a policy over it.
 
     Args:

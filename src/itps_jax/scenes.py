@@ -1,33 +1,35 @@
-"""The scene contract: what a world under ``envs/<scene>/`` provides to steering, training and
-the benchmarks, which are written once over it.
+"""The scene contract and its registry: how the app, the trainer and the benchmarks find a scene.
 
-A scene is a folder whose package exposes ``SCENE``, an object with the attributes and methods
-of :class:`Scene` (a :class:`typing.Protocol`: no base class to inherit). Gymnax and Brax
-register environments by name the same way; MJX's model/data split is kept: the MJX model is
-built once (:meth:`Scene.mjx_model`) and every check is a pure function of (model, arrays) that
-the caller batches with ``jax.vmap``.
+The library knows no scene. A scene is a package outside it (the project's live in ``envs/``)
+that exposes one object implementing :class:`Scene`, registered by name under the Python entry
+point group ``itps_jax.scenes`` (a line of ``pyproject.toml``)::
+
+    [project.entry-points."itps_jax.scenes"]
+    maze2d = "envs.maze2d:SCENE"
+
+Everything above the library finds scenes through :func:`load_scene` and :func:`scene_names`
+alone, so a new scene is a new package and one registry line; no code here imports it.
 
 Example:
-    >>> scene = load_scene("maze2d")
-    >>> scene.action_dim, sorted(scene.policies)
+    >>> scene = load_scene("maze2d")  # doctest: +SKIP
+    >>> scene.action_dim, sorted(scene.policies)  # doctest: +SKIP
     (2, ['act', 'dp'])
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
+import functools
 import math
+from importlib import metadata
 from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from itps_jax import METHODS
+__all__ = ["ENTRY_POINT_GROUP", "Scene", "Variant", "load_scene", "scene_names"]
 
-__all__ = ["Scene", "SCENES", "Variant", "load_scene"]
-
-#: Scenes that ship with the project, by name (the folder under ``envs/``).
-SCENES = ("maze2d", "block_stacking")
+#: The entry point group scenes register under.
+ENTRY_POINT_GROUP = "itps_jax.scenes"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,32 +87,39 @@ class Variant:
 class Scene(Protocol):
     """What a scene provides. Arrays are in env units unless a name says otherwise.
 
+    The members fall in four parts:
+
+    * **World**: :meth:`mjx_model` (built once) and :meth:`collision`, the scene's physical
+      check of plans.
+    * **Task**: trials and the synthetic user (:meth:`load_trials`, :meth:`synthesize_trials`),
+      what a policy observes (:meth:`observation`, :meth:`op_obs_fn`), the interaction a method
+      gets (:meth:`interaction`), and the metrics (:meth:`evaluate`, :meth:`summarize`,
+      :meth:`trial_groups`), with the default β of the methods that guide (``guide_ratio``).
+    * **View**: :meth:`view`, what the steering page draws and how a drawing becomes the
+      scene's interaction (:class:`itps_jax.app.View`); :meth:`draw` for figures.
+    * **Demonstrations**: :meth:`training_arrays`, the named arrays the trainer takes.
+
     Attributes:
-      name: the folder name, e.g. ``"maze2d"``.
+      name: the registry name, e.g. ``"maze2d"``.
       action_dim: D of the policy's actions (the maze: xy; block stacking: xyz + grip).
       interaction_dim: the dimensions a person's Point/Sketch/Nudge gives (the first
         ``interaction_dim`` action dimensions; ≤ ``action_dim``).
-      input_dims: ``{input key: size}`` of what a policy observes (the maze: both keys 2; block
-        stacking: gripper xyz + grip 4, the cubes' poses 28); :meth:`observation` fills them.
+      input_dims: ``{input key: size}`` of what a policy observes; :meth:`observation` fills them.
       policies: ``{role: shipped policy name}`` (roles are table rows, e.g. ``"dp"``, ``"act"``).
       methods: ``{role: methods}`` the benchmark runs for each role: names of
         ``itps_jax.METHODS`` or of ``variants``.
-      guide_ratio: ``{method: β}``, the scene's default β for the methods that read it (GD, SS).
-      variants: ``{name: Variant}``, the scene's named settings beside the plain methods (e.g.
-        block stacking's GD with β off for the later half of the steps); may be empty.
+      guide_ratio: ``{method: β}``, the scene's default β for the methods that read it (GD, SS);
+        the benchmarks and the steering page both take β from here.
+      variants: ``{name: Variant}``, the scene's named settings beside the plain methods; may be empty.
       proportion_metrics: ``{metric key: per-trial key}`` for the summary metrics that are a
-        fraction of trials: the metric's per-trial indicator (N,) bool in :meth:`evaluate`'s
-        per-trial arrays. These get Wilson score intervals; a metric averaged within a trial
-        first (a share of colliding samples) is not one. May be empty.
+        fraction of trials (their per-trial indicator in :meth:`evaluate`'s arrays); may be empty.
       paired_findings: ``((method, baseline, metric), ...)``: the paper's findings compared on
         the same trials; ``metric`` is ``"collision"`` or a key of ``proportion_metrics``.
-      quick: ``{"trials": int, "sweep_trials": int, "beta_grid": (β, ...)}``, what ``--quick``
-        runs (the β grid gets the scene's default β added).
+      quick: ``{"trials": int, "sweep_trials": int, "beta_grid": (β, ...)}``, what ``--quick`` runs.
       paper: the paper's reported numbers, ``{role: {method: {metric: value}}}``.
       metric_rows: ``((key, label), ...)`` the results table shows, in order.
-      units: one phrase for the table caption, e.g. ``"L2 in maze units / 9"``.
-      bounds: ``(low (D,), high (D,))`` of the action space: the workspace a tiny random test
-        policy is normalised to.
+      units: one phrase for the table caption.
+      bounds: ``(low (D,), high (D,))`` of the action space.
       default_trials: the path of the shipped trials.
     """
 
@@ -134,8 +143,9 @@ class Scene(Protocol):
     def mjx_model(self) -> Any:
         """The scene's MJX model, built from its MJCF once and cached."""
 
-    def collision(self, mx: Any, plan: Any) -> tuple[Any, Any]:
-        """Pure check of one plan ``(T, D)``: ``(per_step (T,), any ())`` booleans; callers vmap it."""
+    def collision(self, mx: Any, state: Any, plan: Any) -> tuple[Any, Any]:
+        """Pure check of one plan ``(T, D)`` in a trial's ``state`` (None for a scene whose
+        obstacles never move): ``(per_step (T,), any ())`` booleans; callers vmap it."""
 
     def load_trials(self, path=None) -> list:
         """The shipped trials (or those at ``path``): each holds a start and an interaction."""
@@ -171,26 +181,49 @@ class Scene(Protocol):
              method: str) -> None:
         """Draws the scene, one trial's interaction and a batch of samples on a matplotlib axis."""
 
+    def view(self, policy=None, **options) -> Any:
+        """The steering page's view of the scene (an :class:`itps_jax.app.View`) over ``policy``
+        (default: the scene's shipped DP)."""
+
+    def training_arrays(self, demos: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The trainer's named arrays (``observation.*``, ``action``, ``episode_ends``, optional
+        ``sample_weight``) from the scene's saved demonstrations."""
+
+
+@functools.lru_cache(maxsize=1)
+def _entry_points() -> dict:
+    return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def scene_names() -> tuple[str, ...]:
+    """The registered scenes' names, sorted."""
+    return tuple(sorted(_entry_points()))
+
 
 def load_scene(name: str) -> Scene:
-    """The ``SCENE`` of ``envs/<name>/``, checked against the contract.
+    """The scene registered as ``name``, checked against the contract.
 
     Raises:
-      ValueError: for a name that is not a shipped scene, or a scene whose ``methods`` name
-        something that is neither a steering method nor one of its ``variants``.
-      TypeError: if the package's ``SCENE`` lacks part of the contract.
+      ValueError: for a name no scene is registered under (the message lists those that are),
+        or a scene whose ``methods`` name something that is neither a steering method nor one of
+        its ``variants``.
+      TypeError: if the registered object lacks part of the contract.
     """
-    if name not in SCENES:
-        raise ValueError(f"unknown scene {name!r}; shipped scenes: {list(SCENES)}")
-    scene = importlib.import_module(f"envs.{name}").SCENE
+    from itps_jax.steering import METHODS
+
+    eps = _entry_points()
+    if not isinstance(name, str) or name not in eps:
+        raise ValueError(f"unknown scene {name!r}; registered scenes: {list(scene_names())} "
+                         f"(entry point group {ENTRY_POINT_GROUP!r}; reinstall the package after adding one)")
+    scene = eps[name].load()
     if not isinstance(scene, Scene):
         missing = [a for a in _members() if not hasattr(scene, a)]
-        raise TypeError(f"envs.{name}.SCENE does not satisfy the Scene contract; it lacks {missing}")
+        raise TypeError(f"scene {name!r} ({eps[name].value}) does not satisfy the Scene contract; it lacks {missing}")
     unknown = sorted({m for ms in scene.methods.values() for m in ms} - set(METHODS) - set(scene.variants))
     clash = sorted(set(scene.variants) & set(METHODS))
     if unknown or clash:
-        raise ValueError(f"envs.{name}.SCENE: method names {unknown} are neither steering methods nor variants"
-                         if unknown else f"envs.{name}.SCENE: variants {clash} shadow steering methods")
+        raise ValueError(f"scene {name!r}: method names {unknown} are neither steering methods nor variants"
+                         if unknown else f"scene {name!r}: variants {clash} shadow steering methods")
     return scene
 
 

@@ -1,34 +1,32 @@
-"""What the app needs from a scene, and the scenes it can serve.
+"""What the app needs from a scene: its view.
 
-The server and the page are written once over :class:`SceneAdapter`; each scene is one module
-that implements it (``maze2d``, ``block_stacking``). A scene describes itself to the page in view
-units (``describe``), validates what a person drew, turns it into a steering interaction, scores a
-batch of trajectories, rolls a plan out in its physics and reads and writes its trial files.
+The server and the page are written once over :class:`View`; each scene implements it in its
+own package and hands it out through the scene contract (:meth:`itps_jax.scenes.Scene.view`),
+found by name in the registry (:func:`itps_jax.scenes.load_scene`). A view describes the scene to
+the page in view units (``describe``), validates what a person drew, turns it into a steering
+interaction, scores a batch of trajectories, rolls a plan out in its physics and reads and
+writes its trial files.
 
 Three members have defaults that fit a scene whose agent state, drawing and action share one
 space (the maze): ``start_dim`` and ``point_dim`` (the action's size), ``lift`` (a drawing is
 already in scene units) and ``at_layout`` (one fixed layout). A scene drawn in a 2-D view of a
 3-D world (block stacking, seen from above) overrides them: the page draws ``point_dim = 2``
-points, the adapter lifts them to 3-D, and the request names one of the scene's layouts.
+points, the view lifts them to 3-D, and the request names one of the scene's layouts.
 """
 
 from __future__ import annotations
 
 import abc
-import importlib
 from pathlib import Path
 from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 
-__all__ = ["InputError", "SceneAdapter", "Scored", "Rollout", "SCENES", "load_scene"]
+__all__ = ["InputError", "Rollout", "Scored", "View", "load_view"]
 
 #: Interaction kinds a person can draw.
 KINDS = ("none", "sketch", "point", "correction")
 
-#: ``--scene`` name -> ``module:class`` of its adapter (imported only when chosen).
-SCENES = {"maze2d": "itps_jax.app.maze2d:Maze2DAdapter",
-          "block_stacking": "itps_jax.app.block_stacking:BlockStackingAdapter"}
 
 
 class InputError(ValueError):
@@ -72,7 +70,7 @@ class Rollout(NamedTuple):
     objects: Optional[np.ndarray] = None
 
 
-class SceneAdapter(abc.ABC):
+class View(abc.ABC):
     """One scene as the app sees it. All arrays are host numpy in scene units.
 
     Attributes:
@@ -105,7 +103,7 @@ class SceneAdapter(abc.ABC):
         """The drawing ``(L, point_dim)`` in scene units, after :meth:`check_points` (default: as drawn)."""
         return points
 
-    def at_layout(self, layout) -> "SceneAdapter":
+    def at_layout(self, layout) -> "View":
         """The scene with its layout number ``layout`` (the request's ``layout``; None: the default).
 
         Raises:
@@ -154,13 +152,19 @@ class SceneAdapter(abc.ABC):
     trial_suffix = ".jsonl"
 
 
-def load_scene(name: str, **kwargs) -> SceneAdapter:
-    """Builds the adapter registered as ``name`` in :data:`SCENES`.
+def load_view(name: str, **options) -> View:
+    """The view of the scene registered as ``name`` (:func:`itps_jax.scenes.load_scene`).
 
-    Example:
-      >>> scene = load_scene("maze2d")  # doctest: +SKIP
+    ``options`` go to the scene's :meth:`~itps_jax.scenes.Scene.view` (``policy=``, and what the
+    scene takes besides, e.g. block stacking's ``trials_path``).
+
+    Raises:
+      ValueError: no scene is registered as ``name``.
+      TypeError: the scene's view is not a :class:`View`.
     """
-    if name not in SCENES:
-        raise ValueError(f"Unknown scene {name!r}; available: {sorted(SCENES)}.")
-    module, cls = SCENES[name].split(":")
-    return getattr(importlib.import_module(module), cls)(**kwargs)
+    from itps_jax.scenes import load_scene
+
+    view = load_scene(name).view(**options)
+    if not isinstance(view, View):
+        raise TypeError(f"scene {name!r} returned a {type(view).__name__} as its view, not an itps_jax.app.View")
+    return view
