@@ -112,9 +112,9 @@ class Interaction(NamedTuple):
     plan_mask: jax.Array  # (H,) which plan steps the objective covers
     action_target: jax.Array  # (T, D) target on the executed actions, for the returned cost
     action_mask: jax.Array  # (T,)
-    correction: jax.Array  # (T, D) the correction OP applies (padded)
+    correction: jax.Array  # (T, D) the correction OP applies (padded; only its `dims` are given)
     correction_len: jax.Array  # () int, k
-    dims: jax.Array  # (D,) bool, the action dimensions the interaction constrains
+    dims: jax.Array  # (D,) bool, the action dimensions the interaction constrains (gives)
 
 
 def _float32(x, what: str) -> np.ndarray:
@@ -156,8 +156,10 @@ def prepare_interaction(policy, z, op_steps: int = DEFAULTS["op_steps"]) -> Inte
     """Turns ``Point``/``Sketch``/``Nudge``/None into the fixed-shape :class:`Interaction`.
 
     An interaction of D' < D dimensions covers the first D' action dimensions (padded with
-    zeros, masked out of every cost). The correction OP applies: a Nudge's states, a Sketch's
-    first ``op_steps`` points, a Point as one state (the robot moved there); None gives none.
+    zeros, masked out of every cost; ``dims`` says which are given, and OP keeps the observed
+    values of the others, see :func:`steer`). The correction OP applies: a Nudge's states, a
+    Sketch's first ``op_steps`` points, a Point as one state (the robot moved there); None gives
+    none.
     """
     c = policy.config
     dim, horizon, t_len = c.action_dim, policy.horizon, c.n_action_steps
@@ -207,12 +209,26 @@ def prepare_interaction(policy, z, op_steps: int = DEFAULTS["op_steps"]) -> Inte
     return Interaction(*(jnp.asarray(a) for a in arrays), jnp.asarray(k, jnp.int32), jnp.asarray(dims))
 
 
+def _observed_action_key(policy) -> Optional[str]:
+    """The input key whose value is the action's state (same dimension), or None.
+
+    ``"observation.state"`` when it is action-shaped, else the first action-shaped input key.
+    OP reads the last observed value of the dimensions an interaction does not give from it.
+    """
+    c = policy.config
+    shaped = [k for k in c.input_keys if int(c.input_shapes[k][0]) == c.action_dim]
+    if "observation.state" in shaped:
+        return "observation.state"
+    return shaped[0] if shaped else None
+
+
 def held_obs_fn(policy) -> Callable:
     """OP's default observation: the robot reset to the correction's last state and held there.
 
     Returns ``obs_fn(states (n_obs_steps, D), obs) -> {key: (n_obs_steps, dim)}`` giving every
     input key the last state, repeated (the published OP; right where the state is the
-    observation, as in the maze); ``obs``, the observation before the correction, is not needed.
+    observation, as in the maze); ``obs``, the observation before the correction, is not needed:
+    a dimension the correction does not give already holds its observed value in ``states``.
     A policy whose inputs are not action-shaped needs its scene's ``obs_fn``.
 
     Raises:
@@ -266,10 +282,13 @@ def build_steer(
         obs_fn = held_obs_fn(policy)
     s_len = len(timesteps)
 
+    user_cost = None if objective is None else _checked_objective(objective)
+    held_key = _observed_action_key(policy) if method == "op" else None
+
     def alignment(pol, inter):
         """ξ(plan) on the normalised plan: the user's objective, else the interaction's L2."""
-        if objective is not None:
-            return objective
+        if user_cost is not None:
+            return user_cost
         return obj.correction(pol.normalize_action(inter.plan_target), inter.plan_mask, inter.dims)
 
     def sample_plans(pol, inter, obs_norm, key, guide_ratio, noise):
@@ -302,6 +321,10 @@ def build_steer(
         )
 
     def run(pol, inter: Interaction, obs, key, guide_ratio, noise=None):
+        if method == "op":
+            # The last observed state, (D,) for an observation the batch shares, else (B, D).
+            held = (jnp.asarray(obs[held_key], jnp.float32)[..., -1, :] if held_key is not None
+                    else jnp.full((c.action_dim,), jnp.nan, jnp.float32))
         obs = {k: jnp.broadcast_to(jnp.asarray(obs[k], jnp.float32), (b,) + jnp.shape(obs[k])[-2:])
                for k in c.input_keys}
         guide_ratio = jnp.broadcast_to(jnp.asarray(guide_ratio, jnp.float32), (s_len,))
@@ -311,10 +334,18 @@ def build_steer(
             # (k = 0) the robot stays where the observation has it.
             k = jnp.maximum(inter.correction_len, 1)
             idx = jnp.clip(k - c.n_obs_steps + jnp.arange(c.n_obs_steps), 0, None)
-            states = inter.correction[idx]
+            # A dimension the correction does not give (a grip under an xyz nudge) stays at its
+            # last observed value; with no action-shaped input nothing observed it: NaN, so an
+            # obs_fn that reads it fails loudly rather than observing a made-up 0. The select
+            # keeps a full-dimensional correction's states bit for bit, and states the batch
+            # shares stay unbatched, as the published OP's (XLA then computes them alike).
+            states = jnp.where(inter.dims, inter.correction[idx], held[..., None, :])
             # Each batch row's observation goes in too: what the correction does not move (a
             # scene's objects) stays as that row observed it.
-            new_obs = jax.vmap(lambda o: obs_fn(states, o))(obs)
+            if states.ndim == 2:
+                new_obs = jax.vmap(lambda o: obs_fn(states, o))(obs)
+            else:
+                new_obs = jax.vmap(obs_fn)(states, obs)
             moved = inter.correction_len > 0
             obs = {kk: jnp.where(moved, jnp.asarray(new_obs[kk], jnp.float32), obs[kk]) for kk in c.input_keys}
         plan, steps = sample_plans(pol, inter, pol.normalize_obs(obs), key, guide_ratio, noise)
@@ -323,9 +354,14 @@ def build_steer(
             t = jnp.arange(actions.shape[1])
             src = jnp.clip(t - inter.correction_len, 0, actions.shape[1] - 1)
             spliced = actions[:, src]
-            actions = jnp.where((t < inter.correction_len)[None, :, None], inter.correction[None], spliced)
-        if objective is not None:
-            cost = objective(plan)
+            # The corrected steps command what the restart observation says: the given dims
+            # from the correction, the others held at the observed value (a grip keeps
+            # holding), or without one the policy's first action from the restart state.
+            free = held if held_key is not None else actions[:, 0]
+            corrected = jnp.where(inter.dims, inter.correction, free[..., None, :])
+            actions = jnp.where((t < inter.correction_len)[None, :, None], corrected, spliced)
+        if user_cost is not None:
+            cost = user_cost(plan)
         else:
             cost = obj.mean_l2(actions, inter.action_target, inter.action_mask, inter.dims)
         # A NaN/inf action makes its cost NaN/inf, so the plan and the cost tell it (no extra pass
@@ -343,6 +379,34 @@ def build_steer(
     run.method = method
     run.mcmc_steps = m
     return run
+
+
+def _checked_objective(objective: Callable) -> Callable:
+    """``objective`` with its output checked when traced: a real float cost per trajectory.
+
+    A scalar for the batch would give every trajectory one cost (PR ranks nothing, guidance is
+    scaled by 1/B); a ``(B, 1)`` or ``(B, H)`` cost would broadcast the ranking into the batch.
+    """
+
+    def cost(plan):
+        out = objective(plan)
+        want = tuple(plan.shape[:1])
+        if not isinstance(out, (jax.Array, np.ndarray, np.generic, float, int)):
+            raise TypeError(f"objective must return a {want} array of costs, one per trajectory of the "
+                            f"{tuple(plan.shape)} plan; it returned a {type(out).__name__}.")
+        shape, dtype = tuple(np.shape(out)), jnp.result_type(out)
+        if shape != want:
+            hint = (" (a scalar for the whole batch: reduce over the plan's steps and dimensions only, "
+                    "axis=(-2, -1))" if shape == () else "")
+            raise ValueError(f"objective returned shape {shape} for a plan of shape {tuple(plan.shape)}; it "
+                             f"must return one cost per trajectory, shape {want}{hint}.")
+        if not jnp.issubdtype(dtype, jnp.floating):
+            kind = "complex" if jnp.issubdtype(dtype, jnp.complexfloating) else dtype.name
+            raise TypeError(f"objective returned {kind} costs (dtype {dtype.name}); it must return real "
+                            f"floating-point costs, shape {want}, to rank and differentiate.")
+        return out
+
+    return cost
 
 
 def _check_method(policy, method) -> str:
@@ -490,6 +554,17 @@ def steer(
 ) -> SteerOutput:
     """Samples a batch of trajectories from a frozen policy, steered toward the interaction z.
 
+    OP with an interaction of fewer dimensions than the action (an xyz Nudge of an xyz + grip
+    robot, a 1-D Nudge in the maze): the user moved only what they gave, so the other
+    dimensions keep their last observed value, read from the action-shaped input
+    (``observation.state`` where it is, else the first input of the action's dimension), in
+    the corrected steps and in the states ``obs_fn`` gets: a held cube stays held, the maze
+    agent stays on its row, and the policy is sampled again from exactly the state the
+    corrected steps end in. Where no input is action-shaped nothing observed them: the
+    corrected steps take the policy's first action from the restart state, and ``obs_fn`` gets
+    NaN there (it should read them from its ``obs``). A full-dimensional interaction is the
+    published OP, bit for bit.
+
     Args:
       policy: a :class:`DiffusionPolicy` or :class:`ACTPolicy` (``load_pretrained``).
       z: ``Point``, ``Sketch``, ``Nudge`` (env units) or None (RS needs none).
@@ -513,18 +588,25 @@ def steer(
         observation; :func:`held_obs_fn`). It is part of the compile cache key: pass the same
         function object each call, not a fresh lambda, or every call recompiles.
       objective: any cost ``ξ(plan (B, H, D)) -> (B,)`` of the normalised plan (e.g. built
-        from :mod:`itps_jax.objectives` and added up with ``objectives.combine``). It replaces
-        the interaction's L2 for GD/SS guidance, PR/OP ranking and the returned ``cost``
-        (BI still starts from z; OP still applies z's correction). Part of the compile cache
-        key, like ``obs_fn``.
+        from :mod:`itps_jax.objectives` and added up with ``objectives.combine``), real floats,
+        one per trajectory (another shape or dtype raises). It replaces the interaction's L2
+        for GD/SS guidance, PR/OP ranking and the returned ``cost`` (BI still starts from z; OP
+        still applies z's correction). Part of the compile cache key, like ``obs_fn``: it is
+        traced once per compiled program, so any value it reads from outside itself (a
+        global, a list, an object's attribute) is frozen at the first call, and changing that
+        value later silently changes nothing. Build a new function for a new value instead
+        (``objectives.point(new_goal)``, or ``functools.partial(cost, goal=jnp.asarray(g))``
+        each time; each new function compiles once). The same holds for ``obs_fn``.
 
     Returns:
       :class:`SteerOutput` with ``actions (B, T, D)``, ``cost (B,)``, ``plan`` and ``info``.
 
     Raises:
       FloatingPointError: if every returned trajectory is non-finite (NaN or inf; e.g. an
-        enormous β or observation). When only some are, they get cost ``inf``, are ranked last,
-        are marked in ``info.finite``, and a ``RuntimeWarning`` says how many.
+        enormous β or observation) or has a non-finite cost; the message says which (a finite
+        plan with a NaN cost is the objective's). When only some are, they get cost ``inf``,
+        are ranked last, are marked in ``info.finite``, and a ``RuntimeWarning`` says how many.
+      ValueError, TypeError: an ``objective`` whose output is not ``(B,)`` real floats.
 
     Example:
       >>> policy = load_pretrained("maze2d_dp")  # doctest: +SKIP
@@ -553,12 +635,24 @@ def steer(
         key = jax.random.key(0)
     fn = _compiled(method, b, m, n, int(bi_start), float(bi_noise_std), obs_fn, objective)
     out = fn(policy, inter, obs_arr, key, g, noise_arr)
-    n_bad = int(b - np.count_nonzero(np.asarray(out.info.finite)))
-    if n_bad == b:
-        raise FloatingPointError(
-            f"all {b} steered trajectories are NaN or inf: the policy's weights, the observation or "
-            f"guide_ratio (β) drove the sampler out of range; nothing can be ranked.")
+    finite = np.asarray(out.info.finite)
+    n_bad = int(b - np.count_nonzero(finite))
     if n_bad:
-        warnings.warn(f"{n_bad} of {b} steered trajectories are NaN or inf; they have cost inf, are ranked "
-                      "last and are marked in info.finite.", RuntimeWarning, stacklevel=2)
+        # A trajectory is bad through its plan or its cost: say which, not the sampler for both.
+        plan_ok = np.isfinite(np.asarray(out.plan)).all(axis=(1, 2))
+        n_plan, n_cost = int(np.count_nonzero(~plan_ok)), int(np.count_nonzero(plan_ok & ~finite))
+        what = ("the objective returned it" if objective is not None
+                else "the actions or their mean L2 to the interaction overflowed float32")
+        plans = (f"{n_plan} with a NaN or inf plan: the policy's weights, the observation or guide_ratio (β) "
+                 "drove the sampler out of range")
+        if method == "op" and not bool(np.all(np.asarray(inter.dims))):
+            plans += (" (for OP with fewer dimensions than the action, also the observation obs_fn "
+                      "returned: it gets NaN for the dimensions the interaction does not give when no "
+                      "input is action-shaped)")
+        costs = f"{n_cost} with a finite plan but a NaN or inf cost: {what}"
+        why = "; ".join(([plans] if n_plan else []) + ([costs] if n_cost else []))
+        if n_bad == b:
+            raise FloatingPointError(f"all {b} steered trajectories are NaN or inf ({why}); nothing can be ranked.")
+        warnings.warn(f"{n_bad} of {b} steered trajectories are NaN or inf ({why}); they have cost inf, are "
+                      "ranked last and are marked in info.finite.", RuntimeWarning, stacklevel=2)
     return out
