@@ -12,9 +12,9 @@ and scored as TA/CS/AS/AF/MS/MF with 95% Wilson intervals, beside the collision 
 Usage::
 
     python -m benchmarks.block_stacking [--quick | --full] [--out results/block_stacking]
-        [--dp block_stacking_dp] [--trials path] [--towers N]
+        [--dp block_stacking_dp] [--trials path] [--towers N] [--stroke hand|reach_hand]
 
-Then the full-tower run (:mod:`envs.block_stacking.tower`): every method builds ``--towers``
+Then the full-tower run (:mod:`benchmarks.block_stacking_towers`): every method builds ``--towers``
 four-cube towers (10 quick, 50 full) in a random chosen order, one steered pick and place per
 move, executed in C MuJoCo; the rate of towers that stand in order, with its interval.
 
@@ -35,7 +35,7 @@ import numpy as np
 from benchmarks import sweep
 from benchmarks.stats import wilson_interval
 from envs.block_stacking.stacking import SCENE
-from envs.block_stacking.tower import run_towers
+from benchmarks.block_stacking_towers import STROKES, run_towers
 
 __all__ = ["DEFAULT_OUT", "TOWERS_FULL", "TOWERS_QUICK", "main", "tower_table", "towers"]
 
@@ -45,13 +45,15 @@ TOWERS_QUICK, TOWERS_FULL = 10, 50
 
 
 def _add_arguments(ap: argparse.ArgumentParser) -> None:
-    g = ap.add_argument_group("full-tower run (envs.block_stacking.tower)")
+    g = ap.add_argument_group("full-tower run (benchmarks.block_stacking_towers)")
     g.add_argument("--towers", type=int, default=None,
                    help=f"towers per method (default: {TOWERS_QUICK} quick, {TOWERS_FULL} full; 0 skips)")
+    g.add_argument("--stroke", choices=STROKES, default="hand",
+                   help="the user's strokes: the trials' hand (default) or traced along the demonstrated motion")
 
 
 def towers(methods, policy, guide_ratios: dict, n_towers: int, seed: int = 0, batch_size: int = 32,
-           num_inference_steps: int = 10) -> dict:
+           num_inference_steps: int = 10, stroke: str = "hand") -> dict:
     """The full-tower run of each method name (a variant runs its base method at its β).
 
     Args:
@@ -59,6 +61,7 @@ def towers(methods, policy, guide_ratios: dict, n_towers: int, seed: int = 0, ba
         policy: the block-stacking DP.
         guide_ratios: ``{name: β}`` as the sweep resolved them (scalar or one per visited step).
         n_towers: towers per method (the same layouts, orders and strokes for every method).
+        stroke: how the user draws (:func:`benchmarks.block_stacking_towers.run_towers`).
 
     Returns:
         ``{name: {"tower": rate, "ci95": [lo, hi], "n": towers, ...the run's other rates...,
@@ -69,7 +72,7 @@ def towers(methods, policy, guide_ratios: dict, n_towers: int, seed: int = 0, ba
         t0 = time.perf_counter()
         run = run_towers(policy, sweep.base_method(SCENE, m), guide_ratios[m], n_towers=n_towers, seed=seed,
                          batch_size=batch_size,
-                         num_inference_steps=num_inference_steps)
+                         num_inference_steps=num_inference_steps, stroke=stroke)
         standing = np.asarray(run["tower_standing"], bool)
         rates = dict(run["rates"])
         rates["ci95"] = list(wilson_interval(int(standing.sum()), standing.size))
@@ -83,7 +86,7 @@ def towers(methods, policy, guide_ratios: dict, n_towers: int, seed: int = 0, ba
 def tower_table(results: dict) -> str:
     """Markdown of :func:`towers`: tower success with its interval, and how the moves went."""
     lines = ["Full-tower runs: four cubes stacked in a random chosen order by three steered moves "
-             "(protocol: envs/block_stacking/tower.py); rates over towers [95% Wilson] and over moves.", "",
+             "(protocol: benchmarks/block_stacking_towers.py); rates over towers [95% Wilson] and over moves.", "",
              "| Method | Tower stands | Pick: intended | Pick: other | Pick: none | Placed on top | "
              "Standing after moves 1 / 2 / 3 |", "|---|---|---|---|---|---|---|"]
     for m, r in results.items():
@@ -99,7 +102,7 @@ def _tower_run(args, report, policies, quick):
     if n <= 0 or "dp" not in policies:
         return {}, ""
     res = towers(SCENE.methods["dp"], policies["dp"], report["settings"]["guide_ratios"]["dp"], n,
-                 seed=args.seed, batch_size=args.batch, num_inference_steps=args.steps)
+                 seed=args.seed, batch_size=args.batch, num_inference_steps=args.steps, stroke=args.stroke)
     return {"towers": res}, tower_table(res)
 
 

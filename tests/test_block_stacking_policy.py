@@ -1,11 +1,11 @@
-"""The block-stacking policy report (`benchmarks.block_stacking_policy`): coverage counts on
+"""The block-stacking policy report (`experiments.block_stacking_policy`): coverage counts on
 hand-made targets, and the pipeline on a tiny random policy."""
 
 import json
 
 import numpy as np
 
-from benchmarks import block_stacking_policy as bp
+from experiments import block_stacking_policy as bp
 from envs.block_stacking.scene import CUBE_HALF
 
 

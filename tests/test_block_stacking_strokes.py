@@ -1,5 +1,5 @@
 """Stroke kinds for block-stacking steering (envs.block_stacking.trials) and the benchmark that
-compares them (benchmarks.block_stacking_strokes)."""
+compares them (experiments.block_stacking_strokes)."""
 
 import json
 
@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from benchmarks import block_stacking_strokes as bss
+from experiments import block_stacking_strokes as bss
 from envs.block_stacking.metrics import SKETCH_STEPS
 from envs.block_stacking.planner import plan_episodes, travel_height
 from envs.block_stacking.scene import CUBE_HALF

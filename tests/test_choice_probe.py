@@ -1,4 +1,4 @@
-"""benchmarks/choice_probe.py: the synthetic choose-and-reach task and its measures."""
+"""experiments/choice_probe.py: the synthetic choose-and-reach task and its measures."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from benchmarks import choice_probe as cp
+from experiments import choice_probe as cp
 
 
 def test_dataset_reaches_one_of_the_observed_points():

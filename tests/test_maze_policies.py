@@ -1,11 +1,11 @@
-"""The policy report (`benchmarks.maze_policies`): start sampling, end cells, and the pipeline on
+"""The policy report (`experiments.maze_policies`): start sampling, end cells, and the pipeline on
 tiny random policies."""
 
 import json
 
 import numpy as np
 
-from benchmarks import maze_policies as mp
+from experiments import maze_policies as mp
 from envs.maze2d.scene import MAZE2D_LARGE
 
 

@@ -1,10 +1,10 @@
-"""benchmarks.profile_steer: HLO op counting and the trace reduction (device streams only)."""
+"""experiments.profile_steer: HLO op counting and the trace reduction (device streams only)."""
 
 import jax
 import jax.numpy as jnp
 import pytest
 
-from benchmarks.profile_steer import hlo_op_counts, kernel_events, summarize
+from experiments.profile_steer import hlo_op_counts, kernel_events, summarize
 
 HLO = """
 HloModule m
@@ -79,7 +79,7 @@ def test_host_only_trace_has_no_kernels():
 
 
 def test_main_writes_a_report_on_cpu(tmp_path):
-    from benchmarks.profile_steer import main
+    from experiments.profile_steer import main
 
     rep = main(["--policy", "maze2d_dp", "--method", "bi", "--runs", "1", "--out", str(tmp_path)])
     assert (tmp_path / "profile.json").exists()

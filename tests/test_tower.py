@@ -1,4 +1,4 @@
-"""Tests for envs/block_stacking/tower.py: tower starts, the strokes' goals, the protocol with a
+"""Tests for benchmarks/block_stacking_towers.py: tower starts, the strokes' goals, the protocol with a
 scripted sampler (towers stand; a place 3 cm off is scored a failure), a tiny-policy run
 (well-formed records, strokes ending at the right cube and place point, one compile per
 method whatever β), and the CLI."""
@@ -18,7 +18,7 @@ from envs.block_stacking.planner import MIN_SEPARATION, minimum_jerk
 from envs.block_stacking.scene import CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.trials import clear_blocks
-from envs.block_stacking.tower import (MOVES, PICK_OUTCOMES, main, pick_goal, place_goal,
+from benchmarks.block_stacking_towers import (MOVES, PICK_OUTCOMES, main, pick_goal, place_goal,
                                        run_towers, tower_protocol, tower_starts)
 
 _N, _B = 2, 4
@@ -138,7 +138,7 @@ def test_cli_writes_json(policy, tmp_path):
 
 
 def test_cli_help():
-    res = subprocess.run([sys.executable, "-m", "envs.block_stacking.tower", "--help"],
+    res = subprocess.run([sys.executable, "-m", "benchmarks.block_stacking_towers", "--help"],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0 and "--policy" in res.stdout and "--method" in res.stdout
 

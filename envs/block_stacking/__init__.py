@@ -61,24 +61,18 @@ __all__ = [
     "on_table",
     "on_top",
     "on_top_matrix",
-    "pick_goal",
-    "place_goal",
     "plan_collision",
     "plan_episodes",
     "put_model",
     "reset_data",
-    "run_towers",
     "sample_layout",
     "save_demos",
     "scripted_plan_fn",
-    "tower_protocol",
     "tower_standing",
-    "tower_starts",
     "upright",
 ]
 
 _DEMOS = ("check_episodes", "execute_plans", "generate_demos", "load_demos", "save_demos")
-_TOWER = ("pick_goal", "place_goal", "run_towers", "tower_protocol", "tower_starts")
 
 
 def __getattr__(name):
@@ -87,9 +81,6 @@ def __getattr__(name):
     if name in _DEMOS:
         from envs.block_stacking import demos
         return getattr(demos, name)
-    if name in _TOWER:  # imports itps_jax and the scene object, so only when asked
-        from envs.block_stacking import tower
-        return getattr(tower, name)
     if name == "SCENE":  # the scene contract's object (imports itps_jax, so only when asked)
         from envs.block_stacking.stacking import SCENE
         return SCENE

@@ -28,7 +28,7 @@ the shipped trials), the policy draws ``--batch`` unconditional samples (RS, 10 
 
 Usage::
 
-    python -m benchmarks.block_stacking_policy [--dp block_stacking_dp] [--n-states 100]
+    python -m experiments.block_stacking_policy [--dp block_stacking_dp] [--n-states 100]
         [--out results/block_stacking_policy]
 
 Writes ``policy.json``, ``policy.md`` and ``samples.png`` (3-D: cubes, and samples blue -> red
@@ -185,7 +185,7 @@ def plot_samples(trials, samples: np.ndarray, target: np.ndarray, path: Path, n_
 
 def main(argv=None) -> dict:
     """CLI entry point; returns the report written as ``policy.json``."""
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.block_stacking_policy",
+    ap = argparse.ArgumentParser(prog="python -m experiments.block_stacking_policy",
                                  description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("results/block_stacking_policy"))
     ap.add_argument("--dp", default=SCENE.policies["dp"], help="shipped name or pretrained_model folder")

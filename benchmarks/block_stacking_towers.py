@@ -42,7 +42,7 @@ The physics is C MuJoCo (:func:`envs.tabletop.closed_loop`), the policy observes
 
 CLI (writes ``OUT/tower_METHOD.json``)::
 
-    python -m envs.block_stacking.tower --policy block_stacking_dp --method ss --n 10 --out results/
+    python -m benchmarks.block_stacking_towers --policy block_stacking_dp --method ss --n 10 --out results/
 
 Example:
     >>> out = run_towers(policy, "ss", guide_ratio=60.0, n_towers=2, seed=0)  # doctest: +SKIP
@@ -385,7 +385,7 @@ def _json_ready(out: dict) -> dict:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(
-        prog="python -m envs.block_stacking.tower",
+        prog="python -m benchmarks.block_stacking_towers",
         description="Full-tower runs: a block-stacking policy steered move by move, by a synthetic "
                     "user's strokes, to stack the four cubes in a random chosen order (protocol: the "
                     "module docstring). Writes OUT/tower_METHOD.json.")

@@ -8,7 +8,7 @@ JSON parse and canvas drawing on top (about 50 ms in headless Chromium on a 2-co
 
 Usage::
 
-    python -m benchmarks.app_latency [--method ss] [--batch 32] [--runs 10] [--out results/app_latency]
+    python -m experiments.app_latency [--method ss] [--batch 32] [--runs 10] [--out results/app_latency]
 """
 
 from __future__ import annotations

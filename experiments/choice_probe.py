@@ -24,9 +24,9 @@ learned; the sampler is not at fault.
 
 Usage::
 
-    python -m benchmarks.choice_probe --cubes 4 --steps 3000 --lr 1e-3 [--prediction-type sample]
+    python -m experiments.choice_probe --cubes 4 --steps 3000 --lr 1e-3 [--prediction-type sample]
         [--out results/choice_probe]
-    python -m benchmarks.choice_probe --cubes 4 --oracle
+    python -m experiments.choice_probe --cubes 4 --oracle
 
 Writes ``probe.json`` (the measures, the device, the training command's settings) to ``--out``.
 """
@@ -181,7 +181,7 @@ def evaluate(policy, cubes: int, n_states: int, batch: int, seed: int = 1, oracl
 
 def main(argv=None) -> dict:
     """CLI entry point; returns what it writes to ``probe.json``."""
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.choice_probe", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.choice_probe", description=__doc__.splitlines()[0])
     ap.add_argument("--cubes", type=int, default=4)
     ap.add_argument("--episodes", type=int, default=2048)
     ap.add_argument("--steps", type=int, default=3000)

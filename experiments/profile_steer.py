@@ -15,7 +15,7 @@ wall time.
 
 Usage::
 
-    python -m benchmarks.profile_steer [--policy paper_dp|maze2d_dp|FOLDER] [--method ss] [--trials 1]
+    python -m experiments.profile_steer [--policy paper_dp|maze2d_dp|FOLDER] [--method ss] [--trials 1]
                                        [--dtype float32] [--impl reference] [--out results/profile]
 """
 

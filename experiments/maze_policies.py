@@ -14,7 +14,7 @@ same (blue -> red over time, colliding samples tinted white).
 
 Usage::
 
-    python -m benchmarks.maze_policies [--out results/maze_policies] [--dp maze2d_dp] [--act maze2d_act]
+    python -m experiments.maze_policies [--out results/maze_policies] [--dp maze2d_dp] [--act maze2d_act]
 """
 
 from __future__ import annotations

@@ -36,7 +36,7 @@ uphill by β∇ξ·√(1 − ᾱ_prev), unclipped. The rows named ``METHOD/nocli
 
 Usage::
 
-    python -m benchmarks.block_stacking_strokes [--methods pr,gd,ss] [--strokes hand,pinned,...]
+    python -m experiments.block_stacking_strokes [--methods pr,gd,ss] [--strokes hand,pinned,...]
         [--n-trials 100] [--clip on|off|both] [--out results/block_stacking_strokes]
 
 Writes ``strokes.json`` and ``strokes.md`` to ``--out``.
@@ -149,7 +149,7 @@ def _table(report: dict) -> str:
 
 def main(argv=None) -> dict:
     """CLI entry point; returns the report written as ``strokes.json``."""
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.block_stacking_strokes", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.block_stacking_strokes", description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("results/block_stacking_strokes"))
     ap.add_argument("--dp", default=SCENE.policies["dp"], help="shipped name or pretrained_model folder")
     ap.add_argument("--trials", type=Path, default=None, help="trial file (default: the shipped trials)")
