@@ -314,8 +314,8 @@ def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], N
     Args:
         policy: a block-stacking :class:`itps_jax.DiffusionPolicy` (or ACT for RS, PR, OP).
         method: the steering method of the steered samples (``itps_jax.METHODS``).
-        guide_ratio: β, a scalar or one value per visited denoising step; default the method's
-            (``itps_jax.steering.DEFAULT_GUIDE_RATIO``, 0 for methods that do not guide).
+        guide_ratio: β, a scalar or one value per visited denoising step; default the scene's
+            (``SCENE.guide_ratio``, as the benchmark runs it; 0 for methods that do not guide).
         n_towers: towers ``N``.
         seed: seeds the layouts, the orders, the user's strokes and the samplers.
         batch_size: steered samples ``B`` per stroke.
@@ -341,7 +341,7 @@ def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], N
     steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None
     steered, uncond = _program(policy, method, batch_size, steps), _program(policy, "rs", 1, steps)
     traces0 = (steered.traces, uncond.traces)
-    beta = jnp.asarray(guide_schedule(method, guide_ratio, steered.n_visit))
+    beta = jnp.asarray(guide_schedule(method, guide_ratio, steered.n_visit, SCENE.guide_ratio))
     none_inter = itps_jax.prepare_interaction(policy, None)
     none_inter = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_towers,) + a.shape), none_inter)
 

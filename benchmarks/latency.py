@@ -32,7 +32,7 @@ from tqdm import tqdm
 import itps_jax
 from itps_jax.policies.unet import IMPLS
 from benchmarks.runner import Program, device_info, random_variables, write_text
-from benchmarks.sweep import DEFAULT_BETA
+from itps_jax.steering import DEFAULT_GUIDE_RATIO, default_guide_ratio
 from envs.maze2d import SCENE as MAZE
 
 __all__ = ["PUBLISHED", "paper_dp", "time_program", "markdown", "main"]
@@ -66,7 +66,7 @@ def time_program(prog: Program, n_trials: int, runs: int) -> dict:
     t0 = time.perf_counter()
     fn = prog.compiled(n_trials)
     compile_s = time.perf_counter() - t0
-    args = prog.args(np.arange(n_trials), DEFAULT_BETA.get(prog.method, 0.0))
+    args = prog.args(np.arange(n_trials), default_guide_ratio(prog.method))
     jax.block_until_ready(fn(*args))  # warm-up: first-call allocations, host-to-device copies
     times = []
     for _ in range(runs):
@@ -158,7 +158,7 @@ def main(argv=None) -> dict:
 
     table = markdown(results, info["device"])
     report = {**info, "wall_s": round(time.perf_counter() - t_start, 3), "num_inference_steps": 10,
-              "ss_mcmc_steps": 4, "beta": DEFAULT_BETA, "results": results,
+              "ss_mcmc_steps": 4, "beta": DEFAULT_GUIDE_RATIO, "results": results,
               "published_ms": {d: {str(b): v for b, v in x.items()} for d, x in PUBLISHED.items()}}
     args.out.mkdir(parents=True, exist_ok=True)
     write_text(args.out / "latency.md", table + "\n")

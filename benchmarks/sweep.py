@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 import itps_jax
 from itps_jax.policies.unet import IMPLS
-from itps_jax.steering import DEFAULT_GUIDE_RATIO
+from itps_jax.steering import default_guide_ratio
 from benchmarks import plots
 from benchmarks.runner import (CI_COMPILER_OPTIONS, Program, default_chunk, device_info, load_policies,
                                tiny_policies, write_text)
@@ -38,13 +38,10 @@ from benchmarks.stats import paired_difference, wilson_interval
 from itps_jax.scenes import load_scene
 
 __all__ = [
-    "DEFAULT_BETA", "BETA_GRID", "base_method", "resolve_method", "proportion_intervals", "collision_by_group",
+    "BETA_GRID", "base_method", "resolve_method", "proportion_intervals", "collision_by_group",
     "group_table", "paired_findings", "paired_table", "markdown_table", "run_mode", "build_parser", "main",
 ]
 
-#: The library's default guide ratios (the paper's maze settings, §III-A); a scene runs its own
-#: (``scene.guide_ratio``), which for the maze are these.
-DEFAULT_BETA = DEFAULT_GUIDE_RATIO
 #: The full β sweep (plus the scene's default β); ``--quick`` runs ``scene.quick["beta_grid"]``.
 BETA_GRID = (0.0, 5.0, 10.0, 20.0, 40.0, 60.0, 100.0, 150.0)
 
@@ -64,7 +61,7 @@ def resolve_method(scene, name: str, n_visit: int) -> tuple[str, object]:
     variant = scene.variants.get(name)
     if variant is not None:
         return variant.method, variant.guide_ratios(n_visit)
-    return name, float(scene.guide_ratio.get(name, 0.0))
+    return name, default_guide_ratio(name, scene.guide_ratio)
 
 
 def proportion_intervals(per_trial: dict, proportion_metrics: dict) -> dict:

@@ -38,7 +38,7 @@ import itps_jax
 from itps_jax.policies.unet import IMPLS
 from benchmarks.latency import paper_dp
 from benchmarks.runner import Program, device_info, write_text
-from benchmarks.sweep import DEFAULT_BETA
+from itps_jax.steering import default_guide_ratio
 from envs.maze2d import SCENE as MAZE
 
 __all__ = ["hlo_op_counts", "kernel_events", "summarize", "main"]
@@ -116,7 +116,7 @@ def main(argv=None) -> dict:
     policy = dataclasses.replace(policy, compute_dtype=args.dtype, unet_impl=args.impl)
     prog = Program(MAZE, policy, args.method, trials[:args.trials], batch_size=32)
     fn = prog.compiled(args.trials)
-    fn_args = prog.args(np.arange(args.trials), DEFAULT_BETA.get(args.method, 0.0))
+    fn_args = prog.args(np.arange(args.trials), default_guide_ratio(args.method))
     hlo = hlo_op_counts(fn.as_text())
     for _ in range(3):
         jax.block_until_ready(fn(*fn_args))

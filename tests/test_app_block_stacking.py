@@ -223,3 +223,17 @@ def test_recorded_strokes_are_saved_as_benchmark_trials_and_read_back_in_their_l
     assert off.status_code == 400 and off.json()["field"] == "trials[0].sketch"
     # The shipped trials read back in their own layouts.
     assert [j for _, _, j in scene.load_trials(DEFAULT_PATH)] == list(range(len(TRIALS)))
+
+
+def test_guided_methods_run_at_the_scenes_beta_when_the_request_leaves_it_out(client):
+    """One β rule: the page's GD and SS without a β run at the scene's (the benchmark's) β."""
+    from envs.block_stacking.stacking import SCENE
+    from itps_jax.steering import guide_schedule
+
+    for m in ("gd", "ss"):
+        out = client.post("/api/steer", json=steer_body(method=m)).json()
+        assert out["methods"][m]["guide_ratio"] == SCENE.guide_ratio[m] == guide_schedule(
+            m, None, 10, SCENE.guide_ratio)[0], m
+    assert SCENE.guide_ratio["gd"] == 25.0            # the paper's block-stacking GD (§IV-B)
+    given = client.post("/api/steer", json=steer_body(method="gd", guide_ratio=7.0)).json()
+    assert given["methods"]["gd"]["guide_ratio"] == 7.0

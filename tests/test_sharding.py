@@ -25,7 +25,7 @@ import numpy as np
 
 import itps_jax
 from benchmarks import runner
-from benchmarks.sweep import DEFAULT_BETA
+from itps_jax.steering import default_guide_ratio
 from envs.maze2d import SCENE
 from envs.maze2d.demos import training_arrays
 from envs.maze2d.trials import load_trials
@@ -55,7 +55,7 @@ outs = {}
 for name, d, chunk in (("multi", devs, 0), ("single", devs[:1], 0), ("single_chunk2", devs[:1], 2)):
     prog = runner.Program(SCENE, policy, "gd", trials, batch_size=2, num_inference_steps=4, seed=0, chunk=chunk,
                           compiler_options=runner.CI_COMPILER_OPTIONS, devices=d)
-    outs[name] = prog(DEFAULT_BETA["gd"])
+    outs[name] = prog(default_guide_ratio("gd"))
     report[f"sweep_{name}_call_sizes"] = sorted(prog.executables)
     args = prog.args(np.minimum(np.arange(prog.padded(5)), 4), 0.0)
     report[f"sweep_{name}_input_devices"] = len(args[1].plan_target.sharding.device_set)

@@ -90,6 +90,8 @@ class BlockStackingView(View):
     """
 
     name = "block_stacking"
+    #: The scene's β (GD 25, as the paper's block stacking and its benchmark).
+    guide_ratio = SCENE.guide_ratio
 
     def __init__(self, policy=None, trials_path: Path = DEFAULT_PATH, layout: int = 0):
         self.policy = itps_jax.load_pretrained("block_stacking_dp") if policy is None else policy

@@ -39,6 +39,8 @@ class Maze2DView(View):
     """
 
     name = "maze2d"
+    #: The scene's β (what its benchmark runs).
+    guide_ratio = SCENE.guide_ratio
 
     def __init__(self, policy=None, grid: np.ndarray = MAZE2D_LARGE):
         self.policy = itps_jax.load_pretrained("maze2d_dp") if policy is None else policy

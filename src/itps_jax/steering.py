@@ -29,7 +29,7 @@ from itps_jax.samplers import diffusion as dsamp
 
 __all__ = [
     "Point", "Sketch", "Nudge", "SteerOutput", "SteerInfo", "METHODS", "DEFAULTS", "DEFAULT_GUIDE_RATIO", "steer", "build_steer",
-    "prepare_interaction", "Interaction", "held_obs_fn", "guide_schedule",
+    "prepare_interaction", "Interaction", "held_obs_fn", "default_guide_ratio", "guide_schedule",
 ]
 
 METHODS = ("rs", "pr", "op", "bi", "gd", "ss")
@@ -476,17 +476,27 @@ def _check_obs(policy, obs, batch_size) -> dict:
     return out
 
 
-def guide_schedule(method: str, guide_ratio, n_visit: int) -> np.ndarray:
+def default_guide_ratio(method: str, defaults: Optional[Mapping[str, float]] = None) -> float:
+    """The one rule for a method's β when none is given: ``defaults[method]`` (a scene's
+    ``guide_ratio``, as the benchmarks and the steering page pass it), else the library's
+    :data:`DEFAULT_GUIDE_RATIO` when ``defaults`` is None; 0 for a method without an entry (the
+    methods that do not guide)."""
+    table = DEFAULT_GUIDE_RATIO if defaults is None else defaults
+    return float(table.get(method, 0.0))
+
+
+def guide_schedule(method: str, guide_ratio, n_visit: int,
+                   defaults: Optional[Mapping[str, float]] = None) -> np.ndarray:
     """β as a steering program takes it: ``(n_visit,)`` float32, one value per visited step.
 
-    ``None`` is the method's default (:data:`DEFAULT_GUIDE_RATIO`, 0 for methods that do not
-    guide); a scalar is repeated; a schedule must have one finite value per visited step.
+    ``None`` is the method's default (:func:`default_guide_ratio` of ``defaults``, a scene's
+    ``guide_ratio``; 0 for methods that do not guide); a scalar is repeated; a schedule must have one finite value per visited step.
 
     Raises:
       ValueError: a schedule of another length, or a non-finite value. TypeError: not numbers.
     """
     if guide_ratio is None:
-        guide_ratio = DEFAULT_GUIDE_RATIO.get(method, 0.0)
+        guide_ratio = default_guide_ratio(method, defaults)
     g = _float32(guide_ratio, "guide_ratio")
     if g.ndim == 0:
         g = np.full(n_visit, g, np.float32)

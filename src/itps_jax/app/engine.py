@@ -16,13 +16,13 @@ import jax
 import numpy as np
 
 import itps_jax
-from itps_jax.steering import DEFAULT_GUIDE_RATIO
+from itps_jax.steering import DEFAULTS, guide_schedule
 from itps_jax.app.view import InputError, View
 
-__all__ = ["SteerRequest", "Steerer", "PAPER_BETA", "MAX_PROGRAMS"]
+__all__ = ["SteerRequest", "Steerer", "MAX_PROGRAMS", "GUIDED"]
 
-#: The paper's guide ratios (§III-A), used when the request leaves β empty.
-PAPER_BETA = DEFAULT_GUIDE_RATIO
+#: The methods that read β.
+GUIDED = ("gd", "ss")
 #: Compiled programs kept (each B or M is a new shape, so a new program).
 MAX_PROGRAMS = 24
 _MAX_UNCONDITIONAL = 16
@@ -36,7 +36,7 @@ class SteerRequest(NamedTuple):
       kind: ``"none"``, ``"sketch"``, ``"point"`` or ``"correction"``.
       points: ``(L, D)`` what was drawn (``(0, D)`` for none).
       methods: the methods to run, in display order.
-      guide_ratio: β for GD and SS, or None for the paper's.
+      guide_ratio: β for GD and SS, or None for the scene's (:attr:`View.guide_ratio`).
       mcmc_steps: M for SS.
       batch_size: B.
       seed: the sampling key's seed (every method sees the same key).
@@ -98,15 +98,16 @@ class Steerer:
             self._programs.popitem(last=False)
         return fn, seconds
 
-    def warm(self, method: str, batch_size: int = 32, mcmc_steps: int = 4) -> float:
+    def warm(self, method: str, batch_size: int = 32, mcmc_steps: int = DEFAULTS["ss_mcmc_steps"]) -> float:
         """Compiles a setting ahead of its first use; returns the compile seconds (0 if cached)."""
         return self._program(method, batch_size, mcmc_steps)[1] or 0.0
 
     def _run(self, method: str, req: SteerRequest, z):
         fn, compile_s = self._program(method, req.batch_size, req.mcmc_steps)
         inter = itps_jax.prepare_interaction(self.policy, z)
-        beta = PAPER_BETA.get(method, 0.0) if req.guide_ratio is None else req.guide_ratio
-        g = np.full(fn.n_visit, beta if method in PAPER_BETA else 0.0, np.float32)
+        g = guide_schedule(method, req.guide_ratio if method in GUIDED else 0.0, fn.n_visit,
+                           self.scene.guide_ratio)
+        beta = float(g[0])
         obs = self.scene.at_layout(req.layout).observation(req.start)
         t0 = time.perf_counter()
         out = fn(self.policy, inter, obs, jax.random.key(req.seed), g, None)
@@ -153,7 +154,7 @@ class Steerer:
             if m == "rs":   # RS ignores the interaction: its batch is the unconditional one
                 self._remember_unconditional(req, actions)
             results[m] = {"actions": _lists(actions), "latency_ms": latency_ms, "compile_s": compile_s,
-                          "guide_ratio": beta if m in PAPER_BETA else None,
+                          "guide_ratio": beta if m in GUIDED else None,
                           "mcmc_steps": req.mcmc_steps if m == "ss" else None,
                           **self._summary(scene, actions, req.kind, req.points)}
             z = zs[m]

@@ -33,6 +33,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from itps_jax.app.engine import SteerRequest, Steerer
 from itps_jax.app.view import KINDS, InputError, View
 from itps_jax.app.worker import LatestWins, Superseded
+from itps_jax.steering import DEFAULTS
 
 __all__ = ["create_app", "parse_steer", "resolve_trials_path", "MAX_POINTS", "MAX_BATCH", "MAX_MCMC",
            "MAX_BODY_BYTES"]
@@ -126,7 +127,7 @@ def parse_steer(body, scene: View, methods: Sequence[str]) -> SteerRequest:
             raise InputError("guide_ratio", f"guide_ratio = {beta} is out of range; give 0 to 1000.")
     return SteerRequest(
         start=start, kind=kind, points=points, methods=chosen, guide_ratio=beta,
-        mcmc_steps=_integer(body.get("mcmc_steps", 4), "mcmc_steps", 1, MAX_MCMC),
+        mcmc_steps=_integer(body.get("mcmc_steps", DEFAULTS["ss_mcmc_steps"]), "mcmc_steps", 1, MAX_MCMC),
         batch_size=_integer(body.get("batch_size", 32), "batch_size", 1, MAX_BATCH),
         seed=_integer(body.get("seed", 0), "seed", 0, 2**31 - 1), layout=layout)
 
@@ -267,7 +268,8 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
             except ValueError:
                 raise InputError("layout", f"layout must be an integer, got {raw!r}.") from None
         return {**scene.at_layout(layout).describe(), "methods": list(steerer.methods), "defaults": {
-            "batch_size": batch_size, "mcmc_steps": 4, "guide_ratio": None, "seed": 0},
+            "batch_size": batch_size, "mcmc_steps": DEFAULTS["ss_mcmc_steps"], "guide_ratio": None,
+            "guide_ratios": dict(scene.guide_ratio), "seed": 0},
             "limits": {"max_points": MAX_POINTS, "max_batch": MAX_BATCH, "max_mcmc": MAX_MCMC}}
 
     @app.get("/api/status")

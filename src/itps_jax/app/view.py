@@ -76,10 +76,20 @@ class View(abc.ABC):
     Attributes:
       name: the ``--scene`` name.
       policy: the policy the app steers.
+      guide_ratio: the β by method a request without one runs at.
     """
 
     name: str
     policy: object
+
+    @property
+    def guide_ratio(self) -> dict:
+        """``{method: β}`` the page steers with when a request gives none: the scene's
+        (:attr:`itps_jax.scenes.Scene.guide_ratio`, what its benchmark runs); by default the
+        library's (:data:`itps_jax.steering.DEFAULT_GUIDE_RATIO`)."""
+        from itps_jax.steering import DEFAULT_GUIDE_RATIO
+
+        return dict(DEFAULT_GUIDE_RATIO)
 
     @abc.abstractmethod
     def describe(self) -> dict:
