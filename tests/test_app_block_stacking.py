@@ -237,3 +237,15 @@ def test_guided_methods_run_at_the_scenes_beta_when_the_request_leaves_it_out(cl
     assert SCENE.guide_ratio["gd"] == 25.0            # the paper's block-stacking GD (§IV-B)
     given = client.post("/api/steer", json=steer_body(method="gd", guide_ratio=7.0)).json()
     assert given["methods"]["gd"]["guide_ratio"] == 7.0
+
+
+def test_op_steers_with_the_scenes_observation_and_keeps_the_grip(client, scene):
+    """The page's OP re-observes through the scene's op_obs_fn (the cubes stay, a held cube moves):
+    it used to answer every OP request with a library-internal 400."""
+    r = client.post("/api/steer", json=steer_body(method="op"))
+    assert r.status_code == 200, r.text
+    a = np.asarray(r.json()["methods"]["op"]["actions"])
+    assert a.shape == (8, 30, 4) and np.isfinite(a).all()
+    grip = float(LAYOUT.grip)
+    k = min(itps_jax.DEFAULTS["op_steps"], metrics.SKETCH_STEPS)      # OP's correction: the stroke's first points
+    np.testing.assert_allclose(a[:, :k, 3], grip, atol=1e-6)   # the correction moves xyz, not the grip

@@ -112,6 +112,13 @@ class BlockStackingView(View):
         self.grip = float(trial.grip)
         self.block_pos = np.asarray(trial.block_pos, np.float64)
 
+    def op_obs_fn(self):
+        """The scene's OP observation (:meth:`envs.block_stacking.SCENE.op_obs_fn`): the cubes stay,
+        a cube the closed gripper holds moves with it."""
+        if "op_obs_fn" not in self._shared:
+            self._shared["op_obs_fn"] = SCENE.op_obs_fn(self.policy)
+        return self._shared["op_obs_fn"]
+
     @property
     def start_dim(self) -> int:
         return 3

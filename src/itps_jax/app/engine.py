@@ -83,7 +83,8 @@ class Steerer:
         if key in self._programs:
             self._programs.move_to_end(key)
             return self._programs[key], None
-        run = itps_jax.build_steer(self.policy, method, batch_size=b, mcmc_steps=key[2])
+        run = itps_jax.build_steer(self.policy, method, batch_size=b, mcmc_steps=key[2],
+                                   obs_fn=self.scene.op_obs_fn() if method == "op" else None)
         start = np.asarray(self.scene.describe()["default_start"], np.float32)
         args = (self.policy, itps_jax.prepare_interaction(self.policy, None), self.scene.observation(start),
                 jax.random.key(0), np.zeros(len(run.timesteps), np.float32), None)

@@ -91,6 +91,13 @@ class View(abc.ABC):
 
         return dict(DEFAULT_GUIDE_RATIO)
 
+    def op_obs_fn(self):
+        """OP's observation after a correction (``itps_jax.steer``'s ``obs_fn``): the scene's
+        (:meth:`itps_jax.scenes.Scene.op_obs_fn`). None, the default, is the library's: every
+        input sees the corrected state, held (right where the state is the observation). The
+        app builds OP's program once with it, so return the same function on every call."""
+        return None
+
     @abc.abstractmethod
     def describe(self) -> dict:
         """JSON for the page: ``size`` (view width, height), ``world_to_view`` (2 x (D + 1) affine
