@@ -15,7 +15,7 @@ from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
 from app_browser import needs_chromium  # noqa: E402  (tests/app_browser.py; fixtures: app_page)
 
-pytestmark = needs_chromium
+pytestmark = [needs_chromium, pytest.mark.slow]  # a browser run
 APP_SCENE = "maze2d"  # what the app_page fixture serves
 
 START = (3.0, 1.0)  # west end of the corridor along row 3

@@ -17,7 +17,7 @@ from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 from app_browser import needs_chromium  # noqa: E402  (tests/app_browser.py; fixtures: app_page)
 from envs.block_stacking.trials import load_trials  # noqa: E402
 
-pytestmark = needs_chromium
+pytestmark = [needs_chromium, pytest.mark.slow]  # a browser run
 APP_SCENE = "block_stacking"  # what the app_page fixture serves
 TRIALS = load_trials()
 

@@ -16,6 +16,8 @@ from envs.block_stacking.planner import MOVE_SEGMENTS, MOVE_STEPS
 from itps_jax.scenes import load_scene
 from itps_jax.train import main
 
+pytestmark = pytest.mark.slow  # training runs
+
 DEMOS = Path(__file__).resolve().parents[1] / "envs" / "block_stacking" / "data" / "demos_small.npz"
 
 

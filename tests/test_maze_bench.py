@@ -11,6 +11,8 @@ from envs.maze2d import metrics
 from envs.maze2d.trials import (DEFAULT_PATH, Trial, gui_to_maze, load_trials, maze_to_gui, save_trials,
                                 synthesize_trials)
 
+pytestmark = pytest.mark.slow  # end to end: the sweep
+
 # Row 1 of the maze is "100001000001": cells (1, 1)..(1, 4) are free, (0, *) and (1, 5) are walls.
 FREE = (1.0, 1.0)
 WALL = (0.0, 1.0)

@@ -19,7 +19,9 @@ from envs.block_stacking.scene import CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS
 from envs.block_stacking.stacking import SCENE
 from envs.block_stacking.trials import clear_blocks
 from benchmarks.block_stacking_towers import (MOVES, PICK_OUTCOMES, main, pick_goal, place_goal,
-                                       run_towers, tower_protocol, tower_starts)
+                                              run_towers, tower_protocol, tower_starts)
+
+pytestmark = pytest.mark.slow  # end to end: whole towers in the physics
 
 _N, _B = 2, 4
 

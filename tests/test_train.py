@@ -45,6 +45,8 @@ from itps_jax.train import (
 from itps_jax.train.data import data_hash
 from walks import random_walks  # tests/walks.py
 
+pytestmark = pytest.mark.slow  # training runs
+
 BATCH = 16
 DP_FLAGS = ["--policy", "dp", "--down-dims", "16,32", "--step-embed", "16", "--horizon", "16",
             "--n-action-steps", "15", "--steps", "200", "--batch", str(BATCH), "--lr", "1e-3",

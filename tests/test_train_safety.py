@@ -19,6 +19,8 @@ from envs.maze2d.demos import training_arrays
 from itps_jax.train import (RunExistsError, TrainConfig, check_compile_cache, checkpoint_template, dp_config,
                             load_checkpoint, main, read_log, train)
 
+pytestmark = pytest.mark.slow  # training runs
+
 POLICY = dp_config(down_dims=(16, 32), diffusion_step_embed_dim=16, horizon=16, n_action_steps=15)
 FLAGS = ["--policy", "dp", "--down-dims", "16,32", "--step-embed", "16", "--horizon", "16",
          "--n-action-steps", "15", "--steps", "8", "--batch", "8", "--lr", "1e-3", "--warmup", "1",

@@ -24,6 +24,8 @@ from itps_jax.train import (TrainConfig, act_config, compute_stats, dp_config, f
                             load_training_data, main, train, window_starts)
 from walks import random_walks  # tests/walks.py
 
+pytestmark = pytest.mark.slow  # training runs
+
 # Measured with the previous trainer (see the module docstring); float.hex of each logged loss.
 # The losses were bit-identical on the host that recorded them; XLA's CPU code differs in the last
 # bits between CPU models (an AMD EPYC gives the first DP loss 2e-7 lower), so they are compared
