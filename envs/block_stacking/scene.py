@@ -36,13 +36,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from mujoco import mjx
 
 from envs.tabletop.grasp import GraspSpec, grasp_spec
 from envs.tabletop.gripper import (CUBE_HALF, GRIPPER_GEOMS, GRIPPER_JOINTS,
                                    gripper_actuators_mjcf, gripper_body_mjcf, weld_mjcf)
 
-__all__ = [
+__all__ = ["ACTION_BOUNDS", 
     "ACTION_DIM",
     "BLOCK_COLORS",
     "BLOCK_NAMES",
@@ -77,6 +78,8 @@ BLOCK_COLORS = ((0.85, 0.15, 0.15, 1.0), (0.2, 0.7, 0.25, 1.0), (0.15, 0.35, 0.9
                 (0.95, 0.8, 0.1, 1.0))
 #: Half-extent of the square workspace in which cubes are placed.
 WORKSPACE = 0.2
+#: The action space ``(low (4,), high (4,))``: the gripper's xyz target (m) and grip.
+ACTION_BOUNDS = (np.array([-0.2, -0.2, 0.0, 0.0], np.float32), np.array([0.2, 0.2, 0.3, 1.0], np.float32))
 #: Physics step (s) and physics steps per control step (one action every 0.1 s).
 TIMESTEP = 0.01
 SUBSTEPS = 10

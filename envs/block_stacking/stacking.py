@@ -35,7 +35,7 @@ import numpy as np
 import itps_jax
 from envs.block_stacking import metrics
 from envs.block_stacking.collision import finite_plans, plan_collision
-from envs.block_stacking.scene import (CUBE_CENTRE_DIMS, ENV_KEY, STATE_KEY, block_grasp_spec, make_model,
+from envs.block_stacking.scene import (ACTION_BOUNDS, CUBE_CENTRE_DIMS, ENV_KEY, STATE_KEY, block_grasp_spec, make_model,
                                        policy_env_dim, put_model)
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, load_trials, observation_now, policy_samples_fn,
                                        synthesize_trials, trial_observation)
@@ -89,7 +89,7 @@ class BlockStacking:
     metric_rows = (("ta", "TA ↑"), ("cs", "CS ↑"), ("as", "AS ↑"), ("af", "AF"), ("ms", "MS"),
                    ("mf", "MF ↓"), ("collision", "Collision ↓"))
     units = "fractions of trials (collision: of samples)"
-    bounds = (np.array([-0.2, -0.2, 0.0, 0.0], np.float32), np.array([0.2, 0.2, 0.3, 1.0], np.float32))
+    bounds = ACTION_BOUNDS
     default_trials = DEFAULT_PATH
 
     @functools.cached_property
@@ -274,7 +274,7 @@ class BlockStacking:
         ``policy`` (default: the shipped ``block_stacking_dp``); ``options``: ``trials_path``, ``layout``."""
         from envs.block_stacking.view import BlockStackingView
 
-        return BlockStackingView(policy, **options)
+        return BlockStackingView(self, policy, **options)
 
     def training_arrays(self, demos):
         """The trainer's arrays from saved demonstrations (:func:`envs.block_stacking.demos.training_arrays`,

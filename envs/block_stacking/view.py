@@ -40,7 +40,7 @@ import numpy as np
 import itps_jax
 from envs.block_stacking import (BLOCK_COLORS, BLOCK_NAMES, CUBE_HALF, WORKSPACE, configuration_collides,
                                  finite_plans, metrics)
-from envs.block_stacking.stacking import SCENE
+from envs.block_stacking.scene import ACTION_BOUNDS
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, cube_under, lift_as_reach, load_trials,
                                         save_trials, sketch_cuts)
 from envs.tabletop.gripper import Z_RANGE
@@ -57,7 +57,7 @@ _CM = 100.0
 #: The rule that lifts a stroke drawn from above to the 3-D stroke the policy is steered by.
 lift_stroke = lift_as_reach
 # Gripper heights a start may have: the z joint's lower limit to the policy's action range.
-_Z_LIMITS = (float(Z_RANGE[0]), float(SCENE.bounds[1][2]))
+_Z_LIMITS = (float(Z_RANGE[0]), float(ACTION_BOUNDS[1][2]))
 # Collision checks run on batches padded to a power of two, at least this, so that a few
 # programs serve every batch size; the page's default batch, so that checking a start and
 # scoring its batch share one program.
@@ -84,16 +84,16 @@ class BlockStackingView(View):
     """Block stacking and its pick policy, in one of the shipped trials' layouts.
 
     Args:
+      scene: the scene object whose task the page steers (``envs.block_stacking.SCENE``, which
+        builds this view with itself).
       policy: the policy to steer (default: the shipped ``block_stacking_dp``).
       trials_path: the trial file whose scene states are the layouts (default: the shipped trials).
       layout: the default layout's number.
     """
 
     name = "block_stacking"
-    #: The scene's β (GD 25, as the paper's block stacking and its benchmark).
-    guide_ratio = SCENE.guide_ratio
-
-    def __init__(self, policy=None, trials_path: Path = DEFAULT_PATH, layout: int = 0):
+    def __init__(self, scene, policy=None, trials_path: Path = DEFAULT_PATH, layout: int = 0):
+        self.scene = scene
         self.policy = itps_jax.load_pretrained("block_stacking_dp") if policy is None else policy
         self.layouts: list[Trial] = load_trials(trials_path)
         if not self.layouts:
@@ -116,8 +116,13 @@ class BlockStackingView(View):
         """The scene's OP observation (:meth:`envs.block_stacking.SCENE.op_obs_fn`): the cubes stay,
         a cube the closed gripper holds moves with it."""
         if "op_obs_fn" not in self._shared:
-            self._shared["op_obs_fn"] = SCENE.op_obs_fn(self.policy)
+            self._shared["op_obs_fn"] = self.scene.op_obs_fn(self.policy)
         return self._shared["op_obs_fn"]
+
+    @property
+    def guide_ratio(self) -> dict:
+        """The scene's β (GD 25, as the paper's block stacking and its benchmark)."""
+        return dict(self.scene.guide_ratio)
 
     @property
     def start_dim(self) -> int:
@@ -180,8 +185,8 @@ class BlockStackingView(View):
     def _collision_steps(self, plans: np.ndarray) -> np.ndarray:
         """The collision rule's per-step flags of ``(B, T, 4)`` plans in this layout: ``(B, T)``."""
         if self._shared["collide"] is None:
-            mx = SCENE.mjx_model()
-            one = lambda state, plan: SCENE.collision(mx, state, plan)[0]  # noqa: E731
+            mx = self.scene.mjx_model()
+            one = lambda state, plan: self.scene.collision(mx, state, plan)[0]  # noqa: E731
             self._shared["collide"] = jax.jit(jax.vmap(one, in_axes=(None, 0)))
         plans = np.ascontiguousarray(finite_plans(plans))  # as the benchmark checks a diverged sample
         cache = self._shared["hits"]
@@ -231,14 +236,14 @@ class BlockStackingView(View):
                      cuts=False)
 
     def observation(self, start: np.ndarray) -> dict:
-        return SCENE.observation(self._trial(np.asarray(start, np.float64), np.zeros((0, 3))), self.policy)
+        return self.scene.observation(self._trial(np.asarray(start, np.float64), np.zeros((0, 3))), self.policy)
 
     def interaction(self, kind: str, points: np.ndarray, method: str):
         if kind == "none":
             return None
         if kind != "sketch":
             raise InputError("kind", f"block stacking is steered by a sketch, not a {kind}.")
-        return SCENE.interaction(self._trial(self.qpos[0:3], points), method, self.policy)
+        return self.scene.interaction(self._trial(self.qpos[0:3], points), method, self.policy)
 
     def score(self, actions: np.ndarray, kind: str, points: np.ndarray) -> Scored:
         a = np.asarray(actions, np.float64)
@@ -248,7 +253,7 @@ class BlockStackingView(View):
     def _contact(self, qpos: np.ndarray, held: np.ndarray) -> np.ndarray:
         """The collision rule's contact test on executed configurations ``(K, 31)``: ``(K,)`` bool."""
         if self._shared["contact"] is None:
-            mx = SCENE.mjx_model()
+            mx = self.scene.mjx_model()
             self._shared["contact"] = jax.jit(jax.vmap(lambda q, h: configuration_collides(mx, q, h)))
         q, n = _padded(np.asarray(qpos, np.float32))
         h, _ = _padded(np.asarray(held, np.int32))
@@ -257,7 +262,7 @@ class BlockStackingView(View):
     def rollout(self, start: np.ndarray, plan: np.ndarray) -> Rollout:
         state = self._state(start)
         plan = np.asarray(plan, np.float64)
-        rec = SCENE.execute(plan[None], state[None])
+        rec = self.scene.execute(plan[None], state[None])
         qpos, held = np.asarray(rec["qpos"][0, 1:]), np.asarray(rec["held"][0, 1:])
         target = metrics.targeted_block(plan[None], self.block_pos)[0]
         success = metrics.pick_success(state[None], qpos[-1:], held[-1:], np.array([target]))[0]

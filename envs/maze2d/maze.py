@@ -122,7 +122,7 @@ class Maze2D:
         (default: the shipped ``maze2d_dp``); ``options``: ``grid``."""
         from envs.maze2d.view import Maze2DView
 
-        return Maze2DView(policy, **options)
+        return Maze2DView(self, policy, **options)
 
     def training_arrays(self, demos):
         """The trainer's arrays from saved maze demonstrations (:func:`envs.maze2d.demos.training_arrays`)."""

@@ -17,7 +17,7 @@ import numpy as np
 
 import itps_jax
 from envs.maze2d import MAZE2D_LARGE, grid_rule, put_model, reset_data, step
-from envs.maze2d import SCENE, metrics
+from envs.maze2d import metrics
 from itps_jax.objectives import mean_l2, resample_sketch
 from envs.maze2d import trials as maze_trials
 from itps_jax.app.view import InputError, Rollout, Scored, View
@@ -34,20 +34,24 @@ class Maze2DView(View):
     """Maze2D-large and a policy over it.
 
     Args:
+      scene: the scene object (``envs.maze2d.SCENE``, which builds this view with itself).
       policy: the policy to steer (default: the shipped ``maze2d_dp``).
       grid: the maze, 1 = wall.
     """
 
     name = "maze2d"
-    #: The scene's β (what its benchmark runs).
-    guide_ratio = SCENE.guide_ratio
-
-    def __init__(self, policy=None, grid: np.ndarray = MAZE2D_LARGE):
+    def __init__(self, scene, policy=None, grid: np.ndarray = MAZE2D_LARGE):
+        self.scene = scene
         self.policy = itps_jax.load_pretrained("maze2d_dp") if policy is None else policy
         self.grid = np.asarray(grid)
         self.horizon = int(self.policy.config.n_action_steps)
         self._mx = None
         self._roll = None
+
+    @property
+    def guide_ratio(self) -> dict:
+        """The scene's β (what its benchmark runs)."""
+        return dict(self.scene.guide_ratio)
 
     def describe(self) -> dict:
         rows, cols = self.grid.shape
@@ -89,7 +93,7 @@ class Maze2DView(View):
 
     def observation(self, start: np.ndarray) -> dict:
         # The agent is at rest, so every observed step sees the start (as the benchmark).
-        return SCENE.observation(maze_trials.Trial(start=np.asarray(start), sketch=None), self.policy)
+        return self.scene.observation(maze_trials.Trial(start=np.asarray(start), sketch=None), self.policy)
 
     def _nudge(self, points: np.ndarray):
         return metrics.op_nudge(points, grid=self.grid, max_len=self.horizon)
