@@ -54,7 +54,10 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from envs.block_stacking.metrics import targeted_block
-from envs.block_stacking.scene import CUBE_HALF, NUM_BLOCKS, observation_vector, policy_env_dim, policy_inputs
+from envs.block_stacking.scene import (ACTION_BOUNDS, BLOCK_NAMES, CUBE_HALF, NUM_BLOCKS, WORKSPACE, observation_vector,
+                                       policy_env_dim, policy_inputs)
+from envs.storage import json_array
+from envs.tabletop.gripper import WORKSPACE_HALF, Z_RANGE
 from itps_jax.checkpoints import atomic_write_bytes
 
 __all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "clear_blocks", "cube_under",
@@ -478,29 +481,120 @@ def save_trials(path, trials: Sequence[Trial]) -> None:
 
 
 def load_trials(path=DEFAULT_PATH) -> list[Trial]:
-    """Reads a :func:`save_trials` file.
+    """Reads a :func:`save_trials` file, refusing trials the scene cannot be in.
+
+    Each line must be a trial of the scene (:class:`Trial`): every number finite; the gripper
+    within its joints' range (:data:`envs.tabletop.gripper.WORKSPACE_HALF`,
+    :data:`~envs.tabletop.gripper.Z_RANGE`); each cube's centre in the workspace
+    (:data:`envs.block_stacking.scene.WORKSPACE`), not under the table, with a unit quaternion;
+    ``grip`` in the action's grip range; ``intended_block`` one of the cubes; the sketch (at least
+    one point), ``target`` and ``placement`` within the gripper's reach, give or take half a cube
+    (a hand's stroke overshoots); a place trial's gripper closed on a cube other than the intended
+    one; ``choice`` a string and ``cuts`` a boolean.
 
     Raises:
-      ValueError: naming the line whose fields are missing or malformed.
+      ValueError: ``path:line: not a block-stacking trial (field ...)``, naming the line and the
+        field that is missing or malformed.
     """
+    try:
+        text = Path(path).read_text()
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text file of JSON lines") from None
     trials = []
-    for i, line in enumerate(Path(path).read_text().splitlines(), 1):
+    for i, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         try:
-            d = json.loads(line)
-            qpos = np.asarray(d["qpos"], np.float32)
-            sketch = np.asarray(d["sketch"], np.float32)
-            if qpos.shape != (3 + 7 * NUM_BLOCKS,) or sketch.ndim != 2 or sketch.shape[1] != 3:
-                raise ValueError(f"qpos {qpos.shape} / sketch {sketch.shape}")
-            trials.append(Trial(qpos=qpos, grip=float(d["grip"]), sketch=sketch,
-                                intended_block=int(d["intended_block"]),
-                                target=np.asarray(d["target"], np.float32),
-                                placement=None if d["placement"] is None else np.asarray(d["placement"], np.float32),
-                                choice=str(d["choice"]), cuts=bool(d["cuts"])))
-        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as e:
+            trials.append(_trial_from_json(json.loads(line)))
+        except (TypeError, ValueError, RecursionError) as e:      # json.JSONDecodeError is a ValueError
             raise ValueError(f"{path}:{i}: not a block-stacking trial ({e})") from None
     return trials
+
+
+_FIELDS = ("qpos", "grip", "sketch", "intended_block", "target", "placement", "choice", "cuts")
+# Largest departure of a cube's quaternion norm from 1 (MuJoCo normalises it; files round to 1e-6).
+_QUAT_TOL = 1e-3
+# How far (m) a cube's bottom face may sink into the table top.
+_SINK = 1e-3
+# The box (m) a sketch point, a target or a placement lies in: the gripper's joint range, with
+# half a cube of slack on every side for a hand's imprecision (the shipped strokes dip 5 mm under
+# the table top).
+_POINT_LOW = np.array([-WORKSPACE_HALF - CUBE_HALF, -WORKSPACE_HALF - CUBE_HALF, Z_RANGE[0] - CUBE_HALF])
+_POINT_HIGH = np.array([WORKSPACE_HALF + CUBE_HALF, WORKSPACE_HALF + CUBE_HALF, Z_RANGE[1] + CUBE_HALF])
+
+
+def _m(a) -> list:
+    """Metres for a message: the float32 values as the file wrote them (six decimals)."""
+    return np.round(np.asarray(a, np.float64), 6).tolist()
+
+
+def _in_box(points: np.ndarray, low, high) -> np.ndarray:
+    return ((points >= low) & (points <= high)).all(-1)
+
+
+def _points(d: dict, field: str, shape) -> np.ndarray:
+    p = json_array(d[field], field, shape, np.float32)
+    out = ~_in_box(p.reshape(-1, 3), _POINT_LOW, _POINT_HIGH)
+    if out.any():
+        raise ValueError(f"{field} point {_m(p.reshape(-1, 3)[out.argmax()])} is beyond the gripper's reach "
+                         f"({_POINT_LOW.round(3).tolist()} to {_POINT_HIGH.round(3).tolist()} m)")
+    return p
+
+
+def _check_qpos(qpos: np.ndarray) -> None:
+    grip_low = np.array([-WORKSPACE_HALF, -WORKSPACE_HALF, Z_RANGE[0]])
+    grip_high = np.array([WORKSPACE_HALF, WORKSPACE_HALF, Z_RANGE[1]])
+    if not _in_box(qpos[0:3], grip_low, grip_high):
+        raise ValueError(f"qpos: the gripper at {_m(qpos[0:3])} is beyond its joints' range "
+                         f"({grip_low.round(3).tolist()} to {grip_high.round(3).tolist()} m)")
+    free = qpos[3:3 + 7 * NUM_BLOCKS].reshape(NUM_BLOCKS, 7)
+    for k, (name, c) in enumerate(zip(BLOCK_NAMES, free)):
+        pos, quat = c[0:3], c[3:7]
+        if not (abs(pos[0]) <= WORKSPACE and abs(pos[1]) <= WORKSPACE):
+            raise ValueError(f"qpos: cube {k} ({name}) at {_m(pos)} is outside the workspace "
+                             f"(|x|, |y| <= {WORKSPACE:g} m)")
+        if not CUBE_HALF - _SINK <= pos[2] <= Z_RANGE[1]:
+            raise ValueError(f"qpos: cube {k} ({name})'s centre at height {_m(pos[2]):g} m is "
+                             + ("under the table top (a cube on it has its centre at "
+                                f"{CUBE_HALF:g} m)" if pos[2] < CUBE_HALF else
+                                f"above the gripper's reach ({Z_RANGE[1]:g} m)"))
+        norm = float(np.linalg.norm(quat.astype(np.float64)))
+        if abs(norm - 1.0) > _QUAT_TOL:
+            raise ValueError(f"qpos: cube {k} ({name})'s quaternion {_m(quat)} has norm {norm:g}, not 1")
+
+
+def _trial_from_json(d) -> Trial:
+    """One trial from its JSON object, checked (see :func:`load_trials`)."""
+    if not isinstance(d, dict):
+        raise ValueError(f"a line must be a JSON object, got {type(d).__name__}")
+    missing = [k for k in _FIELDS if k not in d]
+    if missing:
+        raise ValueError(f"{missing[0]} missing (a trial has {list(_FIELDS)})")
+    qpos = json_array(d["qpos"], "qpos", (3 + 7 * NUM_BLOCKS,), np.float32)
+    _check_qpos(qpos)
+    grip, (lo, hi) = d["grip"], (float(ACTION_BOUNDS[0][3]), float(ACTION_BOUNDS[1][3]))
+    if not (isinstance(grip, (int, float)) and not isinstance(grip, bool) and lo <= grip <= hi):
+        raise ValueError(f"grip must be a number in [{lo:g}, {hi:g}] (0 open, 1 closed), got {grip!r}")
+    sketch = _points(d, "sketch", (None, 3))
+    intended = d["intended_block"]
+    if type(intended) is not int or not 0 <= intended < NUM_BLOCKS:
+        raise ValueError(f"intended_block must be a cube's number, an integer 0-{NUM_BLOCKS - 1}, got {intended!r}")
+    target = _points(d, "target", (3,))
+    placement = None if d["placement"] is None else _points(d, "placement", (3,))
+    if not isinstance(d["choice"], str):
+        raise ValueError(f"choice must be a string, got {d['choice']!r}")
+    if not isinstance(d["cuts"], bool):
+        raise ValueError(f"cuts must be true or false, got {d['cuts']!r}")
+    trial = Trial(qpos=qpos, grip=float(grip), sketch=sketch, intended_block=intended, target=target,
+                  placement=placement, choice=d["choice"], cuts=d["cuts"])
+    if placement is not None:
+        if trial.held < 0:
+            raise ValueError("placement given, but the gripper holds no cube: a place trial starts closed "
+                             "(grip > 0.5) on a cube whose centre is at the grasp point (within 1 mm)")
+        if intended == trial.held:
+            raise ValueError(f"intended_block {intended} is the cube the gripper holds; a place trial puts it "
+                             "on another")
+    return trial
 
 
 def observation_now(trial: Trial, env_dim: int) -> dict:

@@ -25,6 +25,7 @@ from typing import Iterable, NamedTuple, Sequence
 import numpy as np
 
 from envs.maze2d.scene import MAZE2D_LARGE, free_cells
+from envs.storage import json_array
 
 __all__ = [
     "GUI_SIZE", "DEFAULT_PATH", "Trial", "gui_to_maze", "maze_to_gui", "load_trials", "save_trials",
@@ -84,21 +85,35 @@ def load_trials(path=DEFAULT_PATH, skip_empty: bool = True) -> list[Trial]:
 
     Args:
       path: the ``.jsonl`` file (default: the shipped synthetic trials).
-      skip_empty: drop trials without a sketch, as the reference replay does.
+      skip_empty: drop trials without a sketch (``"guide": []``), as the reference replay does.
 
     Returns:
       The trials in file order (the reference replay shuffles them with seed 0; the metrics
       average over trials, so order does not matter).
+
+    Raises:
+      ValueError: ``path:line: not an ITPS trial (field ...)``: a line that is not a JSON object
+        with ``agent_pos`` a finite ``[gui_x, gui_y]`` and ``guide`` a list of them (or empty).
     """
+    try:
+        text = Path(path).read_text()
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text file of JSON lines") from None
     trials = []
-    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+    for n, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         try:
             entry = json.loads(line)
-            start = gui_to_maze(np.asarray(entry["agent_pos"], np.float64).reshape(2))
-            guide = np.asarray(entry["guide"], np.float64).reshape(-1, 2)
-        except (json.JSONDecodeError, KeyError, ValueError) as e:
+            if not isinstance(entry, dict):
+                raise ValueError(f"a line must be a JSON object, got {type(entry).__name__}")
+            missing = [k for k in ("agent_pos", "guide") if k not in entry]
+            if missing:
+                raise ValueError(f"{missing[0]} missing")
+            start = gui_to_maze(json_array(entry["agent_pos"], "agent_pos", (2,)))
+            # The GUI writes a trial without a sketch as an empty list.
+            guide = (np.zeros((0, 2)) if entry["guide"] == [] else json_array(entry["guide"], "guide", (None, 2)))
+        except (TypeError, ValueError, RecursionError) as e:      # json.JSONDecodeError is a ValueError
             raise ValueError(f"{path}:{n}: not an ITPS trial ({e}).") from None
         if len(guide) == 0 and skip_empty:
             continue

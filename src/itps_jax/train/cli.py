@@ -147,6 +147,8 @@ def load_training_data(path, scene: str = "maze2d") -> dict[str, np.ndarray]:
     is converted by the registered scene ``scene`` (:meth:`itps_jax.scenes.Scene.training_arrays`).
 
     Raises:
+      FileNotFoundError, IsADirectoryError, ValueError: ``path`` is not a whole ``.npz`` of arrays
+        (:func:`itps_jax.train.load_demos`, naming the file).
       ValueError: no scene is registered as ``scene``.
     """
     data = load_demos(path)
@@ -196,7 +198,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             check_compile_cache(args.compile_cache)
         # Before command.txt is touched: a refused start leaves the earlier run as it was.
         prepare_out(args.out, args.resume, args.overwrite)
-    except (TypeError, ValueError, KeyError, PermissionError, NotADirectoryError, RunExistsError) as e:
+    # OSError: a missing or unreadable --data, a folder as --data, an --out that cannot be made.
+    except (TypeError, ValueError, KeyError, OSError, RunExistsError) as e:
         parser.error(str(e))
     if args.compile_cache is not None:
         # Process-wide by nature; set before anything compiles.

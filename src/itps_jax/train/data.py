@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Mapping
 
@@ -58,11 +60,55 @@ SAMPLE_WEIGHT = "sample_weight"
 FRAME_KEYS = (STATE_KEY, ENV_STATE_KEY, ACTION_KEY)
 _REQUIRED = (STATE_KEY, ACTION_KEY, EPISODE_ENDS)
 
+# How a file starts: a zip (an .npz; an empty one), a single .npy array, a pickle (protocol 2+).
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
+_NPY_MAGIC = b"\x93NUMPY"
+
 
 def load_demos(path) -> dict[str, np.ndarray]:
-    """Reads a demonstration ``.npz`` (never unpickling) into a dict of arrays."""
-    with np.load(Path(path), allow_pickle=False) as f:
-        return {k: np.asarray(f[k]) for k in f.files}
+    """Reads a demonstration ``.npz`` (never unpickling) into a dict of arrays.
+
+    Raises:
+      FileNotFoundError: there is no such file.
+      IsADirectoryError: the path is a folder.
+      ValueError: naming the file, for anything but a whole ``.npz`` archive of arrays: another
+        kind of file (text, a single ``.npy`` array, a pickle), a truncated or corrupt archive, a
+        member that is not an array or holds Python objects.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder, not an .npz file of demonstrations.")
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file.")
+    with open(path, "rb") as f:
+        head = f.read(len(_NPY_MAGIC))
+    if not head.startswith(_ZIP_MAGIC):  # np.load would try to unpickle it
+        raise ValueError(f"{path} is not an .npz archive ({_what_it_is(head)}).")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            out = {}
+            for k in f.files:
+                try:
+                    v = f[k]
+                except ValueError as e:       # a bad .npy header, or an object array
+                    raise ValueError(f"{path}: array {k!r} cannot be read ({e}).") from None
+                if not isinstance(v, np.ndarray):
+                    raise ValueError(f"{path}: member {k!r} is not a .npy array.")
+                out[k] = np.asarray(v)
+            return out
+    except (zipfile.BadZipFile, EOFError, zlib.error) as e:
+        # A zip's table of contents is at its end, so a cut-off download fails here.
+        raise ValueError(f"{path} is not a whole .npz archive (truncated or corrupt: {e}).") from None
+
+
+def _what_it_is(head: bytes) -> str:
+    if not head:
+        return "it is empty"
+    if head.startswith(_NPY_MAGIC):
+        return "it is a single .npy array; save named arrays with np.savez"
+    if head[:1] == b"\x80":
+        return "it looks like a pickle, which is never loaded"
+    return f"it starts with {head!r}, not a zip header"
 
 
 def check_demos(data: Mapping[str, np.ndarray]) -> tuple[dict[str, np.ndarray], np.ndarray]:
