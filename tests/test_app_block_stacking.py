@@ -52,7 +52,8 @@ def scene():
 
 @pytest.fixture(scope="module")
 def client(scene, tmp_path_factory):
-    with TestClient(create_app(scene, [tmp_path_factory.mktemp("trials")], log=lambda msg: None)) as c:
+    with TestClient(create_app(scene, [tmp_path_factory.mktemp("trials")], log=lambda msg: None,
+                               host="testserver", port=80)) as c:
         yield c
 
 

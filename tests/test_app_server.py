@@ -49,7 +49,7 @@ def trials_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def client(scene, trials_dir):
-    with TestClient(create_app(scene, [trials_dir], log=lambda msg: None)) as c:
+    with TestClient(create_app(scene, [trials_dir], log=lambda msg: None, host="testserver", port=80)) as c:
         yield c
 
 
@@ -173,7 +173,7 @@ def test_latest_wins_replaces_the_waiting_job():
 
 
 def test_a_burst_of_50_requests_is_coalesced_and_the_server_stays_responsive(scene, trials_dir):
-    app = create_app(scene, [trials_dir], log=lambda msg: None)
+    app = create_app(scene, [trials_dir], log=lambda msg: None, host="app", port=80)
     worker = app.state.worker
     gate, entered = threading.Event(), threading.Event()
     worker.submit("gate", lambda: (entered.set(), gate.wait()))
@@ -256,5 +256,6 @@ def test_play_rolls_the_plan_out_in_the_physics(client):
     through = [[3.0 + 0.2 * i, 2.0] for i in range(15)]
     path = np.asarray(client.post("/api/play", json={"start": [3.0, 2.0], "plan": through}).json()["path"])
     assert path[:, 0].max() < 3.5
-    bad = client.post("/api/play", content='{"start": [3.0, 1.0], "plan": [[3.0, NaN]]}')
+    bad = client.post("/api/play", content='{"start": [3.0, 1.0], "plan": [[3.0, NaN]]}',
+                      headers={"content-type": "application/json"})
     assert bad.status_code == 400 and "plan[0][1] is nan" in bad.json()["error"]

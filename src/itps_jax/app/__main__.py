@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import ipaddress
 import socket
 import sys
@@ -41,6 +42,30 @@ def main(argv=None) -> int:
     except ImportError:
         print("The app needs FastAPI and uvicorn: pip install 'itps_jax[app]'", file=sys.stderr)
         return 2
+    # Take the port before loading the policy (seconds to minutes), so that a port in use fails
+    # at once; and before printing the URL, so that a client that reads it can connect at once
+    # (the backlog holds it until uvicorn accepts).
+    family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((args.host, args.port))
+        sock.listen(128)
+    except OSError as e:
+        sock.close()
+        shown = f"[{args.host}]" if family == socket.AF_INET6 else args.host
+        why = "the port is in use; pick another --port (0 picks a free one)" if e.errno == errno.EADDRINUSE else (
+            e.strerror or str(e))
+        print(f"error: cannot listen on {shown}:{args.port}: {why}", file=sys.stderr)
+        return 2
+    with sock:
+        return _serve(ap, args, sock)
+
+
+def _serve(ap, args, sock) -> int:
+    """Loads the scene and its policy and serves the app on ``sock`` until interrupted."""
+    import uvicorn
+
     import itps_jax
     from itps_jax.app.view import load_view
     from itps_jax.app.server import create_app
@@ -56,17 +81,10 @@ def main(argv=None) -> int:
             ap.error(f"--unet-impl must be one of {IMPLS}")
         scene.policy = dataclasses.replace(scene.policy, compute_dtype=args.dtype, unet_impl=args.unet_impl)
     precompile = [] if args.precompile == "none" else [m.strip() for m in args.precompile.split(",") if m.strip()]
-    app = create_app(scene, args.trials_dir or [DEFAULT_TRIALS_DIR], precompile=precompile,
-                     batch_size=args.batch_size)
-    # Bind before printing the URL, so a client that reads it can connect at once (the
-    # backlog holds it until uvicorn accepts).
-    family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind((args.host, args.port))
-    sock.listen(128)
     host, port = sock.getsockname()[:2]
-    shown = f"[{host}]" if family == socket.AF_INET6 else host
+    app = create_app(scene, args.trials_dir or [DEFAULT_TRIALS_DIR], precompile=precompile,
+                     batch_size=args.batch_size, host=host, port=port)
+    shown = f"[{host}]" if sock.family == socket.AF_INET6 else host
     print(f"trial folders: {', '.join(str(d) for d in app.state.trials_dirs)}", flush=True)
     if not ipaddress.ip_address(host).is_loopback:
         print(f"note: listening on {host}, so other machines on the network can reach the app", flush=True)

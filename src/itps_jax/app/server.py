@@ -1,8 +1,16 @@
 """The FastAPI app: JSON endpoints over a scene, and the static canvas page.
 
 Every request is validated here before anything reaches JAX, and every refusal is a JSON body
-``{"error": message, "field": name}`` that the page shows in its status line. JAX calls run on
-the :class:`~itps_jax.app.worker.LatestWins` thread; the event loop only awaits their futures.
+``{"error": message, "field": name}`` that the page shows in its status line. The event loop never
+calls into the scene's view (whose checks may run compiled collision checks): steering and play
+run on the :class:`~itps_jax.app.worker.LatestWins` thread, validation and trial files on a small
+thread pool, one view call at a time; the event loop only awaits their futures.
+
+What is refused before any endpoint runs (see :func:`create_app`): a ``Host`` header that does
+not name the address the app serves (421: DNS rebinding), an ``Origin`` header of another origin
+(403: a page of another site), a POST that is not ``Content-Type: application/json`` (415: a
+form or ``text/plain`` post needs no CORS preflight), and a body over :data:`MAX_BODY_BYTES`
+(413, by its ``Content-Length`` before it is read, or as soon as a streamed body passes it).
 
 Endpoints:
   ``GET /api/scene[?layout=N]``: the scene to draw (in layout N), the methods and the defaults.
@@ -17,10 +25,14 @@ Endpoints:
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
+import ipaddress
 import json
 import math
 import re
+import socket
+import threading
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -28,6 +40,7 @@ import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from itps_jax.app.engine import SteerRequest, Steerer
@@ -45,6 +58,11 @@ MAX_POINTS = 2000
 MAX_BATCH, MAX_MCMC = 256, 16
 MAX_BODY_BYTES = 2 << 20
 MAX_TRIALS = 1000
+# Deepest nesting a request body may have (a save's body, trials, trial, sketch, point: 5).
+_MAX_DEPTH = 16
+_LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
+# A Host header or an Origin's authority: a name or an address, and a port.
+_AUTHORITY = re.compile(r"^(?:\[([0-9A-Fa-f:.]+)\]|([A-Za-z0-9.-]+))(?::([0-9]{1,5}))?$")
 _TRIAL_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
 
 
@@ -143,35 +161,122 @@ def resolve_trials_path(path, dirs: Sequence[Path], suffix: str = ".jsonl") -> P
     """
     if not isinstance(path, str) or not path.strip():
         raise InputError("path", f"path must be a non-empty string, got {_type(path)}.")
+    if "\x00" in path:
+        raise InputError("path", f"path {path[:100]!r} holds a NUL byte; no file name does.")
     p = Path(path)
     if p.suffix != suffix:
-        raise InputError("path", f"{path!r} is not a {suffix} trial file.")
+        raise InputError("path", f"{path[:100]!r} is not a {suffix} trial file.")
     roots = [Path(d).resolve() for d in dirs]
     candidates = [p] if p.is_absolute() else [r / p for r in roots]
     inside = []
-    for c in candidates:
-        r = c.resolve()
-        if any(r.is_relative_to(root) for root in roots):
-            inside.append(r)
-    if not inside:
-        raise InputError("path", f"refused: {path!r} is outside the trial folders {[str(r) for r in roots]}.", 403)
-    for r in inside:
-        if r.is_file():
-            return r
+    try:
+        for c in candidates:
+            r = c.resolve()
+            if any(r.is_relative_to(root) for root in roots):
+                inside.append(r)
+        if not inside:
+            raise InputError("path", f"refused: {path!r} is outside the trial folders {[str(r) for r in roots]}.", 403)
+        for r in inside:
+            if r.is_file():
+                return r
+    except OSError as e:  # a name too long for the file system, a loop of links
+        raise InputError("path", f"cannot look up {path[:100]!r}: {e.strerror or e}.") from None
     raise InputError("path", f"no trial file {path!r} in {[str(r) for r in roots]}.", 404)
 
 
-async def _json_body(request: Request):
-    raw = await request.body()
-    if len(raw) > MAX_BODY_BYTES:
-        raise InputError("body", f"the request body is {len(raw)} bytes; the limit is {MAX_BODY_BYTES}.", 413)
+class _NotFinite(ValueError):
+    """A number in a trial file that no float holds (strict JSON has none)."""
+
+
+def _refuse_constant(name: str):
+    raise _NotFinite(f"{name} is not a number")
+
+
+def _finite_float(s: str) -> float:
+    v = float(s)
+    if not math.isfinite(v):
+        raise _NotFinite(f"{s[:20]}{'...' if len(s) > 20 else ''} is too large for a float")
+    return v
+
+
+def _finite_int(s: str) -> int:
+    v = int(s)
     try:
-        return json.loads(raw)
+        float(v)
+    except OverflowError:
+        raise _NotFinite(f"{s[:20]}... is too large for a float") from None
+    return v
+
+
+def _check_trial_file(path: Path) -> None:
+    """Refuses, naming the line, a JSON-lines trial file with a number no float holds (NaN,
+    Infinity, 1e999) or nesting that overflows the parser: a scene's reader would pass NaN on,
+    or fail with a 500. A line that is not JSON at all is left for the scene's reader to name."""
+    if path.suffix != ".jsonl":
+        return
+    for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            json.loads(line, parse_constant=_refuse_constant, parse_float=_finite_float, parse_int=_finite_int)
+        except RecursionError:
+            raise InputError("path", f"{path.name}: line {n} is nested too deeply to be a trial.") from None
+        except _NotFinite as e:
+            raise InputError("path", f"{path.name}: line {n}: {e}; a trial holds finite numbers.") from None
+        except ValueError:
+            pass
+
+
+def _finite_trials(trials: Sequence[tuple], path: Path) -> None:
+    """Refuses trials that a scene's reader returned with a non-finite start or sketch."""
+    for i, t in enumerate(trials):
+        for what, a in (("start", t[0]), ("sketch", t[1])):
+            a = np.asarray(a, np.float64)
+            if not np.isfinite(a).all():
+                raise InputError("path", f"{path.name}: trial {i}'s {what} holds {a[~np.isfinite(a)].flat[0]}; "
+                                 "a trial holds finite numbers.")
+
+
+def _depth(value) -> int:
+    """How deeply ``value`` nests lists and objects, counted without recursion."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, (list, dict)):
+            deepest = max(deepest, d)
+            if d > _MAX_DEPTH:
+                break
+            stack.extend((x, d + 1) for x in (v.values() if isinstance(v, dict) else v))
+    return deepest
+
+
+async def _json_body(request: Request):
+    """The request's JSON, read as a stream and refused (413) once past :data:`MAX_BODY_BYTES`."""
+    declared = request.headers.get("content-length")
+    if declared is not None:
+        if not (declared.isascii() and declared.isdigit()):
+            raise InputError("body", f"Content-Length {declared[:40]!r} is not a byte count.")
+        if int(declared) > MAX_BODY_BYTES:
+            raise InputError("body", f"the request body is {declared} bytes; the limit is {MAX_BODY_BYTES}.", 413)
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > MAX_BODY_BYTES:
+            raise InputError("body", f"the request body is over the limit of {MAX_BODY_BYTES} bytes.", 413)
+        chunks.append(chunk)
+    too_deep = InputError("body", f"the request body nests lists or objects more than {_MAX_DEPTH} deep.")
+    try:
+        body = json.loads(b"".join(chunks))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise InputError("body", f"the request body is not JSON ({e}).") from None
+    except RecursionError:
+        raise too_deep from None
+    if _depth(body) > _MAX_DEPTH:
+        raise too_deep
+    return body
 
 
-def _trial_list(value, scene: View) -> list:
+def _trial_list(value, scene: View, lock: threading.Lock) -> list:
     if not isinstance(value, list) or not value:
         raise InputError("trials", f"trials must be a non-empty list of {{start, sketch}}, got {_type(value)}.")
     if len(value) > MAX_TRIALS:
@@ -181,19 +286,93 @@ def _trial_list(value, scene: View) -> list:
         if not isinstance(t, dict):
             raise InputError(f"trials[{i}]", f"trials[{i}] must be an object {{start, sketch}}, got {_type(t)}.")
         layout = t.get("layout")
-        here = scene.at_layout(layout)
-        start = _vector(t.get("start"), f"trials[{i}].start", here.start_dim)
-        here.check_start(start)
-        sketch = _points(t.get("sketch"), f"trials[{i}].sketch", here.point_dim)
-        if len(sketch) < 2:
-            raise InputError(f"trials[{i}].sketch", f"trials[{i}].sketch has {len(sketch)} point(s); {_HINT['sketch']}")
-        here.check_points(sketch, f"trials[{i}].sketch")
+        # One trial at a time, so that a steer waiting for the view runs between a long save's trials.
+        with lock:
+            here = scene.at_layout(layout)
+            start = _vector(t.get("start"), f"trials[{i}].start", here.start_dim)
+            here.check_start(start)
+            sketch = _points(t.get("sketch"), f"trials[{i}].sketch", here.point_dim)
+            if len(sketch) < 2:
+                raise InputError(f"trials[{i}].sketch",
+                                 f"trials[{i}].sketch has {len(sketch)} point(s); {_HINT['sketch']}")
+            here.check_points(sketch, f"trials[{i}].sketch")
         out.append((start, sketch) if layout is None else (start, sketch, layout))
     return out
 
 
+def _hostnames(host: str) -> tuple[frozenset, bool]:
+    """The names a Host header may give for an app listening on ``host``, and whether any
+    address literal may be given (listening on every interface, whose addresses are not known
+    here; a literal cannot be rebound to another machine as a DNS name can)."""
+    name = host.strip("[]").lower()
+    try:
+        ip = ipaddress.ip_address(name)
+    except ValueError:
+        ip = None
+    if name == "localhost" or (ip is not None and ip.is_loopback):
+        return _LOOPBACK_NAMES | {name}, False
+    if ip is not None and ip.is_unspecified:
+        return _LOOPBACK_NAMES | {socket.gethostname().lower()}, True
+    return frozenset({name}), False
+
+
+class _Guard:
+    """ASGI middleware answering only requests meant for this app from its own page.
+
+    Refuses a ``Host`` that names another address (421), an ``Origin`` other than the app's own
+    (403) and a POST whose ``Content-Type`` is not ``application/json`` (415), before any route.
+    """
+
+    def __init__(self, app, host: str, port: int):
+        self.app, self.port = app, int(port)
+        self.names, self.any_ip = _hostnames(host)
+
+    def _ours(self, authority: str) -> bool:
+        m = _AUTHORITY.match(authority)
+        if m is None:
+            return False
+        name, port = (m[1] or m[2]).lower(), int(m[3]) if m[3] else 80
+        if port != self.port:
+            return False
+        if name in self.names:
+            return True
+        if not self.any_ip:
+            return False
+        try:
+            ipaddress.ip_address(name)
+        except ValueError:
+            return False
+        return True
+
+    def refusal(self, method: str, headers: Headers) -> Optional[tuple]:
+        host = headers.get("host", "")
+        if not self._ours(host):
+            return 421, "host", (f"refused: the Host header {host[:100]!r} does not name this app's address "
+                                 f"(port {self.port}); open the address the app printed.")
+        origin = headers.get("origin")
+        if origin is not None and not (origin.startswith("http://") and self._ours(origin[len("http://"):])):
+            return 403, "origin", (f"refused: a request from the origin {origin[:100]!r}; the app answers "
+                                   "only its own page.")
+        if method == "POST":
+            media = headers.get("content-type", "").split(";")[0].strip().lower()
+            if media != "application/json":
+                return 415, "content-type", (f"refused: a POST body must be Content-Type application/json, got "
+                                             f"{media[:100] or 'none'!r}.")
+        return None
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http":
+            refused = self.refusal(scope["method"], Headers(scope=scope))
+            if refused is not None:
+                status, field, message = refused
+                await JSONResponse({"error": message, "field": field}, status_code=status)(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
 def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[str] = (),
-               batch_size: int = 32, log: Optional[Callable[[str], None]] = None) -> FastAPI:
+               batch_size: int = 32, log: Optional[Callable[[str], None]] = None, *,
+               host: str = "127.0.0.1", port: int = 8000) -> FastAPI:
     """The app for one scene.
 
     Args:
@@ -203,9 +382,13 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
         for every method); the rest compile on first use.
       batch_size: B of the precompiled programs.
       log: progress messages (default ``print``).
+      host, port: the address the server listens on. A request is answered only if its ``Host``
+        header names it (for a loopback address: ``localhost``, ``127.0.0.1`` or ``[::1]``; for
+        ``0.0.0.0`` or ``::``: any address literal, or this machine's name) with this port, and
+        its ``Origin`` header, where it has one, is ``http://`` and such an address.
 
     Example:
-      >>> app = create_app(load_view("maze2d"), [Path("trials")])  # doctest: +SKIP
+      >>> app = create_app(load_view("maze2d"), [Path("trials")], port=8000)  # doctest: +SKIP
     """
     dirs = [Path(d) for d in trials_dirs]
     if not dirs:
@@ -213,6 +396,11 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
     dirs[0].mkdir(parents=True, exist_ok=True)
     steerer = Steerer(scene, log=log)
     worker = LatestWins()
+    # The views cache compiled checks and their results without locks: one thread at a time
+    # calls into the view, the worker's steering and the pool's checks alike. (Warming up only
+    # compiles the policy's programs, so it runs without the lock and a check need not wait for it.)
+    view_lock = threading.Lock()
+    checks = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="itps-app-check")
     warm = tuple(steerer.methods) if "all" in precompile else tuple(precompile)
     for m in warm:
         if m not in steerer.methods:
@@ -224,8 +412,10 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
             worker.submit(f"warm:{m}", lambda m=m: steerer.warm(m, batch_size))
         yield
         worker.close(wait=False)
+        checks.shutdown(wait=False, cancel_futures=True)
 
-    app = FastAPI(title="itps_jax steering", lifespan=lifespan)
+    app = FastAPI(title="itps_jax steering", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
+    app.add_middleware(_Guard, host=host, port=port)
     app.state.steerer, app.state.worker, app.state.trials_dirs = steerer, worker, dirs
 
     @app.exception_handler(InputError)
@@ -240,8 +430,16 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
     async def _internal(_request, e: Exception):
         return JSONResponse({"error": f"internal error ({type(e).__name__}: {e})", "field": None}, status_code=500)
 
-    async def on_worker(lane: str, fn):
-        future = worker.submit(lane, fn)
+    def locked(fn, *args):
+        with view_lock:
+            return fn(*args)
+
+    async def off_loop(fn, *args):
+        """``fn(*args)`` on the check pool: the event loop goes on answering meanwhile."""
+        return await asyncio.wrap_future(checks.submit(fn, *args))
+
+    async def on_worker(lane: str, fn, *args):
+        future = worker.submit(lane, lambda: locked(fn, *args))
         try:
             return {"generation": future.generation, **(await asyncio.wrap_future(future))}
         except Superseded as e:
@@ -279,12 +477,10 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
 
     @app.post("/api/steer")
     async def steer(request: Request):
-        req = parse_steer(await _json_body(request), scene, steerer.methods)
-        return await on_worker("steer", lambda: steerer.steer(req))
+        req = await off_loop(locked, parse_steer, await _json_body(request), scene, steerer.methods)
+        return await on_worker("steer", steerer.steer, req)
 
-    @app.post("/api/play")
-    async def play(request: Request):
-        body = await _json_body(request)
+    def parse_play(body) -> tuple:
         if not isinstance(body, dict):
             raise InputError("body", f"the request body must be a JSON object, got {_type(body)}.")
         layout = body.get("layout")
@@ -295,27 +491,38 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
         if not 1 <= len(plan) <= 4 * scene.describe()["horizon"]:
             raise InputError("plan", f"plan has {len(plan)} waypoints; give 1 to {4 * scene.describe()['horizon']}.")
         here.check_points(plan, "plan")
-        return await on_worker("play", lambda: steerer.play(start, plan, layout))
+        return start, plan, layout
+
+    @app.post("/api/play")
+    async def play(request: Request):
+        start, plan, layout = await off_loop(locked, parse_play, await _json_body(request))
+        return await on_worker("play", steerer.play, start, plan, layout)
 
     @app.get("/api/trials")
     async def list_trials():
         files = sorted({str(p.relative_to(d)) for d in dirs if d.is_dir() for p in d.glob(f"*{scene.trial_suffix}")})
         return {"dirs": [str(d.resolve()) for d in dirs], "files": files}
 
-    @app.post("/api/trials/load")
-    async def load_trials(request: Request):
-        body = await _json_body(request)
+    def load(body) -> dict:
         path = resolve_trials_path(body.get("path") if isinstance(body, dict) else None, dirs, scene.trial_suffix)
+        _check_trial_file(path)
         try:
-            trials = scene.load_trials(path)
-        except ValueError as e:
+            trials = locked(scene.load_trials, path)
+        except InputError:
+            raise
+        except ValueError as e:  # the reader's refusal, naming the file and line
             raise InputError("path", str(e)) from None
+        except (OverflowError, TypeError, RecursionError) as e:  # the reader's crash on a malformed file
+            raise InputError("path", f"{path}: not a trial file ({type(e).__name__}: {e}).") from None
+        _finite_trials(trials, path)
         return {"path": str(path), "trials": [{"start": np.asarray(t[0]).tolist(), "sketch": np.asarray(t[1]).tolist(),
                                                **({"layout": int(t[2])} if len(t) > 2 else {})} for t in trials]}
 
-    @app.post("/api/trials/save")
-    async def save_trials(request: Request):
-        body = await _json_body(request)
+    @app.post("/api/trials/load")
+    async def load_trials(request: Request):
+        return await off_loop(load, await _json_body(request))
+
+    def save(body) -> dict:
         if not isinstance(body, dict):
             raise InputError("body", f"the request body must be a JSON object, got {_type(body)}.")
         name = body.get("name")
@@ -324,11 +531,15 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
                              f"(letters, digits, '.', '_', '-'), got {name!r}.")
         if not name.endswith(scene.trial_suffix):
             name += scene.trial_suffix
-        trials = _trial_list(body.get("trials"), scene)
+        trials = _trial_list(body.get("trials"), scene, view_lock)
         path = dirs[0] / name
         if path.exists() and body.get("overwrite") is not True:
             raise InputError("name", f"{name} exists in {dirs[0]}; pass overwrite to replace it.", 409)
-        scene.save_trials(path, trials)
+        locked(scene.save_trials, path, trials)
         return {"path": str(path.resolve()), "count": len(trials)}
+
+    @app.post("/api/trials/save")
+    async def save_trials(request: Request):
+        return await off_loop(save, await _json_body(request))
 
     return app

@@ -1,7 +1,9 @@
-"""One worker thread for every JAX call, where the newest interaction wins.
+"""One worker thread for steering and play, where the newest interaction wins.
 
 The web server's event loop must never wait on JAX, and a person dragging the mouse sends
-requests faster than a CPU can steer. :class:`LatestWins` runs jobs one at a time on its own
+requests faster than a CPU can steer. (The server checks each request, and reads and writes trial
+files, on a small thread pool before anything is submitted here: a check refuses a request
+without replacing the waiting one.) :class:`LatestWins` runs jobs one at a time on its own
 thread; jobs are grouped in lanes (``"steer"``, ``"play"``), and a lane holds at most one
 waiting job: a newer submission replaces it, and the replaced job's future fails with
 :class:`Superseded`. The job already running finishes (a compiled call cannot be interrupted).
