@@ -76,7 +76,7 @@ from envs.block_stacking.success import on_top, tower_standing
 from envs.block_stacking.trials import draw_reach_stroke, draw_stroke, reach_stacks
 from envs.tabletop import closed_loop, loop_start
 from itps_jax.checkpoints import atomic_write_bytes
-from itps_jax.steering import guide_schedule
+from itps_jax.program import actions_output, cached_program, stack_trials
 
 __all__ = ["MOVES", "PICK_OUTCOMES", "REPLAN_BUDGET", "SETTLE_STEPS", "STROKES", "pick_goal", "place_goal",
            "run_towers", "tower_protocol", "tower_starts"]
@@ -132,31 +132,12 @@ def place_goal(block_pos: np.ndarray, order: np.ndarray, move: int) -> np.ndarra
     return below + np.array([0.0, 0.0, 2 * CUBE_HALF])
 
 
-class _Program:
-    """``jit(vmap(build_steer(...)))`` over towers, counting its traces (one per compile)."""
-
-    def __init__(self, policy, method: str, batch_size: int, steps: Optional[int]):
-        run = itps_jax.build_steer(policy, method, batch_size=batch_size, num_inference_steps=steps,
-                                   obs_fn=SCENE.op_obs_fn(policy) if method == "op" else None)
-        self.n_visit = len(run.timesteps)
-        self.traces = 0
-
-        def one(pol, inter, obs, key, beta):
-            self.traces += 1          # Python side effect: runs when traced, never when run
-            return run(pol, inter, obs, key, beta).actions
-
-        self.fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None)))
-
-
-_PROGRAMS: dict = {}
-
-
-def _program(policy, method: str, batch_size: int, steps: Optional[int]) -> _Program:
-    # Keyed by the configuration, not the weights: weights are an argument of the program.
-    key = (type(policy), policy.config, method, batch_size, steps)
-    if key not in _PROGRAMS:
-        _PROGRAMS[key] = _Program(policy, method, batch_size, steps)
-    return _PROGRAMS[key]
+def _program(policy, method: str, batch_size: int, steps: Optional[int]):
+    """The library's compiled program over towers (:func:`itps_jax.program.cached_program`: one per
+    policy configuration and setting; OP's observation function is built per call, so OP compiles
+    once per run)."""
+    return cached_program(policy, method, batch_size=batch_size, num_inference_steps=steps, output=actions_output,
+                          obs_fn=SCENE.op_obs_fn(policy) if method == "op" else None)
 
 
 def _policy_obs(obs: np.ndarray, policy) -> dict:
@@ -341,19 +322,18 @@ def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], N
     steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None
     steered, uncond = _program(policy, method, batch_size, steps), _program(policy, "rs", 1, steps)
     traces0 = (steered.traces, uncond.traces)
-    beta = jnp.asarray(guide_schedule(method, guide_ratio, steered.n_visit, SCENE.guide_ratio))
+    beta = steered.guide_ratios(guide_ratio, SCENE.guide_ratio)
+    beta_off = uncond.guide_ratios(0.0)
     none_inter = itps_jax.prepare_interaction(policy, None)
     none_inter = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_towers,) + a.shape), none_inter)
 
     def steered_fn(obs, strokes, key):
         span = metrics.stroke_steps(policy.config.n_action_steps)
         inters = [itps_jax.prepare_interaction(policy, itps_jax.Sketch(s, steps=span)) for s in strokes]
-        inter = jax.tree.map(lambda *xs: jnp.stack(xs), *inters)
-        return steered.fn(policy, inter, _policy_obs(obs, policy), _tower_keys(key, n_towers), beta)
+        return steered(policy, stack_trials(inters), _policy_obs(obs, policy), _tower_keys(key, n_towers), beta)
 
     def unconditional_fn(obs, key):
-        out = uncond.fn(policy, none_inter, _policy_obs(obs, policy), _tower_keys(key, n_towers),
-                        jnp.float32(0.0))
+        out = uncond(policy, none_inter, _policy_obs(obs, policy), _tower_keys(key, n_towers), beta_off)
         return np.asarray(out)[:, 0]
 
     out = tower_protocol(steered_fn, unconditional_fn, n_action_steps=policy.config.n_action_steps,

@@ -1,8 +1,8 @@
 """What every benchmark shares: compiled steering programs over a scene's trials, policies,
 the device record and atomic result files.
 
-:class:`Program` is one policy x method compiled once, ``jit(vmap(build_steer(...)))`` over a
-fixed trial set, with the trial axis sharded over the visible devices. Its inputs come from the
+:class:`Program` is one policy x method over a fixed trial set, run by the library's one
+compiled program (:class:`itps_jax.program.SteerProgram`). Its inputs come from the
 scene (:class:`itps_jax.scenes.Scene`): each trial's interaction, observation and OP's observation
 function.
 """
@@ -19,13 +19,11 @@ from typing import Optional, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
 import itps_jax
 from itps_jax.checkpoints import atomic_write_bytes
-from itps_jax.steering import guide_schedule
+from itps_jax.program import SteerProgram, stack_trials
 
 __all__ = [
     "CPU_CHUNK", "CI_COMPILER_OPTIONS", "Program", "default_chunk", "device_info", "load_policies",
@@ -132,34 +130,36 @@ def trial_inputs(scene, policy, trials: Sequence, method: str):
     Every method gets the scene's interaction for the trial (RS ignores it but reports its cost;
     OP gets the scene's correction) and the scene's observation at the trial's start.
     """
-    inters = [itps_jax.prepare_interaction(policy, scene.interaction(t, method, policy)) for t in trials]
-    inter = jax.tree.map(lambda *xs: jnp.stack(xs), *inters)
+    inter = stack_trials([itps_jax.prepare_interaction(policy, scene.interaction(t, method, policy)) for t in trials])
     obs = [scene.observation(t, policy) for t in trials]
     return inter, {k: jnp.asarray(np.stack([o[k] for o in obs])) for k in policy.config.input_keys}
 
 
+def _plan_outputs(pol, out) -> dict:
+    """What the benchmarks keep of a trial: the executed actions and the policy's own samples.
+
+    OP's output splices the correction in front; the reference scores the policy's own samples
+    from the restart state, which are the plan's action steps. (``out.info`` stays inside:
+    returning it changes how XLA fuses, and so rounds, the policy's forward pass.)
+    """
+    return {"actions": out.actions, "policy_actions": pol.unnormalize_action(pol.action_slice(out.plan))}
+
+
 class Program:
-    """One policy x method: a compiled steering program vmapped over a fixed trial set.
+    """One policy x method over a fixed set of a scene's trials: the library's compiled program
+    (:class:`itps_jax.program.SteerProgram`: vmap over trials, padding, sharding, compile cache)
+    with the trials' inputs and keys.
 
     β is a traced argument, always one value per visited denoising step (``(S,)`` float32; a
     scalar is repeated), so a scalar β, a schedule such as β off for the later steps
     (:class:`itps_jax.scenes.Variant`) and a re-run all reuse the one executable compiled per chunk
-    size. Per-trial keys
-    are ``split(key(seed), N)`` whatever the method, so RS and PR see the same draws (as the
-    reference, which seeds every inference alike) and a β sweep changes only β.
-
-    Sharding: the trial axis of every call is split over ``devices`` (default all of
-    ``jax.devices()``) along a 1-D ``"trials"`` mesh; the per-trial inputs (interactions,
-    observations, keys) are placed with ``NamedSharding(mesh, P("trials"))`` and the policy and β
-    are replicated. A call's trial count is rounded up to a multiple of the device count, the
-    extra slots holding copies of the last trial, and their results are dropped. Trials are
-    independent under ``vmap``, so the results are those of one device (to float rounding); with
-    one device the program is the unsharded one.
+    size. Per-trial keys are ``split(key(seed), N)`` whatever the method, so RS and PR see the
+    same draws (as the reference, which seeds every inference alike) and a β sweep changes only β.
+    The trial axis is sharded over ``devices`` (:class:`~itps_jax.program.SteerProgram`).
 
     Attributes:
-      compile_s: compile seconds per (padded) chunk size.
-      compiler_options: XLA options for ``Lowered.compile`` (``--tiny`` lowers the backend
-        optimisation level to save CI time; benchmarks use the defaults).
+      program: the :class:`~itps_jax.program.SteerProgram`.
+      compile_s, executables: compile seconds and executables per (padded) chunk size.
       mesh, n_devices: the ``"trials"`` mesh and its size.
       n_visit: S, the denoising steps the method visits (1 for ACT), the length of β.
     """
@@ -168,32 +168,17 @@ class Program:
                  num_inference_steps: int = 10, seed: int = 0, chunk: int = 0,
                  compiler_options: Optional[dict] = None, devices: Optional[Sequence] = None):
         self.method, self.n = method, len(trials)
-        self.compiler_options = compiler_options
         self.batch_size, self.chunk = batch_size, (chunk or self.n)
-        self.mesh = Mesh(np.asarray(jax.devices() if devices is None else devices), ("trials",))
-        self.n_devices = self.mesh.size
-        self._by_trial, self._repl = NamedSharding(self.mesh, P("trials")), NamedSharding(self.mesh, P())
-        self.policy = jax.device_put(policy, self._repl)
-        steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None  # ACT: one pass
-        run = itps_jax.build_steer(policy, method, batch_size=batch_size, num_inference_steps=steps,
-                                   obs_fn=scene.op_obs_fn(policy) if method == "op" else None)
-        self.n_visit = len(run.timesteps)
-
-        def one(pol, inter, obs, key, beta):
-            out = run(pol, inter, obs, key, beta)
-            # OP's output splices the correction in front; the reference scores the policy's own
-            # samples from the restart state, which are the plan's action steps. (out.info stays
-            # inside: returning it changes how XLA fuses, and so rounds, the policy's forward pass.)
-            return {"actions": out.actions,
-                    "policy_actions": pol.unnormalize_action(pol.action_slice(out.plan))}
-
-        t, r = self._by_trial, self._repl
-        self._fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None)),
-                           in_shardings=(r, t, t, t, r), out_shardings=t)
+        self.program = SteerProgram(policy, method, batch_size=batch_size, num_inference_steps=num_inference_steps,
+                                    obs_fn=scene.op_obs_fn(policy) if method == "op" else None,
+                                    output=_plan_outputs, compiler_options=compiler_options, devices=devices)
+        self.compiler_options = compiler_options
+        self.mesh, self.n_devices, self.n_visit = self.program.mesh, self.program.n_devices, self.program.n_visit
+        self.executables, self.compile_s = self.program.executables, self.program.compile_s
+        self.policy = policy
         self._scene = scene
         self.inter, self.obs = trial_inputs(scene, policy, trials, method)
         self.keys = jax.random.split(jax.random.key(seed), self.n)
-        self.executables, self.compile_s = {}, {}
 
     def retarget(self, trials: Sequence) -> None:
         """Puts another set of as many trials (the same trials with other interactions, say) in
@@ -213,45 +198,31 @@ class Program:
         Raises:
           ValueError: for a schedule of another length than the visited steps.
         """
-        return guide_schedule(self.method, beta, self.n_visit)
+        return self.program.guide_ratios(beta)
 
     def args(self, idx, beta):
         """The compiled call's arguments for trials ``idx`` at guide ratio ``beta`` (a scalar or
         ``(S,)``), placed."""
-        put = lambda t: jax.device_put(jax.tree.map(lambda a: a[idx], t), self._by_trial)  # noqa: E731
-        return (self.policy, put(self.inter), put(self.obs), put(self.keys),
-                jax.device_put(jnp.asarray(self.guide_ratios(beta)), self._repl))
+        take = lambda t: jax.tree.map(lambda a: a[idx], t)  # noqa: E731
+        return self.program.place(self.policy, take(self.inter), take(self.obs), take(self.keys),
+                                  self.guide_ratios(beta))
 
     def padded(self, size: int) -> int:
         """``size`` rounded up to a multiple of the device count (the trials per call)."""
-        return -(-size // self.n_devices) * self.n_devices
+        return self.program.padded(size)
 
     def compiled(self, size: int):
         """The program compiled for ``size`` trials per call, padded to :meth:`padded` (timed once)."""
-        size = self.padded(size)
-        if size not in self.executables:
-            t0 = time.perf_counter()
-            lowered = self._fn.lower(*self.args(np.minimum(np.arange(size), self.n - 1), 0.0))
-            self.executables[size] = lowered.compile(compiler_options=self.compiler_options)
-            self.compile_s[size] = time.perf_counter() - t0
-        return self.executables[size]
+        return self.program.compiled(*self.args(np.minimum(np.arange(self.padded(size)), self.n - 1), 0.0))
 
     def __call__(self, beta=0.0, n: Optional[int] = None, chunk: Optional[int] = None,
                  desc: Optional[str] = None, leave: bool = True) -> dict:
         """Runs the first ``n`` trials (default all) at ``beta``, a scalar or one β per visited step
-        (:meth:`guide_ratios`); returns numpy ``(n, B, T, D)`` arrays.
-
-        The chunk size is rounded up to a multiple of the device count, and a last partial chunk
-        is padded by repeating its final trial, so one compiled shape serves every call; the
-        padding is dropped from the result.
+        (:meth:`guide_ratios`); returns numpy ``(n, B, T, D)`` arrays, ``chunk`` trials per call
+        (default the program's), padded as :class:`~itps_jax.program.SteerProgram` pads.
         """
         n = self.n if n is None else n
-        size = self.padded(min(chunk or self.chunk, n))
-        fn = self.compiled(size)
-        outs = []
+        take = lambda t: jax.tree.map(lambda a: a[:n], t)  # noqa: E731
         with tqdm(total=n, desc=desc, unit="trial", leave=leave, disable=desc is None) as bar:
-            for s in range(0, n, size):
-                idx = np.minimum(np.arange(s, s + size), n - 1)
-                outs.append(jax.device_get(fn(*self.args(idx, beta))))
-                bar.update(min(size, n - s))
-        return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *outs)
+            return self.program(self.policy, take(self.inter), take(self.obs), take(self.keys),
+                                self.guide_ratios(beta), chunk=min(chunk or self.chunk, n), progress=bar.update)

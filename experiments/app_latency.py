@@ -52,7 +52,7 @@ def main(argv=None) -> dict:
     scene = load_view("maze2d")
     scene.policy = dataclasses.replace(scene.policy, compute_dtype=args.dtype, unet_impl=args.unet_impl)
     rounds, server = [], []
-    with tempfile.TemporaryDirectory() as tmp, TestClient(create_app(scene, [Path(tmp)], log=lambda m: None)) as c:
+    with tempfile.TemporaryDirectory() as tmp, TestClient(create_app(scene, [Path(tmp)], log=lambda m: None, host="testserver", port=80)) as c:
         body = {"start": START, "kind": "sketch", "method": args.method, "batch_size": args.batch, "seed": 0}
         for i in range(args.runs + 1):
             t0 = time.perf_counter()

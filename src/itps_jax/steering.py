@@ -28,12 +28,46 @@ from itps_jax.policies.diffusion import DiffusionPolicy
 from itps_jax.samplers import diffusion as dsamp
 
 __all__ = [
-    "Point", "Sketch", "Nudge", "SteerOutput", "SteerInfo", "METHODS", "DEFAULTS", "DEFAULT_GUIDE_RATIO", "steer", "build_steer",
+    "Point", "Sketch", "Nudge", "SteerOutput", "SteerInfo", "Method", "METHOD_TABLE", "METHODS", "DEFAULTS",
+    "DEFAULT_GUIDE_RATIO", "steer", "build_steer",
     "prepare_interaction", "Interaction", "held_obs_fn", "default_guide_ratio", "guide_schedule",
 ]
 
-METHODS = ("rs", "pr", "op", "bi", "gd", "ss")
-DIFFUSION_ONLY = ("bi", "gd", "ss")
+class Method(NamedTuple):
+    """What a steering method does with an interaction: one row of :data:`METHOD_TABLE`.
+
+    :func:`build_steer` is one program that reads these flags; a method is its row.
+
+    Attributes:
+      guide: the alignment gradient steers every visited denoising step, scaled by β (GD, SS).
+      mcmc: SS's annealed MCMC: M passes per denoising step.
+      bias: the sample starts from the noised interaction, from ``bi_start`` on (BI).
+      splice: the correction is executed first and the policy re-observed after it (OP).
+      rank: the batch is returned sorted by cost, best first (PR, OP).
+      diffusion_only: it needs a diffusion policy (it acts on the denoising loop).
+      needs_z: it needs an interaction (RS samples unconditionally).
+    """
+
+    guide: bool = False
+    mcmc: bool = False
+    bias: bool = False
+    splice: bool = False
+    rank: bool = False
+    diffusion_only: bool = False
+    needs_z: bool = True
+
+
+#: The paper's six methods (§II-B), in its order.
+METHOD_TABLE = {
+    "rs": Method(needs_z=False),
+    "pr": Method(rank=True),
+    "op": Method(splice=True, rank=True),
+    "bi": Method(bias=True, diffusion_only=True),
+    "gd": Method(guide=True, diffusion_only=True),
+    "ss": Method(guide=True, mcmc=True, diffusion_only=True),
+}
+METHODS = tuple(METHOD_TABLE)
+DIFFUSION_ONLY = tuple(k for k, v in METHOD_TABLE.items() if v.diffusion_only)
 # The paper's Maze2D settings (§III-A): GD β = 20, SS β = 60 with M = 4, BI from t = 50 with
 # noise std 0.5, 10 DDIM steps; OP takes (at most) the first 20 sketch points as the correction.
 DEFAULTS = dict(gd_guide_ratio=20.0, ss_guide_ratio=60.0, ss_mcmc_steps=4, bi_start=50,
@@ -273,17 +307,18 @@ def build_steer(
       >>> out = jax.jit(jax.vmap(run, in_axes=(None, 0, 0, 0, None, None)))(...)  # doctest: +SKIP
     """
     method = _check_method(policy, method)
+    spec = METHOD_TABLE[method]
     m, n_steps, timesteps = _static_steps(policy, method, mcmc_steps, num_inference_steps, bi_start)
     c = policy.config
     b = _check_batch(batch_size)
     if objective is not None and not callable(objective):
         raise TypeError(f"objective must be a function cost(plan (B, H, D)) -> (B,), got {type(objective).__name__}.")
-    if method == "op" and obs_fn is None:
+    if spec.splice and obs_fn is None:
         obs_fn = held_obs_fn(policy)
     s_len = len(timesteps)
 
     user_cost = None if objective is None else _checked_objective(objective)
-    held_key = _observed_action_key(policy) if method == "op" else None
+    held_key = _observed_action_key(policy) if spec.splice else None
 
     def alignment(pol, inter):
         """ξ(plan) on the normalised plan: the user's objective, else the interaction's L2."""
@@ -309,8 +344,8 @@ def build_steer(
         else:
             mcmc = jax.random.normal(k_mcmc, (s_len, m - 1, b, h, d))
         step_noise = jax.random.normal(k_step, (s_len, b, h, d)) if c.noise_scheduler_type == "DDPM" else None
-        guided = alignment(pol, inter) if method in ("gd", "ss") else None
-        if method == "bi":
+        guided = alignment(pol, inter) if spec.guide else None
+        if spec.bias:
             # Dimensions the interaction leaves free (a grip) start from plain noise.
             biased = dsamp.biased_init(pol.normalize_action(inter.plan_target), init, bi_noise_std)
             init = jnp.where(inter.dims, biased, init)
@@ -321,14 +356,14 @@ def build_steer(
         )
 
     def run(pol, inter: Interaction, obs, key, guide_ratio, noise=None):
-        if method == "op":
+        if spec.splice:
             # The last observed state, (D,) for an observation the batch shares, else (B, D).
             held = (jnp.asarray(obs[held_key], jnp.float32)[..., -1, :] if held_key is not None
                     else jnp.full((c.action_dim,), jnp.nan, jnp.float32))
         obs = {k: jnp.broadcast_to(jnp.asarray(obs[k], jnp.float32), (b,) + jnp.shape(obs[k])[-2:])
                for k in c.input_keys}
         guide_ratio = jnp.broadcast_to(jnp.asarray(guide_ratio, jnp.float32), (s_len,))
-        if method == "op":
+        if spec.splice:
             # The correction's last n_obs_steps states are the new observation (Eq. 4): the
             # policy is sampled again from where the user left the robot. Without a correction
             # (k = 0) the robot stays where the observation has it.
@@ -350,7 +385,7 @@ def build_steer(
             obs = {kk: jnp.where(moved, jnp.asarray(new_obs[kk], jnp.float32), obs[kk]) for kk in c.input_keys}
         plan, steps = sample_plans(pol, inter, pol.normalize_obs(obs), key, guide_ratio, noise)
         actions = pol.unnormalize_action(pol.action_slice(plan))
-        if method == "op":
+        if spec.splice:
             t = jnp.arange(actions.shape[1])
             src = jnp.clip(t - inter.correction_len, 0, actions.shape[1] - 1)
             spliced = actions[:, src]
@@ -368,7 +403,7 @@ def build_steer(
         # over the actions, which would change how XLA fuses their unnormalisation).
         finite = jnp.all(jnp.isfinite(plan), axis=(1, 2)) & jnp.isfinite(cost)
         cost = jnp.where(finite, cost, jnp.inf)  # a diverged plan is never ranked first
-        if method in ("pr", "op"):
+        if spec.rank:
             order = jnp.argsort(cost)
             actions, cost, plan, finite = actions[order], cost[order], plan[order], finite[order]
             steps = steps._replace(cost=steps.cost[:, order])
@@ -415,7 +450,7 @@ def _check_method(policy, method) -> str:
     if not isinstance(method, str) or method.lower() not in METHODS:
         raise ValueError(f"Unknown method {method!r}; expected one of {METHODS}.")
     method = method.lower()
-    if isinstance(policy, ACTPolicy) and method in DIFFUSION_ONLY:
+    if isinstance(policy, ACTPolicy) and METHOD_TABLE[method].diffusion_only:
         raise ValueError(f"Method {method!r} needs a diffusion policy; ACT supports 'rs', 'pr' and 'op'.")
     return method
 
@@ -428,11 +463,12 @@ def _check_batch(batch_size) -> int:
 
 def _static_steps(policy, method, mcmc_steps, num_inference_steps, bi_start):
     """(M, N, visited timesteps) as host values: they fix the program's shapes."""
+    spec = METHOD_TABLE[method]
     if mcmc_steps is None:
-        mcmc_steps = DEFAULTS["ss_mcmc_steps"] if method == "ss" else 1
+        mcmc_steps = DEFAULTS["ss_mcmc_steps"] if spec.mcmc else 1
     if isinstance(mcmc_steps, bool) or not isinstance(mcmc_steps, (int, np.integer)) or mcmc_steps < 1:
         raise ValueError(f"mcmc_steps must be an integer >= 1, got {mcmc_steps!r}.")
-    if mcmc_steps > 1 and method != "ss":
+    if mcmc_steps > 1 and not spec.mcmc:
         raise ValueError(f"mcmc_steps={mcmc_steps} applies to method 'ss' only (got method {method!r}).")
     if isinstance(policy, ACTPolicy):
         if num_inference_steps is not None:
@@ -446,7 +482,7 @@ def _static_steps(policy, method, mcmc_steps, num_inference_steps, bi_start):
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= c.num_train_timesteps:
         raise ValueError(f"num_inference_steps must be an integer in [1, {c.num_train_timesteps}], got {n!r}.")
     ts = sch.inference_timesteps(c.num_train_timesteps, int(n))
-    if method == "bi":
+    if spec.bias:
         ts = ts[ts <= bi_start]
         if ts.size == 0:
             raise ValueError(f"bi_start={bi_start} leaves no denoising step (timesteps {sch.inference_timesteps(c.num_train_timesteps, int(n)).tolist()}).")
@@ -624,12 +660,15 @@ def steer(
       ...             key=jax.random.key(0))  # doctest: +SKIP
     """
     method = _check_method(policy, method)
+    spec = METHOD_TABLE[method]
     b = _check_batch(batch_size)
     m, n, timesteps = _static_steps(policy, method, mcmc_steps, num_inference_steps, bi_start)
-    if z is None and method != "rs" and not (objective is not None and method in ("pr", "gd", "ss")):
+    # An objective stands in for z where the method only ranks or guides by a cost.
+    by_cost = (spec.rank or spec.guide) and not (spec.splice or spec.bias)
+    if z is None and spec.needs_z and not (objective is not None and by_cost):
         raise ValueError(f"Method {method!r} steers toward an interaction; pass z=Point(...), Sketch(...) or Nudge(...)"
-                         + (" (or objective=, for PR, GD and SS)." if method != "op" else "."))
-    if method == "bi" and isinstance(z, Nudge):
+                         + (" (or objective=, for PR, GD and SS)." if not spec.splice else "."))
+    if spec.bias and isinstance(z, Nudge):
         raise ValueError("BI starts from a noised Point or Sketch; a Nudge is applied with method 'op'.")
     if isinstance(op_steps, bool) or not isinstance(op_steps, (int, np.integer)) or op_steps < 1:
         raise ValueError(f"op_steps must be an integer >= 1, got {op_steps!r}.")
@@ -655,7 +694,7 @@ def steer(
                 else "the actions or their mean L2 to the interaction overflowed float32")
         plans = (f"{n_plan} with a NaN or inf plan: the policy's weights, the observation or guide_ratio (β) "
                  "drove the sampler out of range")
-        if method == "op" and not bool(np.all(np.asarray(inter.dims))):
+        if spec.splice and not bool(np.all(np.asarray(inter.dims))):
             plans += (" (for OP with fewer dimensions than the action, also the observation obs_fn "
                       "returned: it gets NaN for the dimensions the interaction does not give when no "
                       "input is action-shaped)")

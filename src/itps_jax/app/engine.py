@@ -1,4 +1,5 @@
-"""Steering for the app: one compiled program per (method, batch, M), reused by every interaction.
+"""Steering for the app: the library's compiled program (:func:`itps_jax.program.cached_program`)
+per (method, batch, M), reused by every interaction; a request is one trial of it.
 
 Programs are compiled lazily, the first time a setting is asked for, or ahead of time with
 :meth:`Steerer.warm` (the CLI's ``--precompile``); each compile is printed with its duration.
@@ -16,15 +17,14 @@ import jax
 import numpy as np
 
 import itps_jax
-from itps_jax.steering import DEFAULTS, guide_schedule
+from itps_jax.program import MAX_CACHED, actions_output, cached_program, stack_trials
+from itps_jax.steering import DEFAULTS, METHOD_TABLE
 from itps_jax.app.view import InputError, View
 
-__all__ = ["SteerRequest", "Steerer", "MAX_PROGRAMS", "GUIDED"]
+__all__ = ["SteerRequest", "Steerer", "GUIDED"]
 
 #: The methods that read β.
-GUIDED = ("gd", "ss")
-#: Compiled programs kept (each B or M is a new shape, so a new program).
-MAX_PROGRAMS = 24
+GUIDED = tuple(m for m, spec in METHOD_TABLE.items() if spec.guide)
 _MAX_UNCONDITIONAL = 16
 
 
@@ -71,48 +71,52 @@ class Steerer:
         self.log = log or (lambda msg: print(msg, flush=True))
         diffusion = isinstance(self.policy, itps_jax.DiffusionPolicy)
         self.methods = tuple(itps_jax.METHODS) if diffusion else ("rs", "pr", "op")
-        self._programs: "collections.OrderedDict[tuple, Callable]" = collections.OrderedDict()
+        self._settings: "collections.OrderedDict[tuple, None]" = collections.OrderedDict()
         self._unconditional: "collections.OrderedDict[tuple, np.ndarray]" = collections.OrderedDict()
 
     def compiled(self) -> list[dict]:
         """The settings compiled so far."""
-        return [{"method": m, "batch_size": b, "mcmc_steps": k} for m, b, k in self._programs]
+        return [{"method": m, "batch_size": b, "mcmc_steps": k} for m, b, k in self._settings]
 
     def _program(self, method: str, b: int, m: int):
+        """The compiled program of a setting, and its compile seconds if this call compiled it."""
         key = (method, b, m if method == "ss" else 1)
-        if key in self._programs:
-            self._programs.move_to_end(key)
-            return self._programs[key], None
-        run = itps_jax.build_steer(self.policy, method, batch_size=b, mcmc_steps=key[2],
-                                   obs_fn=self.scene.op_obs_fn() if method == "op" else None)
+        prog = cached_program(self.policy, method, batch_size=b, mcmc_steps=key[2], output=actions_output,
+                              obs_fn=self.scene.op_obs_fn() if method == "op" else None)
+        self._settings[key] = None
+        self._settings.move_to_end(key)
+        while len(self._settings) > MAX_CACHED:
+            self._settings.popitem(last=False)
+        if 1 in prog.executables:
+            return prog, None
         start = np.asarray(self.scene.describe()["default_start"], np.float32)
-        args = (self.policy, itps_jax.prepare_interaction(self.policy, None), self.scene.observation(start),
-                jax.random.key(0), np.zeros(len(run.timesteps), np.float32), None)
         t0 = time.perf_counter()
         self.log(f"compiling {method} (B={b}{', M=' + str(key[2]) if method == 'ss' else ''}) ...")
-        fn = jax.jit(run).lower(*args).compile()
+        prog.compiled(*prog.place(self.policy, *self._one(itps_jax.prepare_interaction(self.policy, None),
+                                                            self.scene.observation(start), 0),
+                                  prog.guide_ratios(0.0)))
         seconds = time.perf_counter() - t0
         self.log(f"compiled {method} in {seconds:.1f} s")
-        fn.n_visit = len(run.timesteps)
-        self._programs[key] = fn
-        while len(self._programs) > MAX_PROGRAMS:
-            self._programs.popitem(last=False)
-        return fn, seconds
+        return prog, seconds
+
+    @staticmethod
+    def _one(inter, obs, seed: int) -> tuple:
+        """One request as a program's single trial: ``(interactions, observations, keys)`` with N = 1."""
+        return stack_trials([inter]), stack_trials([obs]), jax.random.key(seed)[None]
 
     def warm(self, method: str, batch_size: int = 32, mcmc_steps: int = DEFAULTS["ss_mcmc_steps"]) -> float:
         """Compiles a setting ahead of its first use; returns the compile seconds (0 if cached)."""
         return self._program(method, batch_size, mcmc_steps)[1] or 0.0
 
     def _run(self, method: str, req: SteerRequest, z):
-        fn, compile_s = self._program(method, req.batch_size, req.mcmc_steps)
+        prog, compile_s = self._program(method, req.batch_size, req.mcmc_steps)
         inter = itps_jax.prepare_interaction(self.policy, z)
-        g = guide_schedule(method, req.guide_ratio if method in GUIDED else 0.0, fn.n_visit,
-                           self.scene.guide_ratio)
+        g = prog.guide_ratios(req.guide_ratio if method in GUIDED else 0.0, self.scene.guide_ratio)
         beta = float(g[0])
         obs = self.scene.at_layout(req.layout).observation(req.start)
         t0 = time.perf_counter()
-        out = fn(self.policy, inter, obs, jax.random.key(req.seed), g, None)
-        actions = np.asarray(out.actions, np.float64)
+        out = prog(self.policy, *self._one(inter, obs, req.seed), g)
+        actions = np.asarray(out[0], np.float64)
         return actions, (time.perf_counter() - t0) * 1e3, compile_s, beta
 
     @staticmethod
