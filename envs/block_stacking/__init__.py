@@ -16,7 +16,7 @@ from envs.block_stacking.planner import (MIN_SEPARATION, MOVE_SEGMENTS, MOVE_STE
 from envs.block_stacking.scene import (ACTION_DIM, BLOCK_COLORS, BLOCK_NAMES, CUBE_HALF,
                                        NUM_BLOCKS, OBS_DIM, SUBSTEPS, TIMESTEP, WORKSPACE,
                                        block_geom_ids, block_grasp_spec, block_qpos,
-                                       block_stacking_mjcf, flat_observation, gripper_geom_ids,
+                                       block_stacking_mjcf, gripper_geom_ids,
                                        make_model, observation, put_model, reset_data)
 from envs.block_stacking.success import (ON_TOL_XY, ON_TOL_Z, UPRIGHT_TOL, on_table, on_top,
                                          on_top_matrix, tower_standing, upright)
@@ -51,7 +51,6 @@ __all__ = [
     "cube_faces",
     "draw",
     "execute_plans",
-    "flat_observation",
     "generate_demos",
     "gripper_geom_ids",
     "load_demos",

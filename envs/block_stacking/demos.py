@@ -8,7 +8,7 @@ be within ``CHECK_TOL`` of where the planner put it and upright, otherwise the e
 dropped (and counted). So every demonstration kept is one the physics carried out.
 
 Arrays saved (``N`` control steps, ``E`` kept episodes, ``M`` moves per episode):
-``observations`` (N, 32) float32, :func:`envs.block_stacking.flat_observation` before each
+``observations`` (N, 32) float32, :func:`envs.block_stacking.scene.observation_vector` before each
 action; ``actions`` (N, 4) float32, xyz target and grip; ``episode_ends`` (E,) int64
 cumulative exclusive ends; ``src`` / ``dst_block`` (E, M) int8, each move's cube and the cube it
 went on (-1: the table); ``num_episodes`` () int64 episodes executed; ``num_dropped`` () int64

@@ -20,7 +20,7 @@ Observation (:func:`observation`, per scene): a dict of
 * ``block_pos`` (4, 3): cube centres;
 * ``block_quat`` (4, 4): cube orientations ``(w, x, y, z)``;
 
-and :func:`flat_observation` concatenates them into one (32,) vector in that order. Action
+and :func:`observation_vector` concatenates them into one (32,) vector in that order. Action
 (``ACTION_DIM`` = 4): gripper xyz target (metres) and grip (> 0.5 closes).
 
 Example:
@@ -60,7 +60,6 @@ __all__ = ["ACTION_BOUNDS",
     "block_grasp_spec",
     "block_qpos",
     "block_stacking_mjcf",
-    "flat_observation",
     "observation_vector",
     "policy_env_dim",
     "policy_inputs",
@@ -223,11 +222,6 @@ def policy_env_dim(policy) -> int:
     """How many values of the cubes ``policy`` observes (its config's environment-state size):
     the ``env_dim`` of :func:`policy_inputs` for that policy."""
     return int(policy.config.input_shapes[ENV_KEY][0])
-
-
-def flat_observation(dx: mjx.Data) -> jax.Array:
-    """:func:`observation` as one (OBS_DIM,) = (32,) vector (:func:`observation_vector`)."""
-    return observation_vector(dx.qpos, dx.userdata[0])
 
 
 def block_grasp_spec(model: mujoco.MjModel | None = None) -> GraspSpec:

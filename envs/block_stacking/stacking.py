@@ -35,7 +35,7 @@ import numpy as np
 import itps_jax
 from envs.block_stacking import metrics
 from envs.block_stacking.collision import finite_plans, plan_collision
-from envs.block_stacking.scene import (ACTION_BOUNDS, CUBE_CENTRE_DIMS, ENV_KEY, STATE_KEY, block_grasp_spec, make_model,
+from envs.block_stacking.scene import (ACTION_BOUNDS, ACTION_DIM, CUBE_CENTRE_DIMS, ENV_KEY, STATE_KEY, block_grasp_spec, make_model,
                                        policy_env_dim, put_model)
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, load_trials, observation_now, policy_samples_fn,
                                        synthesize_trials, trial_observation)
@@ -56,7 +56,7 @@ class BlockStacking:
     """The block-stacking scene; see :class:`itps_jax.scenes.Scene` for what each member means."""
 
     name = "block_stacking"
-    action_dim = 4
+    action_dim = ACTION_DIM
     interaction_dim = 3
     #: ``{input key: dim}`` a policy is trained on: gripper xyz and grip; the cube centres (4 x 3)
     #: (:func:`envs.block_stacking.scene.policy_inputs`, which also serves a policy that observes
