@@ -37,7 +37,28 @@ from benchmarks.stats import wilson_interval
 from envs.block_stacking.stacking import SCENE
 from benchmarks.block_stacking_towers import STROKES, run_towers
 
-__all__ = ["DEFAULT_OUT", "TOWERS_FULL", "TOWERS_QUICK", "main", "tower_table", "towers"]
+__all__ = ["DEFAULT_OUT", "TABLE", "TOWERS_FULL", "TOWERS_QUICK", "main", "tower_table", "towers"]
+
+
+def _paper(ta, cs, as_, af, ms, mf):
+    return {"ta": ta, "cs": cs, "as": as_, "af": af, "ms": ms, "mf": mf}
+
+
+#: The paper's Table "Block Stacking Results" (fractions). Its text says GD ran at β = 25 for
+#: every step, its table shows GD with β_{i<50} = 0 and with β = 100; the table is kept. Its
+#: findings: switching GD off late keeps aligned success (and SS is compared to it); aggressive
+#: GD aligns better than PR but succeeds less.
+TABLE = sweep.Table(
+    paper={"dp": {"pr": _paper(0.33, 1.00, 0.33, 0.00, 0.67, 0.00),
+                  "gd_late0": _paper(0.83, 0.84, 0.67, 0.16, 0.17, 0.00),
+                  "gd_beta100": _paper(0.86, 0.15, 0.15, 0.71, 0.00, 0.14)}},
+    metric_rows=(("ta", "TA ↑"), ("cs", "CS ↑"), ("as", "AS ↑"), ("af", "AF"), ("ms", "MS"),
+                 ("mf", "MF ↓"), ("collision", "Collision ↓")),
+    units="fractions of trials (collision: of samples)",
+    paired_findings=(("gd_late0", "gd_beta100", "as"), ("gd_late0", "gd_beta100", "cs"),
+                     ("ss", "gd_late0", "as"), ("gd_beta100", "pr", "ta"), ("gd_beta100", "pr", "cs"),
+                     ("gd", "pr", "ta"), ("ss", "gd", "collision")),
+)
 
 DEFAULT_OUT = Path("results/block_stacking")
 #: Full-tower runs per method: ``--quick`` and ``--full`` (``--towers`` overrides).
@@ -113,7 +134,7 @@ def main(argv=None) -> dict:
     Returns the report (also in ``--out``/``results.json``).
     """
     return sweep.main("block_stacking", argv, prog="python -m benchmarks.block_stacking", out=DEFAULT_OUT,
-                      add_arguments=_add_arguments, extra_run=_tower_run)
+                      add_arguments=_add_arguments, extra_run=_tower_run, table=TABLE)
 
 
 if __name__ == "__main__":

@@ -19,12 +19,26 @@ from __future__ import annotations
 
 from benchmarks import sweep
 
-__all__ = ["main"]
+__all__ = ["TABLE", "main"]
+
+#: The paper's Table "Maze2D Results": Min L2, Avg L2 (maze units / 9) and the collision rate;
+#: its findings "SS collides no more than GD and BI", and PR ranks RS's own samples.
+TABLE = sweep.Table(
+    paper={role: {m: dict(zip(("min_l2", "avg_l2", "collision"), v)) for m, v in rows.items()}
+           for role, rows in {
+               "act": {"rs": (0.26, 0.26, 0.16), "pr": (0.26, 0.26, 0.16), "op": (0.26, 0.26, 0.35)},
+               "dp": {"rs": (0.27, 0.28, 0.01), "pr": (0.16, 0.28, 0.01), "op": (0.16, 0.28, 0.02),
+                      "bi": (0.11, 0.14, 0.06), "gd": (0.11, 0.18, 0.06), "ss": (0.10, 0.12, 0.01)},
+           }.items()},
+    metric_rows=(("min_l2", "Min L2 ↓"), ("avg_l2", "Avg L2 ↓"), ("collision", "Collision ↓")),
+    units="L2 in maze units / 9",
+    paired_findings=(("ss", "bi", "collision"), ("ss", "gd", "collision"), ("pr", "rs", "collision")),
+)
 
 
 def main(argv=None, prog: str = "python -m benchmarks.maze2d") -> dict:
     """``python -m benchmarks.maze2d``: :func:`benchmarks.sweep.main` on the maze."""
-    return sweep.main("maze2d", argv, prog=prog)
+    return sweep.main("maze2d", argv, prog=prog, table=TABLE)
 
 
 if __name__ == "__main__":

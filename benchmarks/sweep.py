@@ -7,10 +7,11 @@ be one of the scene's variants (``scene.variants``: a base method with its own �
 :class:`itps_jax.scenes.Variant`), which runs its base method's compiled program. All trials of a
 method run in one compiled program (:class:`benchmarks.runner.Program`), split into ``--chunk``
 trials per call. Fractions of trials (``scene.proportion_metrics``) get 95% Wilson intervals and
-the scene's ``paired_findings`` paired differences on the same trials.
-Each scene has a thin entry (``python -m benchmarks.maze_sweep``, ``python -m benchmarks.block_stacking``).
+the benchmark's ``paired_findings`` paired differences on the same trials.
+Each scene has a benchmark module (``python -m benchmarks.maze2d``, ``python -m
+benchmarks.block_stacking``) holding its :class:`Table`: what it reproduces of the paper.
 
-Which run is the default depends on the device JAX sees: on a CPU the quick run (the scene's
+Which run is the default depends on the device JAX sees: on a CPU the quick run (the table's
 ``quick`` settings, e.g. 20 trials and a three-point β sweep on 5 of them: minutes on 2 cores),
 elsewhere the full one (every trial, the whole β grid). ``--full`` / ``--quick`` choose
 explicitly; the choice is printed.
@@ -20,10 +21,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import json
 import time
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -38,12 +40,52 @@ from benchmarks.stats import paired_difference, wilson_interval
 from itps_jax.scenes import load_scene
 
 __all__ = [
-    "BETA_GRID", "base_method", "resolve_method", "proportion_intervals", "collision_by_group",
+    "BETA_GRID", "QUICK", "Table", "table_of", "base_method", "resolve_method", "proportion_intervals", "collision_by_group",
     "group_table", "paired_findings", "paired_table", "markdown_table", "run_mode", "build_parser", "main",
 ]
 
-#: The full β sweep (plus the scene's default β); ``--quick`` runs ``scene.quick["beta_grid"]``.
+#: The full β sweep (plus the scene's default β); ``--quick`` runs ``table.quick["beta_grid"]``.
 BETA_GRID = (0.0, 5.0, 10.0, 20.0, 40.0, 60.0, 100.0, 150.0)
+#: ``--quick``: 20 trials, a three-point β sweep (0, the scene's default, 150) on 5 of them.
+QUICK = {"trials": 20, "sweep_trials": 5, "beta_grid": (0.0, 150.0)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Table:
+    """What a scene's benchmark reproduces of the paper, kept out of the scene (as MuJoCo
+    Playground keeps training settings out of an environment).
+
+    Attributes:
+      paper: the paper's reported numbers, ``{role: {method: {metric: value}}}``.
+      metric_rows: ``((key, label), ...)`` the results table shows, in order.
+      units: one phrase for the table caption.
+      paired_findings: ``((method, baseline, metric), ...)``: the paper's findings compared on
+        the same trials; ``metric`` is ``"collision"`` or a key of the scene's ``proportion_metrics``.
+      quick: ``{"trials": int, "sweep_trials": int, "beta_grid": (β, ...)}``, what ``--quick`` runs.
+    """
+
+    paper: Mapping[str, Mapping[str, Mapping[str, float]]]
+    metric_rows: Sequence[tuple[str, str]]
+    units: str
+    paired_findings: Sequence[tuple[str, str, str]] = ()
+    quick: Mapping[str, Any] = dataclasses.field(default_factory=lambda: dict(QUICK))
+
+
+def table_of(scene_name: str) -> Table:
+    """The :class:`Table` of scene ``scene_name``'s benchmark (``benchmarks.<scene_name>.TABLE``).
+
+    Raises:
+      ValueError: the scene has no benchmark module with a ``TABLE``.
+    """
+    try:
+        module = importlib.import_module(f"benchmarks.{scene_name}")
+    except ModuleNotFoundError:
+        module = None
+    table = getattr(module, "TABLE", None)
+    if not isinstance(table, Table):
+        raise ValueError(f"scene {scene_name!r} has no benchmark table: benchmarks/{scene_name}.py must define "
+                         "TABLE = benchmarks.sweep.Table(...)")
+    return table
 
 
 def base_method(scene, name: str) -> str:
@@ -130,8 +172,8 @@ def paired_table(paired: dict, labels: Optional[dict] = None) -> str:
     return "\n".join(blocks)
 
 
-def markdown_table(scene, results: dict, caption: str = "") -> str:
-    """Rows: each role x metric of ``scene.metric_rows``; columns: methods (variants included);
+def markdown_table(scene, table: Table, results: dict, caption: str = "") -> str:
+    """Rows: each role x metric of ``table.metric_rows``; columns: methods (variants included);
     cells ``ours (paper)``, or ``ours [95% interval] (paper)`` where the result holds a ``ci95``."""
     methods = list(dict.fromkeys(m for ms in scene.methods.values() for m in ms))
     lines = ["| Policy | Metric | " + " | ".join(m.upper() for m in methods) + " |",
@@ -139,10 +181,10 @@ def markdown_table(scene, results: dict, caption: str = "") -> str:
     for role in scene.methods:
         if role not in results:
             continue
-        for key, label in scene.metric_rows:
+        for key, label in table.metric_rows:
             cells = []
             for m in methods:
-                r, p = results[role].get(m), scene.paper.get(role, {}).get(m)
+                r, p = results[role].get(m), table.paper.get(role, {}).get(m)
                 ours = f"{r[key]:.3f}" if r else "-"
                 if r and key in r.get("ci95", {}):
                     lo, hi = r["ci95"][key]
@@ -163,12 +205,14 @@ def run_mode(args: argparse.Namespace, platform: str, quick_trials: int = 20) ->
     return False, f"the default on a {platform.upper()}; --quick runs {quick_trials} trials"
 
 
-def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None) -> argparse.ArgumentParser:
-    """The sweep's options for ``scene``; ``out`` is ``--out``'s default (``results/<scene>_sweep``)."""
+def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None,
+                 quick: Optional[Mapping[str, Any]] = None) -> argparse.ArgumentParser:
+    """The sweep's options for ``scene``; ``out`` is ``--out``'s default (``results/<scene>_sweep``),
+    ``quick`` the table's quick-run sizes (default :data:`QUICK`)."""
     ap = argparse.ArgumentParser(prog=prog or f"python -m benchmarks.sweep {scene.name}",
                                  description=f"{scene.name}: steering sweep, every policy x method, beside the paper.")
     mode = ap.add_argument_group("run size (default: --quick on a CPU, --full elsewhere)")
-    q = scene.quick
+    q = QUICK if quick is None else quick
     mode.add_argument("--quick", action="store_true",
                       help=f"{q['trials']} trials; β sweep at {', '.join(f'{b:g}' for b in q['beta_grid'])} "
                            f"and the default, on {q['sweep_trials']} trials")
@@ -197,33 +241,35 @@ def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None) 
 
 def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[str] = None,
          out: Optional[Path] = None, add_arguments: Optional[Callable] = None,
-         extra_run: Optional[Callable] = None) -> dict:
+         extra_run: Optional[Callable] = None, table: Optional[Table] = None) -> dict:
     """The sweep on scene ``scene_name``; returns the report it also writes to ``results.json``.
 
     ``prog`` names the command in ``--help`` and ``out`` is ``--out``'s default (a scene's entry
     module passes its own). A scene with one role also gets ``"methods"``, that role's results.
 
-    A scene's entry adds a run of its own through two hooks: ``add_arguments(parser)`` adds its
+    ``table`` is what the run reproduces (default :func:`table_of` the scene). A scene's entry
+    adds a run of its own through two hooks: ``add_arguments(parser)`` adds its
     options, and ``extra_run(args, report, policies, quick) -> (entries, markdown)`` runs after
     the sweep; its entries join the report and its markdown the table before either is written.
     """
     scene = load_scene(scene_name)
-    parser = build_parser(scene, prog, out)
+    table = table_of(scene_name) if table is None else table
+    parser = build_parser(scene, prog, out, table.quick)
     if add_arguments is not None:
         add_arguments(parser)
     args = parser.parse_args(argv)
     t_start = time.perf_counter()
     info = device_info()
-    quick, why = run_mode(args, info["platform"], scene.quick["trials"])
+    quick, why = run_mode(args, info["platform"], table.quick["trials"])
     args.out.mkdir(parents=True, exist_ok=True)
     policies = (tiny_policies(scene, args.seed) if args.tiny
                 else load_policies({role: getattr(args, role) for role in scene.policies}))
     if "dp" in policies:
         policies["dp"] = dataclasses.replace(policies["dp"], compute_dtype=args.dtype, unet_impl=args.unet_impl)
     trials = scene.load_trials(args.trials)
-    n = args.n_trials or (scene.quick["trials"] if quick else len(trials))
+    n = args.n_trials or (table.quick["trials"] if quick else len(trials))
     trials = trials[:n]
-    n_sweep = min(args.sweep_trials or (scene.quick["sweep_trials"] if quick else n), n)
+    n_sweep = min(args.sweep_trials or (table.quick["sweep_trials"] if quick else n), n)
     chunk = default_chunk(args.chunk, info["platform"])
     print(f"{'quick' if quick else 'full'} run: {why}.\ndevice: {info['device']} ({info['platform']}) "
           f"x {info['n_devices']} (trials sharded); {len(trials)} trials x batch {args.batch}")
@@ -254,7 +300,7 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
 
     sweep, sweep_timing = {}, {}
     if "dp" in policies and not args.no_sweep:
-        grid = sorted(set(scene.quick["beta_grid"] if quick else BETA_GRID))
+        grid = sorted(set(table.quick["beta_grid"] if quick else BETA_GRID))
         for m in (x for x in ("gd", "ss") if x in scene.methods["dp"]):
             rows, t0 = [], time.perf_counter()
             default = scene.guide_ratio[m]
@@ -276,17 +322,17 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     cells = "ours [95% Wilson interval over trials] (paper)" if scene.proportion_metrics else "ours (paper)"
     caption = (f"{scene.name} steering: {cells}. {len(trials)} trials x {args.batch} samples, "
                f"{args.steps} DDIM steps, {', '.join(steering)}; "
-               f"{scene.units}; DP U-Net {args.unet_impl}/{args.dtype}; device {info['device']}.")
+               f"{table.units}; DP U-Net {args.unet_impl}/{args.dtype}; device {info['device']}.")
     groups = scene.trial_groups(trials)
     by_group = collision_by_group(per, groups)
-    paired = paired_findings(per, scene.paired_findings, scene.proportion_metrics)
-    table = markdown_table(scene, results, caption) + "\n" + group_table(by_group, groups)
+    paired = paired_findings(per, table.paired_findings, scene.proportion_metrics)
+    markdown = markdown_table(scene, table, results, caption) + "\n" + group_table(by_group, groups)
     if paired:
-        table += "\n" + paired_table(paired, dict(scene.metric_rows))
-    plots.plot_tradeoff(results, scene.paper, scene.metric_rows, scene.units, args.out / "tradeoff.png")
+        markdown += "\n" + paired_table(paired, dict(table.metric_rows))
+    plots.plot_tradeoff(results, table.paper, table.metric_rows, table.units, args.out / "tradeoff.png")
     plots.plot_qualitative(scene, samples, trials, per, args.out / "qualitative.png")
     if sweep:
-        plots.plot_beta_sweep(sweep, scene.metric_rows, scene.units, args.out / "beta_sweep.png")
+        plots.plot_beta_sweep(sweep, table.metric_rows, table.units, args.out / "beta_sweep.png")
     wall = time.perf_counter() - t_start
     report = {
         **info,
@@ -302,7 +348,7 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
                      "policies": {k: (("tiny" if args.tiny else getattr(args, k)), type(p).__name__,
                                       dict(horizon=p.horizon, T=p.config.n_action_steps))
                                   for k, p in policies.items()}},
-        "results": results, "paper": scene.paper,
+        "results": results, "paper": table.paper,
         "beta_sweep": sweep, "timing": timing, "beta_sweep_s": sweep_timing, "wall_s": round(wall, 3),
         "trial_groups": {g: int(mask.sum()) for g, mask in groups.items()},
         "collision_by_group": by_group,
@@ -315,13 +361,13 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     if len(scene.methods) == 1 and next(iter(scene.methods)) in results:
         report["methods"] = results[next(iter(scene.methods))]
     if extra_run is not None:
-        entries, markdown = extra_run(args, report, policies, quick)
+        entries, extra = extra_run(args, report, policies, quick)
         report.update(entries)
-        table += "\n" + markdown
+        markdown += "\n" + extra
         report["wall_s"] = round(time.perf_counter() - t_start, 3)
-    write_text(args.out / "table.md", table)
+    write_text(args.out / "table.md", markdown)
     write_text(args.out / "results.json", json.dumps(report, indent=2) + "\n")
-    print(table)
+    print(markdown)
     print(f"wall {report['wall_s']:.1f} s; wrote {args.out}/table.md, results.json and PNGs")
     return report
 

@@ -329,7 +329,9 @@ def test_evaluate_scores_physical_picks(scene, trials):
     # The off-centre descent drives a finger into the cube: MJX reports the collision.
     assert per["collided"][:, 2].all() and not per["collided"][:, :2].any()
     assert summary["cs"] == pytest.approx(4 / 6) and summary["collision"] == pytest.approx(1 / 3)
-    assert set(k for k, _ in scene.metric_rows) <= set(summary)
+    from benchmarks.block_stacking import TABLE
+
+    assert set(k for k, _ in TABLE.metric_rows) <= set(summary)
 
 
 def test_collision_wraps_plan_collision_with_the_trials_state(scene, trials):

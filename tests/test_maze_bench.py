@@ -231,10 +231,10 @@ def test_paired_difference():
     assert 0.0 <= r["ci95"][0] <= 0.075 <= r["ci95"][1] <= 0.2
     # Identical per-trial rates: no difference and a zero-width interval.
     assert paired_difference(a, a) == {"mean": 0.0, "ci95": [0.0, 0.0], "n_trials": 4}
-    from itps_jax.scenes import load_scene
+    from benchmarks.maze2d import TABLE
 
     per = {"dp": {m: {"collision": a if m == "ss" else b} for m in ("ss", "bi", "rs")}}
-    pairs = load_scene("maze2d").paired_findings
+    pairs = TABLE.paired_findings
     assert set(paired_findings(per, pairs)) == {"collision"}
     assert set(paired_findings(per, pairs)["collision"]) == {"ss-bi"}  # GD and PR did not run
     table = paired_table(paired_findings(per, pairs), {"collision": "Collision ↓"})

@@ -54,7 +54,9 @@ def test_scenes_resolve_their_methods():
     assert dict(maze.guide_ratio) == dict(DEFAULT_GUIDE_RATIO) and maze.variants == {}
     assert maze.proportion_metrics == {}
     # Every paper column of block stacking is a method it runs.
-    assert set(bs.paper["dp"]) <= set(bs.methods["dp"])
+    from benchmarks.block_stacking import TABLE
+
+    assert set(TABLE.paper["dp"]) <= set(bs.methods["dp"])
 
 
 def test_load_scene_refuses_an_unknown_method_name(monkeypatch):

@@ -48,10 +48,6 @@ __all__ = ["BlockStacking", "SCENE", "STATE_KEY", "ENV_KEY"]
 _COLLISION_CHUNK = 256
 
 
-def _paper(ta, cs, as_, af, ms, mf):
-    return {"ta": ta, "cs": cs, "as": as_, "af": af, "ms": ms, "mf": mf}
-
-
 class BlockStacking:
     """The block-stacking scene; see :class:`itps_jax.scenes.Scene` for what each member means."""
 
@@ -74,21 +70,6 @@ class BlockStacking:
     variants = {"gd_late0": Variant("gd", 100.0, late_off_share=0.5), "gd_beta100": Variant("gd", 100.0)}
     #: The per-trial yes/no outcomes behind each fraction-of-trials metric (evaluate's arrays).
     proportion_metrics = {"ta": "aligned", "cs": "success", "as": "as", "af": "af", "ms": "ms", "mf": "mf"}
-    #: The paper's findings: switching GD off late keeps aligned success (and SS is compared to
-    #: it); aggressive GD aligns better than PR but succeeds less.
-    paired_findings = (("gd_late0", "gd_beta100", "as"), ("gd_late0", "gd_beta100", "cs"),
-                       ("ss", "gd_late0", "as"), ("gd_beta100", "pr", "ta"), ("gd_beta100", "pr", "cs"),
-                       ("gd", "pr", "ta"), ("ss", "gd", "collision"))
-    #: ``--quick``: as the maze's.
-    quick = {"trials": 20, "sweep_trials": 5, "beta_grid": (0.0, 150.0)}
-    #: The paper's Table "Block Stacking Results" (fractions). Its text says GD ran at β = 25 for
-    #: every step, its table shows GD with β_{i<50} = 0 and with β = 100; the table is kept.
-    paper = {"dp": {"pr": _paper(0.33, 1.00, 0.33, 0.00, 0.67, 0.00),
-                    "gd_late0": _paper(0.83, 0.84, 0.67, 0.16, 0.17, 0.00),
-                    "gd_beta100": _paper(0.86, 0.15, 0.15, 0.71, 0.00, 0.14)}}
-    metric_rows = (("ta", "TA ↑"), ("cs", "CS ↑"), ("as", "AS ↑"), ("af", "AF"), ("ms", "MS"),
-                   ("mf", "MF ↓"), ("collision", "Collision ↓"))
-    units = "fractions of trials (collision: of samples)"
     bounds = ACTION_BOUNDS
     default_trials = DEFAULT_PATH
 

@@ -45,22 +45,6 @@ class Maze2D:
     #: None: the L2 metrics are distances and a trial's collision is its share of colliding
     #: samples, not a yes/no per trial.
     proportion_metrics = {}
-    #: "SS collides no more than GD and BI"; PR ranks RS's own samples.
-    paired_findings = (("ss", "bi", "collision"), ("ss", "gd", "collision"), ("pr", "rs", "collision"))
-    #: ``--quick``: 20 trials, a three-point β sweep (0, the default, 150) on 5 of them.
-    quick = {"trials": 20, "sweep_trials": 5, "beta_grid": (0.0, 150.0)}
-    #: The paper's Table "Maze2D Results": Min L2, Avg L2 (maze units / 9) and collision rate.
-    paper = {
-        role: {m: dict(zip(("min_l2", "avg_l2", "collision"), v)) for m, v in rows.items()}
-        for role, rows in {
-            "act": {"rs": (0.26, 0.26, 0.16), "pr": (0.26, 0.26, 0.16), "op": (0.26, 0.26, 0.35)},
-            "dp": {"rs": (0.27, 0.28, 0.01), "pr": (0.16, 0.28, 0.01), "op": (0.16, 0.28, 0.02),
-                   "bi": (0.11, 0.14, 0.06), "gd": (0.11, 0.18, 0.06), "ss": (0.10, 0.12, 0.01)},
-        }.items()
-    }
-    metric_rows = (("min_l2", "Min L2 ↓"), ("avg_l2", "Avg L2 ↓"), ("collision", "Collision ↓"))
-    #: What the L2 metrics are in (the table's units note).
-    units = "L2 in maze units / 9"
     bounds = (np.array([0.5, 0.5], np.float32), np.array([7.5, 10.5], np.float32))
     default_trials = DEFAULT_PATH
 

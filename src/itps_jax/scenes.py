@@ -99,6 +99,9 @@ class Scene(Protocol):
       scene's interaction (:class:`itps_jax.app.View`); :meth:`draw` for figures.
     * **Demonstrations**: :meth:`training_arrays`, the named arrays the trainer takes.
 
+    What a benchmark reproduces of the paper (its table's numbers, rows, units, findings and run
+    sizes) is the benchmark's, not the scene's (``benchmarks.sweep.Table``).
+
     Attributes:
       name: the registry name, e.g. ``"maze2d"``.
       action_dim: D of the policy's actions (the maze: xy; block stacking: xyz + grip).
@@ -113,12 +116,6 @@ class Scene(Protocol):
       variants: ``{name: Variant}``, the scene's named settings beside the plain methods; may be empty.
       proportion_metrics: ``{metric key: per-trial key}`` for the summary metrics that are a
         fraction of trials (their per-trial indicator in :meth:`evaluate`'s arrays); may be empty.
-      paired_findings: ``((method, baseline, metric), ...)``: the paper's findings compared on
-        the same trials; ``metric`` is ``"collision"`` or a key of ``proportion_metrics``.
-      quick: ``{"trials": int, "sweep_trials": int, "beta_grid": (β, ...)}``, what ``--quick`` runs.
-      paper: the paper's reported numbers, ``{role: {method: {metric: value}}}``.
-      metric_rows: ``((key, label), ...)`` the results table shows, in order.
-      units: one phrase for the table caption.
       bounds: ``(low (D,), high (D,))`` of the action space.
       default_trials: the path of the shipped trials.
     """
@@ -132,11 +129,6 @@ class Scene(Protocol):
     guide_ratio: Mapping[str, float]
     variants: Mapping[str, Variant]
     proportion_metrics: Mapping[str, str]
-    paired_findings: Sequence[tuple[str, str, str]]
-    quick: Mapping[str, Any]
-    paper: Mapping[str, Mapping[str, Mapping[str, float]]]
-    metric_rows: Sequence[tuple[str, str]]
-    units: str
     bounds: tuple[np.ndarray, np.ndarray]
     default_trials: Any
 
