@@ -118,7 +118,7 @@ class SteerProgram:
 
     def compiled(self, policy, inter, obs, keys, beta):
         """The executable for these placed arguments' trial count, compiled (and timed) once."""
-        size = int(jax.tree.leaves(keys)[0].shape[0]) if jax.tree.leaves(keys) else 0
+        size = int(keys.shape[0])
         if size not in self.executables:
             t0 = time.perf_counter()
             lowered = self._fn.lower(policy, inter, obs, keys, beta)
@@ -134,7 +134,7 @@ class SteerProgram:
         count; the last chunk is padded by repeating its final trial and the padding dropped.
         ``progress(k)`` is called after each chunk with the trials it finished.
         """
-        n = int(jax.tree.leaves(keys)[0].shape[0])
+        n = int(keys.shape[0])
         if n < 1:
             raise ValueError("a program call needs at least one trial")
         size = self.padded(min(chunk or n, n))

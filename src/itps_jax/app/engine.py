@@ -80,7 +80,7 @@ class Steerer:
 
     def _program(self, method: str, b: int, m: int):
         """The compiled program of a setting, and its compile seconds if this call compiled it."""
-        key = (method, b, m if method == "ss" else 1)
+        key = (method, b, m if METHOD_TABLE[method].mcmc else 1)
         prog = cached_program(self.policy, method, batch_size=b, mcmc_steps=key[2], output=actions_output,
                               obs_fn=self.scene.op_obs_fn() if method == "op" else None)
         self._settings[key] = None
@@ -91,7 +91,7 @@ class Steerer:
             return prog, None
         start = np.asarray(self.scene.describe()["default_start"], np.float32)
         t0 = time.perf_counter()
-        self.log(f"compiling {method} (B={b}{', M=' + str(key[2]) if method == 'ss' else ''}) ...")
+        self.log(f"compiling {method} (B={b}{', M=' + str(key[2]) if METHOD_TABLE[method].mcmc else ''}) ...")
         prog.compiled(*prog.place(self.policy, *self._one(itps_jax.prepare_interaction(self.policy, None),
                                                             self.scene.observation(start), 0),
                                   prog.guide_ratios(0.0)))
@@ -160,7 +160,7 @@ class Steerer:
                 self._remember_unconditional(req, actions)
             results[m] = {"actions": _lists(actions), "latency_ms": latency_ms, "compile_s": compile_s,
                           "guide_ratio": beta if m in GUIDED else None,
-                          "mcmc_steps": req.mcmc_steps if m == "ss" else None,
+                          "mcmc_steps": req.mcmc_steps if METHOD_TABLE[m].mcmc else None,
                           **self._summary(scene, actions, req.kind, req.points)}
             z = zs[m]
             if isinstance(z, itps_jax.Nudge):

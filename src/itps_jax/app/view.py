@@ -28,7 +28,6 @@ __all__ = ["InputError", "Rollout", "Scored", "View", "load_view"]
 KINDS = ("none", "sketch", "point", "correction")
 
 
-
 class InputError(ValueError):
     """A request the app refuses, with the message the page shows.
 
