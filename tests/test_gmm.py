@@ -1,4 +1,9 @@
-"""Paper Figure 3: SS samples the product p·q, GD approximates the sum (closed-form denoiser)."""
+"""Paper Figure 3: SS samples the product p·q, GD approximates the sum (closed-form denoiser).
+
+And GD_CLIP (GD whose DDIM direction term takes the ε re-derived from the clipped x̂₀) on the same
+mixture: where the x̂₀ clip binds, GD's unclipped β∇ξ in the direction term pushes the samples
+away from the target; GD_CLIP is GD wherever the clip does not bind and under DDPM.
+"""
 
 import jax
 import jax.numpy as jnp
@@ -71,3 +76,59 @@ def test_step_conditioned_denoiser_is_conditioned_once_before_the_loop():
     np.testing.assert_array_equal(a, b)
     assert len(traced) == 1
     np.testing.assert_array_equal(split(init, ts[0]), plain(init, ts[0]))  # still a plain denoiser
+
+
+def _guided(beta, n_steps, scheduler="ddim", clipped_eps=False, clip=True, bound=1.0, batch=256):
+    """GD (or GD_CLIP) on the mixture toward TARGET: the final samples and the per-step clip share."""
+    s = sch.make_schedule(100, clip_sample=clip, clip_sample_range=bound)
+    ts = jnp.asarray(sch.inference_timesteps(100, n_steps))
+    k1, k2 = jax.random.split(jax.random.key(0))
+    init = jax.random.normal(k1, (batch, 1, 2))
+    step_noise = jax.random.normal(k2, (n_steps, batch, 1, 2))
+    run = jax.jit(lambda: samplers.sample(
+        _gmm_denoiser(s), objectives.point(TARGET), s, init, ts, jnp.full(n_steps, beta),
+        jnp.zeros((n_steps, 0, batch, 1, 2)), 100 // n_steps, scheduler=scheduler, step_noise=step_noise,
+        clipped_eps=clipped_eps))
+    x, info = run()
+    return np.asarray(x), np.asarray(info.clip_fraction)
+
+
+def _mean_cost(x):
+    return float(np.asarray(objectives.point(TARGET)(jnp.asarray(x))).mean())
+
+
+def test_gd_clip_is_gd_where_the_clip_does_not_bind():
+    # Clip off: the same DDIM samples, bit for bit (100 steps, as below).
+    gd, clip_gd = _guided(5.0, 100, clip=False)
+    gd_clip, _ = _guided(5.0, 100, clipped_eps=True, clip=False)
+    assert not clip_gd.any()
+    np.testing.assert_array_equal(gd_clip, gd)
+    # A bound nothing reaches: every entry keeps the model's ε; the kernel differs only in how XLA
+    # contracts its multiply-adds (1-ulp steps, grown by the sharp mixture over 10 steps).
+    gd, clip_gd = _guided(5.0, 10, bound=100.0)
+    gd_clip, _ = _guided(5.0, 10, clipped_eps=True, bound=100.0)
+    assert not clip_gd.any()
+    np.testing.assert_allclose(gd_clip, gd, atol=1e-3)
+
+
+def test_gd_clip_is_gd_under_ddpm():
+    # DDPM reads ε only through the clipped x̂₀, so the variant changes nothing, clip binding or not.
+    gd, clip_gd = _guided(5.0, 20, "ddpm")
+    gd_clip, _ = _guided(5.0, 20, "ddpm", clipped_eps=True)
+    assert clip_gd.mean() > 0.3
+    np.testing.assert_array_equal(gd_clip, gd)
+
+
+def test_gd_clip_keeps_the_guidance_the_ddim_clip_cuts_from_gd():
+    # β = 5, 100 DDIM steps, x̂₀ clipped to ±1: the guided x̂₀ leaves the bound in most early steps.
+    # GD then ends farther from the target than no guidance at all (measured 1.55 vs 0.79); GD_CLIP
+    # gets where GD gets under DDPM (0.37; DDPM GD 0.42).
+    unguided = _mean_cost(_guided(0.0, 100)[0])
+    gd, clip_frac = _guided(5.0, 100)
+    gd = _mean_cost(gd)
+    gd_clip = _mean_cost(_guided(5.0, 100, clipped_eps=True)[0])
+    ddpm_gd = _mean_cost(_guided(5.0, 100, "ddpm")[0])
+    assert clip_frac.mean() > 0.5
+    assert gd > 1.5 * unguided  # the failure: the unclipped direction term pushes away from z
+    assert gd_clip < 0.6 * unguided and gd_clip < 0.4 * gd
+    assert gd_clip < ddpm_gd + 0.1

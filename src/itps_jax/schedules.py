@@ -191,12 +191,19 @@ def predict_x0(schedule: Schedule, model_output: jax.Array, sample: jax.Array, t
     return x0, eps
 
 
-def ddim_step(schedule: Schedule, model_output, sample, t, prev_t, eta: float = 0.0, noise=None) -> StepOutput:
+def ddim_step(schedule: Schedule, model_output, sample, t, prev_t, eta: float = 0.0, noise=None,
+              clipped_eps: bool = False) -> StepOutput:
     """DDIM reverse step from timestep t to prev_t (Song et al., Eq. 12).
 
     As diffusers, the direction term uses the model's ε (not the one re-derived from the
     clipped x̂₀), and ``prev_t < 0`` means the final step to ᾱ = 1. ``eta = 0`` (the default,
     and what ITPS uses) is deterministic; ``eta > 0`` adds ``eta·σ_t·noise`` and needs ``noise``.
+
+    ``clipped_eps=True`` (static; diffusers' ``use_clipped_model_output=True``) uses instead the
+    ε re-derived from the clipped x̂₀, ε' = (x_t − √ᾱ_t·x̂₀)/√(1 − ᾱ_t), so that the step's x̂₀ and
+    its direction term describe the same clean sample. Only the entries the clip bound take ε'
+    (the others keep the model's ε, so they match the default step up to XLA's rounding of a
+    differently fused kernel); without ``clip_sample`` the step is the default one, bit for bit.
 
     Example:
       >>> s = make_schedule(100)
@@ -205,6 +212,8 @@ def ddim_step(schedule: Schedule, model_output, sample, t, prev_t, eta: float = 
       (1, 4, 2)
     """
     x0, eps = predict_x0(schedule, model_output, sample, t)
+    if clipped_eps and schedule.clip_sample:
+        eps = _clipped_eps(schedule, eps, x0, sample, t)
     a_prev = _alpha(schedule, prev_t)
     if eta == 0.0:
         prev = jnp.sqrt(a_prev) * x0 + jnp.sqrt(1.0 - a_prev) * eps
@@ -215,6 +224,16 @@ def ddim_step(schedule: Schedule, model_output, sample, t, prev_t, eta: float = 
     std = eta * jnp.sqrt((1.0 - a_prev) / (1.0 - a_t) * (1.0 - a_t / a_prev))
     prev = jnp.sqrt(a_prev) * x0 + jnp.sqrt(1.0 - a_prev - std**2) * eps + std * noise
     return StepOutput(prev.astype(sample.dtype), x0.astype(sample.dtype))
+
+
+def _clipped_eps(schedule: Schedule, eps, x0, sample, t):
+    """ε re-derived from the clipped x̂₀, (x_t − √ᾱ_t·x̂₀)/√(1 − ᾱ_t), where the clip bound it.
+
+    Elsewhere x̂₀ is unclipped and the re-derived ε is ``eps`` up to rounding, so ``eps`` is kept.
+    """
+    a_t = _alpha(schedule, t)
+    rederived = (sample - jnp.sqrt(a_t) * x0) / jnp.sqrt(1.0 - a_t)
+    return jnp.where(jnp.abs(x0) >= schedule.clip_sample_range, rederived, eps)
 
 
 def ddpm_step(schedule: Schedule, model_output, sample, t, prev_t, noise) -> StepOutput:

@@ -6,7 +6,10 @@ settings, which is how the paper presents them:
 * RS — no objective, M = 1: plain DDIM (or DDPM) sampling.
 * BI — no objective, M = 1, the loop starts at a lower timestep from a noised interaction
   (:func:`biased_init`).
-* GD — ε + β∇ξ at every step, M = 1 (Eq. 5).
+* GD — ε + β∇ξ at every step, M = 1 (Eq. 5). With ``clipped_eps`` (the library's ``"gd_clip"``,
+  not in the paper) each DDIM step's direction term takes the ε re-derived from the clipped x̂₀
+  (:func:`itps_jax.schedules.ddim_step`), so a clip that cuts the guidance out of x̂₀ cuts it out of
+  the direction term too, instead of leaving the unclipped β∇ξ pushing there.
 * SS — ε + β∇ξ, and M − 1 extra annealed-MCMC passes per step (Algorithm 1, lines 3–7): each
   pass takes the guided clean estimate x̂₀ and re-noises it to the same level t (Eq. 6's
   implementation), the M-th pass takes the reverse step to i − 1 (line 9).
@@ -83,13 +86,16 @@ def build_kernel(
     objective: Optional[Objective],
     schedule: sch.Schedule,
     scheduler: str = "ddim",
+    clipped_eps: bool = False,
 ):
     """Returns ``step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise, cond) -> (x, StepInfo)``.
 
     ``mcmc_noise`` has shape ``(M − 1, B, …)``: its leading length sets the number of extra
     MCMC passes (0 for RS, BI and GD). ``step_noise`` is used by the DDPM step only. ``cond`` is
     a :class:`StepConditioned` denoiser's ``condition(t)`` if already computed (else computed
-    once here, for all M passes).
+    once here, for all M passes). ``clipped_eps`` (static) makes the DDIM step's direction term
+    use the ε re-derived from the clipped x̂₀ (``schedules.ddim_step``); the DDPM step reads ε
+    only through the clipped x̂₀, so there it changes nothing.
     """
     if scheduler not in ("ddim", "ddpm"):
         raise ValueError(f"scheduler must be 'ddim' or 'ddpm', got {scheduler!r}.")
@@ -107,7 +113,7 @@ def build_kernel(
                             mcmc_noise)
         eps, cost = guided_eps(split.eps, objective, x, cond, guide_ratio)
         if scheduler == "ddim":
-            out = sch.ddim_step(schedule, eps, x, t, prev_t)
+            out = sch.ddim_step(schedule, eps, x, t, prev_t, clipped_eps=clipped_eps)
         else:
             out = sch.ddpm_step(schedule, eps, x, t, prev_t, step_noise)
         bound = schedule.clip_sample_range if schedule.clip_sample else jnp.inf
@@ -129,6 +135,7 @@ def sample(
     scheduler: str = "ddim",
     step_noise: Optional[jax.Array] = None,
     guide_final_step: bool = False,
+    clipped_eps: bool = False,
 ):
     """Runs the reverse loop from ``init`` over ``timesteps`` in one ``lax.scan``.
 
@@ -146,6 +153,8 @@ def sample(
       step_noise: ``(S, B, H, D)`` draws for the DDPM steps (unused by DDIM).
       guide_final_step: whether β applies at t = 0. The published code guides only while
         t > 0 (its GD and SS traces replay only so); SS's inner passes still run at t = 0.
+      clipped_eps: the DDIM direction term takes the ε re-derived from the clipped x̂₀
+        (:func:`build_kernel`; ``"gd_clip"``). Default off: the published step.
 
     Returns:
       ``(final sample, StepInfo stacked over steps)``.
@@ -158,7 +167,7 @@ def sample(
       >>> x.shape, info.cost.shape
       ((2, 8, 2), (10, 2))
     """
-    step = build_kernel(denoiser, objective, schedule, scheduler)
+    step = build_kernel(denoiser, objective, schedule, scheduler, clipped_eps)
     timesteps = jnp.asarray(timesteps, jnp.int32)
     if step_noise is None:
         step_noise = jnp.zeros(timesteps.shape[0], init.dtype)  # a placeholder the DDIM step ignores
