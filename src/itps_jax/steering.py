@@ -8,6 +8,12 @@ returns that program's pure function for callers who ``vmap`` it over many trial
 Methods (paper §II-B): ``"rs"`` random sampling, ``"pr"`` post-hoc ranking, ``"op"`` output
 perturbation, ``"bi"`` biased initialisation, ``"gd"`` guided diffusion, ``"ss"`` stochastic
 sampling. RS, PR and OP work with both policy classes; BI, GD and SS need a diffusion policy.
+
+Beyond the paper, :data:`METHOD_TABLE` holds ``"gd_clip"``: GD whose DDIM steps take the direction
+term from the ε re-derived from the clipped x̂₀ (diffusers' ``use_clipped_model_output``), so
+that the x̂₀ clip cannot cut the guidance out of x̂₀ while the unclipped β∇ξ still pushes the
+direction term. It takes GD's β; under DDPM, and without ``clip_sample``, it is GD. :data:`METHODS`
+stays the paper's six (what the scenes, benchmarks and app run); ``steer`` takes every row.
 """
 
 from __future__ import annotations
@@ -46,6 +52,11 @@ class Method(NamedTuple):
       rank: the batch is returned sorted by cost, best first (PR, OP).
       diffusion_only: it needs a diffusion policy (it acts on the denoising loop).
       needs_z: it needs an interaction (RS samples unconditionally).
+      clipped_eps: each DDIM step's direction term uses the ε re-derived from the clipped x̂₀
+        instead of the guided ε itself (``schedules.ddim_step(clipped_eps=True)``; GD_CLIP). No
+        effect under DDPM or without the schedule's ``clip_sample``.
+      variant_of: None for the paper's methods (:data:`METHODS`); for a library variant, the
+        paper method it varies, whose default β it takes (:func:`default_guide_ratio`).
     """
 
     guide: bool = False
@@ -55,9 +66,12 @@ class Method(NamedTuple):
     rank: bool = False
     diffusion_only: bool = False
     needs_z: bool = True
+    clipped_eps: bool = False
+    variant_of: Optional[str] = None
 
 
-#: The paper's six methods (§II-B), in its order.
+#: Every method :func:`steer` takes: the paper's six (§II-B), in its order, then the library's
+#: variants of them.
 METHOD_TABLE = {
     "rs": Method(needs_z=False),
     "pr": Method(rank=True),
@@ -65,14 +79,18 @@ METHOD_TABLE = {
     "bi": Method(bias=True, diffusion_only=True),
     "gd": Method(guide=True, diffusion_only=True),
     "ss": Method(guide=True, mcmc=True, diffusion_only=True),
+    # GD with the DDIM direction term re-derived from the clipped x̂₀ (clip-correct GD).
+    "gd_clip": Method(guide=True, diffusion_only=True, clipped_eps=True, variant_of="gd"),
 }
-METHODS = tuple(METHOD_TABLE)
+#: The paper's six methods, in its order: what the scenes, the benchmarks and the app run.
+METHODS = tuple(k for k, v in METHOD_TABLE.items() if v.variant_of is None)
 DIFFUSION_ONLY = tuple(k for k, v in METHOD_TABLE.items() if v.diffusion_only)
 # The paper's Maze2D settings (§III-A): GD β = 20, SS β = 60 with M = 4, BI from t = 50 with
 # noise std 0.5, 10 DDIM steps; OP takes (at most) the first 20 sketch points as the correction.
 DEFAULTS = dict(gd_guide_ratio=20.0, ss_guide_ratio=60.0, ss_mcmc_steps=4, bi_start=50,
                 bi_noise_std=0.5, num_inference_steps=10, op_steps=20)
-#: The default β by method, for the methods that guide (the others take none).
+#: The default β by paper method, for those that guide (the others take none); a variant takes
+#: its paper method's (:func:`default_guide_ratio`).
 DEFAULT_GUIDE_RATIO = {"gd": DEFAULTS["gd_guide_ratio"], "ss": DEFAULTS["ss_guide_ratio"]}
 
 
@@ -353,6 +371,7 @@ def build_steer(
             pol.denoiser(pol.global_cond(obs_norm)), guided, pol.schedule, init,
             jnp.asarray(timesteps), guide_ratio, mcmc, c.num_train_timesteps // n_steps,
             scheduler="ddpm" if c.noise_scheduler_type == "DDPM" else "ddim", step_noise=step_noise,
+            clipped_eps=spec.clipped_eps,
         )
 
     def run(pol, inter: Interaction, obs, key, guide_ratio, noise=None):
@@ -447,8 +466,8 @@ def _checked_objective(objective: Callable) -> Callable:
 def _check_method(policy, method) -> str:
     if not isinstance(policy, (DiffusionPolicy, ACTPolicy)):
         raise TypeError(f"policy must be a DiffusionPolicy or ACTPolicy (see load_pretrained), got {type(policy).__name__}.")
-    if not isinstance(method, str) or method.lower() not in METHODS:
-        raise ValueError(f"Unknown method {method!r}; expected one of {METHODS}.")
+    if not isinstance(method, str) or method.lower() not in METHOD_TABLE:
+        raise ValueError(f"Unknown method {method!r}; expected one of {tuple(METHOD_TABLE)}.")
     method = method.lower()
     if isinstance(policy, ACTPolicy) and METHOD_TABLE[method].diffusion_only:
         raise ValueError(f"Method {method!r} needs a diffusion policy; ACT supports 'rs', 'pr' and 'op'.")
@@ -515,9 +534,12 @@ def _check_obs(policy, obs, batch_size) -> dict:
 def default_guide_ratio(method: str, defaults: Optional[Mapping[str, float]] = None) -> float:
     """The one rule for a method's β when none is given: ``defaults[method]`` (a scene's
     ``guide_ratio``, as the benchmarks and the steering page pass it), else the library's
-    :data:`DEFAULT_GUIDE_RATIO` when ``defaults`` is None; 0 for a method without an entry (the
-    methods that do not guide)."""
+    :data:`DEFAULT_GUIDE_RATIO` when ``defaults`` is None; a variant without an entry of its own
+    (``"gd_clip"``) takes its paper method's (:attr:`Method.variant_of`: GD's); 0 for a method
+    without an entry (the methods that do not guide)."""
     table = DEFAULT_GUIDE_RATIO if defaults is None else defaults
+    if method not in table and method in METHOD_TABLE:
+        method = METHOD_TABLE[method].variant_of or method
     return float(table.get(method, 0.0))
 
 
@@ -614,12 +636,13 @@ def steer(
     Args:
       policy: a :class:`DiffusionPolicy` or :class:`ACTPolicy` (``load_pretrained``).
       z: ``Point``, ``Sketch``, ``Nudge`` (env units) or None (RS needs none).
-      method: one of ``"rs" "pr" "op" "bi" "gd" "ss"``.
+      method: one of ``"rs" "pr" "op" "bi" "gd" "ss"`` (the paper's, :data:`METHODS`) or
+        ``"gd_clip"`` (GD whose DDIM direction term follows the clipped x̂₀; :data:`METHOD_TABLE`).
       obs: ``{key: (n_obs_steps, dim)}`` shared by the batch or ``(B, n_obs_steps, dim)``, env units.
       key: a ``jax.random`` key (required unless ``noise`` replays every draw).
       batch_size: B, the number of trajectories.
       guide_ratio: β, a scalar or one value per visited denoising step (so β_{i≤I} = 0 is one
-        argument). Defaults: GD 20, SS 60; unused by RS, PR, OP and BI.
+        argument). Defaults: GD (and GD_CLIP) 20, SS 60; unused by RS, PR, OP and BI.
       mcmc_steps: M, passes per denoising step for SS (default 4).
       num_inference_steps: N, DDIM steps (default: the config's, else 10).
       noise: replay draws ``{"init": (B, H, D), "mcmc": (S, M − 1, B, H, D)}`` (ACT: ``"init"``
