@@ -34,7 +34,6 @@ import numpy as np
 
 from benchmarks import sweep
 from benchmarks.stats import wilson_interval
-from envs.block_stacking.stacking import SCENE
 from benchmarks.block_stacking_towers import STROKES, run_towers
 
 __all__ = ["DEFAULT_OUT", "TABLE", "TOWERS_FULL", "TOWERS_QUICK", "main", "tower_table", "towers"]
@@ -48,7 +47,14 @@ def _paper(ta, cs, as_, af, ms, mf):
 #: every step, its table shows GD with β_{i<50} = 0 and with β = 100; the table is kept. Its
 #: findings: switching GD off late keeps aligned success (and SS is compared to it); aggressive
 #: GD aligns better than PR but succeeds less.
+#:
+#: The table's two GD columns are variants. ``gd_late0`` is "β_{i<50} = 0": on for the first
+#: half of the visited steps (i = N..51 of the paper's N = 100; 5 of our 10 DDIM steps), off
+#: after. The paper does not state that variant's β while on; we take 100, the other column's,
+#: so that ``gd_late0`` vs ``gd_beta100`` differ in the schedule alone.
 TABLE = sweep.Table(
+    methods={"dp": ("rs", "pr", "bi", "gd", "gd_late0", "gd_beta100", "ss")},
+    variants={"gd_late0": sweep.Variant("gd", 100.0, late_off_share=0.5), "gd_beta100": sweep.Variant("gd", 100.0)},
     paper={"dp": {"pr": _paper(0.33, 1.00, 0.33, 0.00, 0.67, 0.00),
                   "gd_late0": _paper(0.83, 0.84, 0.67, 0.16, 0.17, 0.00),
                   "gd_beta100": _paper(0.86, 0.15, 0.15, 0.71, 0.00, 0.14)}},
@@ -78,7 +84,7 @@ def towers(methods, policy, guide_ratios: dict, n_towers: int, seed: int = 0, ba
     """The full-tower run of each method name (a variant runs its base method at its β).
 
     Args:
-        methods: method names of the scene (``SCENE.methods["dp"]``).
+        methods: method names of the table (``TABLE.methods["dp"]``).
         policy: the block-stacking DP.
         guide_ratios: ``{name: β}`` as the sweep resolved them (scalar or one per visited step).
         n_towers: towers per method (the same layouts, orders and strokes for every method).
@@ -91,7 +97,7 @@ def towers(methods, policy, guide_ratios: dict, n_towers: int, seed: int = 0, ba
     out = {}
     for m in methods:
         t0 = time.perf_counter()
-        run = run_towers(policy, sweep.base_method(SCENE, m), guide_ratios[m], n_towers=n_towers, seed=seed,
+        run = run_towers(policy, TABLE.base_method(m), guide_ratios[m], n_towers=n_towers, seed=seed,
                          batch_size=batch_size,
                          num_inference_steps=num_inference_steps, stroke=stroke)
         standing = np.asarray(run["tower_standing"], bool)
@@ -122,7 +128,7 @@ def _tower_run(args, report, policies, quick):
     n = args.towers if args.towers is not None else (TOWERS_QUICK if quick else TOWERS_FULL)
     if n <= 0 or "dp" not in policies:
         return {}, ""
-    res = towers(SCENE.methods["dp"], policies["dp"], report["settings"]["guide_ratios"]["dp"], n,
+    res = towers(TABLE.methods["dp"], policies["dp"], report["settings"]["guide_ratios"]["dp"], n,
                  seed=args.seed, batch_size=args.batch, num_inference_steps=args.steps, stroke=args.stroke)
     return {"towers": res}, tower_table(res)
 

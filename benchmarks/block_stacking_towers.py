@@ -69,14 +69,18 @@ import numpy as np
 import itps_jax
 from envs.block_stacking import metrics
 from envs.block_stacking.planner import sample_layout
-from envs.block_stacking.scene import (CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS, block_grasp_spec, make_model,
+from envs.block_stacking.scene import (CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS,
                                        observation_vector, policy_env_dim, policy_inputs)
 from envs.block_stacking.stacking import SCENE
+from envs.block_stacking.world import hold_non_finite
 from envs.block_stacking.success import on_top, tower_standing
 from envs.block_stacking.trials import draw_reach_stroke, draw_stroke, reach_stacks
 from envs.tabletop import closed_loop, loop_start
 from itps_jax.checkpoints import atomic_write_bytes
 from itps_jax.program import actions_output, cached_program, stack_trials
+
+#: The task a tower's moves are steered in (its β, OP's observation; its world executes them).
+PICK = SCENE.tasks["pick"]
 
 __all__ = ["MOVES", "PICK_OUTCOMES", "REPLAN_BUDGET", "SETTLE_STEPS", "STROKES", "pick_goal", "place_goal",
            "run_towers", "tower_protocol", "tower_starts"]
@@ -137,7 +141,7 @@ def _program(policy, method: str, batch_size: int, steps: Optional[int]):
     policy configuration and setting; OP's observation function is built per call, so OP compiles
     once per run)."""
     return cached_program(policy, method, batch_size=batch_size, num_inference_steps=steps, output=actions_output,
-                          obs_fn=SCENE.op_obs_fn(policy) if method == "op" else None)
+                          obs_fn=PICK.op_obs_fn(policy) if method == "op" else None)
 
 
 def _policy_obs(obs: np.ndarray, policy) -> dict:
@@ -153,13 +157,6 @@ def _hold(obs: np.ndarray, length: int) -> np.ndarray:
     """Plans (N, length, 4) that keep each gripper where it is, its grip unchanged (from the
     observation history ``(N, n_obs, 32)``, whose last step starts with gripper xyz and grip)."""
     return np.repeat(np.asarray(obs, np.float64)[:, -1:, :4], length, axis=1)
-
-
-def _finite_or_hold(plans: np.ndarray, obs: np.ndarray) -> np.ndarray:
-    plans = np.asarray(plans, np.float64).copy()
-    bad = ~np.isfinite(plans).all(axis=(1, 2))
-    plans[bad] = _hold(obs, plans.shape[1])[bad]
-    return plans
 
 
 def _tower_keys(key: jax.Array, n: int) -> jax.Array:
@@ -204,9 +201,9 @@ def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action
         raise ValueError(f"n_towers must be >= 1, got {n_towers}")
     if replan_budget < 0:
         raise ValueError(f"replan_budget must be >= 0, got {replan_budget}")
-    model = make_model()
+    model, spec = PICK.world.c_model
     obs_fn = lambda q, g: observation_vector(q, g, np)  # noqa: E731
-    loop = dict(spec=block_grasp_spec(model), obs_fn=obs_fn, nthread=nthread or os.cpu_count() or 1)
+    loop = dict(spec=spec, obs_fn=obs_fn, nthread=nthread or os.cpu_count() or 1)
     qpos0, order = tower_starts(n_towers, seed)
     rngs = [np.random.default_rng([seed, i, 1]) for i in range(n_towers)]
     state = loop_start(model, qpos0, n_obs_steps)
@@ -226,13 +223,13 @@ def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action
         samples = np.asarray(steered_fn(obs, strokes, key), np.float64)        # (N, B, T, 4)
         l2 = np.stack([metrics.sample_l2(samples[i], strokes[i]) for i in idx])
         chosen = metrics.closest_sample(l2)
-        plan = _finite_or_hold(samples[idx, chosen], obs)
+        plan = hold_non_finite(samples[idx, chosen], np.asarray(obs)[:, -1, :4])
         state, _ = closed_loop(model, state, lambda o, k: plan, num_replans=1,
                                n_action_steps=n_action_steps, **loop)
         return state, _padded(strokes), l2[idx, chosen]
 
     def unconditional(obs, key):
-        return _finite_or_hold(unconditional_fn(obs, key), obs)
+        return hold_non_finite(unconditional_fn(obs, key), np.asarray(obs)[:, -1, :4])
 
     def replans(state, done_fn, key):
         state, rec = closed_loop(model, state, unconditional, num_replans=replan_budget,
@@ -296,7 +293,7 @@ def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], N
         policy: a block-stacking :class:`itps_jax.DiffusionPolicy` (or ACT for RS, PR, OP).
         method: the steering method of the steered samples (``itps_jax.METHODS``).
         guide_ratio: β, a scalar or one value per visited denoising step; default the scene's
-            (``SCENE.guide_ratio``, as the benchmark runs it; 0 for methods that do not guide).
+            (``PICK.guide_ratio``, as the benchmark runs it; 0 for methods that do not guide).
         n_towers: towers ``N``.
         seed: seeds the layouts, the orders, the user's strokes and the samplers.
         batch_size: steered samples ``B`` per stroke.
@@ -322,7 +319,7 @@ def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], N
     steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None
     steered, uncond = _program(policy, method, batch_size, steps), _program(policy, "rs", 1, steps)
     traces0 = (steered.traces, uncond.traces)
-    beta = steered.guide_ratios(guide_ratio, SCENE.guide_ratio)
+    beta = steered.guide_ratios(guide_ratio, PICK.guide_ratio)
     beta_off = uncond.guide_ratios(0.0)
     none_inter = itps_jax.prepare_interaction(policy, None)
     none_inter = jax.tree.map(lambda a: jnp.broadcast_to(a, (n_towers,) + a.shape), none_inter)

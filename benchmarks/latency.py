@@ -35,6 +35,9 @@ from benchmarks.runner import Program, device_info, random_variables, write_text
 from itps_jax.steering import DEFAULT_GUIDE_RATIO, default_guide_ratio
 from envs.maze2d import SCENE as MAZE
 
+#: The maze's sketch task (its trials are the timed inputs).
+SKETCH = MAZE.tasks["sketch"]
+
 __all__ = ["PUBLISHED", "paper_dp", "time_program", "markdown", "main"]
 
 #: Published steering latency to beat (ms, the paper's DP size), by device and batch size.
@@ -55,7 +58,7 @@ def paper_dp(seed: int = 0):
     shell = DiffusionPolicy(params=None, stats=None, config=cfg)
     params = random_variables(shell.unet.init, jax.random.key(seed), jnp.zeros((1, 64, 2)),
                                jnp.zeros((1,), jnp.int32), jnp.zeros((1, cfg.global_cond_dim)))
-    lo, hi = MAZE.bounds
+    lo, hi = MAZE.world.bounds
     stats = {k: {"min": jnp.asarray(lo), "max": jnp.asarray(hi)}
              for k in ("observation.state", "observation.environment_state", "action")}
     return DiffusionPolicy(params=params, stats=stats, config=cfg)
@@ -112,7 +115,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--methods", default=None, help="comma list (default: all six; --quick: pr,gd,ss)")
     ap.add_argument("--batches", default=None, help="trials per call x 32, e.g. '1,100' (default 1,100; --quick 1)")
     ap.add_argument("--runs", type=int, default=None, help="timed calls (default 5; --quick 3)")
-    ap.add_argument("--trials", type=Path, default=MAZE.default_trials)
+    ap.add_argument("--trials", type=Path, default=SKETCH.default_trials)
     ap.add_argument("--dtypes", default="float32",
                     help="U-Net compute dtypes to time, e.g. 'float32,bfloat16' (params stay float32)")
     ap.add_argument("--impls", default="reference",
@@ -127,7 +130,7 @@ def main(argv=None) -> dict:
     methods = args.methods.split(",") if args.methods else list(QUICK_METHODS if args.quick else METHODS)
     n_list = [int(x) for x in (args.batches or ("1" if args.quick else "1,100")).split(",")]
     runs = args.runs or (3 if args.quick else 5)
-    trials = MAZE.load_trials(args.trials)
+    trials = SKETCH.load_trials(args.trials)
     policies = {}
     for name in args.policies.split(","):
         if name == "paper_dp":
@@ -152,7 +155,7 @@ def main(argv=None) -> dict:
         for m in tqdm(methods, desc=pol_name, unit="method"):
             results[pol_name][m] = {}
             for n in n_list:
-                prog = Program(MAZE, policy, m, trials[:n], batch_size=32)
+                prog = Program(SKETCH, policy, m, trials[:n], batch_size=32)
                 results[pol_name][m][32 * n] = time_program(prog, n, runs)
                 del prog  # frees the compiled executable before the next shape
 

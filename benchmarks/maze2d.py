@@ -24,6 +24,7 @@ __all__ = ["TABLE", "main"]
 #: The paper's Table "Maze2D Results": Min L2, Avg L2 (maze units / 9) and the collision rate;
 #: its findings "SS collides no more than GD and BI", and PR ranks RS's own samples.
 TABLE = sweep.Table(
+    methods={"act": ("rs", "pr", "op"), "dp": ("rs", "pr", "op", "bi", "gd", "ss")},
     paper={role: {m: dict(zip(("min_l2", "avg_l2", "collision"), v)) for m, v in rows.items()}
            for role, rows in {
                "act": {"rs": (0.26, 0.26, 0.16), "pr": (0.26, 0.26, 0.16), "op": (0.26, 0.26, 0.35)},

@@ -71,15 +71,15 @@ def ranking_widths(l2: np.ndarray) -> np.ndarray:
     return (s - s.min()) / max(s.max() - s.min(), 1e-12)
 
 
-def plot_qualitative(scene, samples: dict, trials: Sequence, per: dict, path: Path, n_show: int = 4) -> None:
-    """Trials (rows) x role-method (columns), drawn by ``scene.draw``.
+def plot_qualitative(scene, task, samples: dict, trials: Sequence, per: dict, path: Path, n_show: int = 4) -> None:
+    """Trials (rows) x role-method (columns) of one of ``scene``'s tasks, drawn by ``scene.draw``.
 
-    Shows up to ``n_show`` trials, half from the scene's first trial group (e.g. sketches that
+    Shows up to ``n_show`` trials, half from the task's first trial group (e.g. sketches that
     cross a wall) where there are some. PR and OP samples are drawn thicker the closer they are
     to the interaction (the reference GUI's ranking).
     """
     plt = pyplot()
-    groups = scene.trial_groups(trials)
+    groups = task.trial_groups(trials)
     first = next(iter(groups.values())) if groups else np.zeros(len(trials), bool)
     pick = [i for i in range(len(trials)) if first[i]][: n_show // 2]
     pick += [i for i in range(len(trials)) if i not in pick][: n_show - len(pick)]

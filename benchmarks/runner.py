@@ -2,8 +2,8 @@
 the device record and atomic result files.
 
 :class:`Program` is one policy x method over a fixed trial set, run by the library's one
-compiled program (:class:`itps_jax.program.SteerProgram`). Its inputs come from the
-scene (:class:`itps_jax.scenes.Scene`): each trial's interaction, observation and OP's observation
+compiled program (:class:`itps_jax.program.SteerProgram`). Its inputs come from a scene's
+task (:class:`itps_jax.scenes.Task`): each trial's interaction, observation and OP's observation
 function.
 """
 
@@ -24,6 +24,7 @@ from tqdm import tqdm
 import itps_jax
 from itps_jax.checkpoints import atomic_write_bytes
 from itps_jax.program import SteerProgram, stack_trials
+from itps_jax.scenes import task_of
 
 __all__ = [
     "CPU_CHUNK", "CI_COMPILER_OPTIONS", "Program", "default_chunk", "device_info", "load_policies",
@@ -84,17 +85,18 @@ def random_variables(init_fn, key, *args):
 def tiny_policies(scene, seed: int = 0) -> dict:
     """Tiny random DP (horizon 16) and ACT (chunk 8) in the scene's action space, for CI only.
 
-    Both observe the scene's ``input_dims`` and are normalised to its ``bounds`` (min-max for the
+    Both observe the scene's first task's ``input_dims`` and are normalised to its world's
+    ``bounds`` (min-max for the
     DP, mean-std for ACT; an input of another size than the action to [-1, 1]); their samples
     are noise, they exercise the pipeline in seconds. Only the roles in ``scene.policies`` are
     returned.
     """
     from itps_jax import ACTConfig, ACTPolicy, DiffusionConfig, DiffusionPolicy
 
-    d = scene.action_dim
-    lo, hi = (np.asarray(b, np.float32) for b in scene.bounds)
+    d = scene.world.action_dim
+    lo, hi = (np.asarray(b, np.float32) for b in scene.world.bounds)
     keys = ("observation.state", "observation.environment_state", "action")
-    dims = dict(scene.input_dims)
+    dims = dict(task_of(scene).input_dims)
     shapes = dict(input_shapes={k: (dims[k],) for k in keys[:2]}, output_shapes={"action": (d,)})
     k_dp, k_act = jax.random.split(jax.random.key(seed))
     dcfg = DiffusionConfig(horizon=16, n_action_steps=15, down_dims=(8, 16), kernel_size=3, n_groups=4,
@@ -124,14 +126,14 @@ def load_policies(sources: dict) -> dict:
             if src and str(src).lower() != "none"}
 
 
-def trial_inputs(scene, policy, trials: Sequence, method: str):
+def trial_inputs(task, policy, trials: Sequence, method: str):
     """Stacked fixed-shape inputs for N trials: ``(Interaction with leading N, obs {key: (N, n_obs, dim)})``.
 
-    Every method gets the scene's interaction for the trial (RS ignores it but reports its cost;
-    OP gets the scene's correction) and the scene's observation at the trial's start.
+    Every method gets the task's interaction for the trial (RS ignores it but reports its cost;
+    OP gets the task's correction) and the task's observation at the trial's start.
     """
-    inter = stack_trials([itps_jax.prepare_interaction(policy, scene.interaction(t, method, policy)) for t in trials])
-    obs = [scene.observation(t, policy) for t in trials]
+    inter = stack_trials([itps_jax.prepare_interaction(policy, task.interaction(t, method, policy)) for t in trials])
+    obs = [task.observation(t, policy) for t in trials]
     return inter, {k: jnp.asarray(np.stack([o[k] for o in obs])) for k in policy.config.input_keys}
 
 
@@ -146,13 +148,13 @@ def _plan_outputs(pol, out) -> dict:
 
 
 class Program:
-    """One policy x method over a fixed set of a scene's trials: the library's compiled program
+    """One policy x method over a fixed set of a task's trials (:class:`itps_jax.scenes.Task`): the library's compiled program
     (:class:`itps_jax.program.SteerProgram`: vmap over trials, padding, sharding, compile cache)
     with the trials' inputs and keys.
 
     β is a traced argument, always one value per visited denoising step (``(S,)`` float32; a
     scalar is repeated), so a scalar β, a schedule such as β off for the later steps
-    (:class:`itps_jax.scenes.Variant`) and a re-run all reuse the one executable compiled per chunk
+    (:class:`benchmarks.sweep.Variant`) and a re-run all reuse the one executable compiled per chunk
     size. Per-trial keys are ``split(key(seed), N)`` whatever the method, so RS and PR see the
     same draws (as the reference, which seeds every inference alike) and a β sweep changes only β.
     The trial axis is sharded over ``devices`` (:class:`~itps_jax.program.SteerProgram`).
@@ -164,20 +166,20 @@ class Program:
       n_visit: S, the denoising steps the method visits (1 for ACT), the length of β.
     """
 
-    def __init__(self, scene, policy, method: str, trials: Sequence, batch_size: int = 32,
+    def __init__(self, task, policy, method: str, trials: Sequence, batch_size: int = 32,
                  num_inference_steps: int = 10, seed: int = 0, chunk: int = 0,
                  compiler_options: Optional[dict] = None, devices: Optional[Sequence] = None):
         self.method, self.n = method, len(trials)
         self.batch_size, self.chunk = batch_size, (chunk or self.n)
         self.program = SteerProgram(policy, method, batch_size=batch_size, num_inference_steps=num_inference_steps,
-                                    obs_fn=scene.op_obs_fn(policy) if method == "op" else None,
+                                    obs_fn=task.op_obs_fn(policy) if method == "op" else None,
                                     output=_plan_outputs, compiler_options=compiler_options, devices=devices)
         self.compiler_options = compiler_options
         self.mesh, self.n_devices, self.n_visit = self.program.mesh, self.program.n_devices, self.program.n_visit
         self.executables, self.compile_s = self.program.executables, self.program.compile_s
         self.policy = policy
-        self._scene = scene
-        self.inter, self.obs = trial_inputs(scene, policy, trials, method)
+        self._task = task
+        self.inter, self.obs = trial_inputs(task, policy, trials, method)
         self.keys = jax.random.split(jax.random.key(seed), self.n)
 
     def retarget(self, trials: Sequence) -> None:
@@ -190,7 +192,7 @@ class Program:
         """
         if len(trials) != self.n:
             raise ValueError(f"retarget needs {self.n} trials, got {len(trials)}")
-        self.inter, self.obs = trial_inputs(self._scene, self.policy, trials, self.method)
+        self.inter, self.obs = trial_inputs(self._task, self.policy, trials, self.method)
 
     def guide_ratios(self, beta) -> np.ndarray:
         """β as the program takes it: ``(S,)`` float32 from a scalar (repeated) or an ``(S,)`` schedule.

@@ -1,12 +1,13 @@
 """The steering sweep, written once over the scene contract: every policy x method on a scene's
 trials, scored by the scene's metrics, beside the paper's numbers, with a β sweep.
 
-Each role's policy (``scene.policies``) x method (``scene.methods``) samples a batch of 32 per
-trial with 10 DDIM steps, GD and SS at the scene's β (``scene.guide_ratio``); a method name may
-be one of the scene's variants (``scene.variants``: a base method with its own β or β schedule,
-:class:`itps_jax.scenes.Variant`), which runs its base method's compiled program. All trials of a
-method run in one compiled program (:class:`benchmarks.runner.Program`), split into ``--chunk``
-trials per call. Fractions of trials (``scene.proportion_metrics``) get 95% Wilson intervals and
+Each role's policy (``scene.policies``) x method (the benchmark table's ``methods``) samples a
+batch of 32 per trial of one of the scene's tasks (``--task``, default its first) with 10 DDIM
+steps, GD and SS at the task's β (``task.guide_ratio``); a method name may be one of the table's
+variants (:class:`Variant`: a base method with its own β or β schedule), which runs its base
+method's compiled program. All trials of a method run in one compiled program
+(:class:`benchmarks.runner.Program`), split into ``--chunk`` trials per call. Fractions of
+trials (``task.proportion_metrics``) get 95% Wilson intervals and
 the benchmark's ``paired_findings`` paired differences on the same trials.
 Each scene has a benchmark module (``python -m benchmarks.maze2d``, ``python -m
 benchmarks.block_stacking``) holding its :class:`Table`: what it reproduces of the paper.
@@ -23,6 +24,7 @@ import argparse
 import dataclasses
 import importlib
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Sequence
@@ -32,16 +34,16 @@ from tqdm import tqdm
 
 import itps_jax
 from itps_jax.policies.unet import IMPLS
-from itps_jax.steering import default_guide_ratio
+from itps_jax.steering import METHOD_TABLE, default_guide_ratio
 from benchmarks import plots
 from benchmarks.runner import (CI_COMPILER_OPTIONS, Program, default_chunk, device_info, load_policies,
                                tiny_policies, write_text)
 from benchmarks.stats import paired_difference, wilson_interval
-from itps_jax.scenes import load_scene
+from itps_jax.scenes import load_scene, task_of
 
 __all__ = [
-    "BETA_GRID", "QUICK", "Table", "table_of", "base_method", "resolve_method", "proportion_intervals", "collision_by_group",
-    "group_table", "paired_findings", "paired_table", "markdown_table", "run_mode", "build_parser", "main",
+    "BETA_GRID", "QUICK", "Table", "Variant", "table_of", "proportion_intervals", "collision_by_group",
+    "group_table", "paired_findings", "paired_table", "markdown_table", "run_mode", "run_size", "build_parser", "main",
 ]
 
 #: The full β sweep (plus the scene's default β); ``--quick`` runs ``table.quick["beta_grid"]``.
@@ -51,24 +53,109 @@ QUICK = {"trials": 20, "sweep_trials": 5, "beta_grid": (0.0, 150.0)}
 
 
 @dataclasses.dataclass(frozen=True)
+class Variant:
+    """A named steering setting a benchmark runs beside its plain methods: a base method and
+    its guide ratio β, optionally switched off for the last share of the visited denoising steps.
+
+    The paper's β_{i≤I} = 0 (§IV-B) with N = 100, I = 50 keeps β on for i = N..51 (the high-noise
+    first half) and off for i = 50..1; ``late_off_share = 0.5`` says the same for any N: the last
+    ``floor(0.5 · S)`` of the S visited steps have β = 0 (with 10 DDIM steps, the last 5).
+
+    Attributes:
+      method: the steering method it runs (one that reads β: ``"gd"``, ``"ss"``, ...).
+      guide_ratio: β while guidance is on.
+      late_off_share: share in [0, 1) of the visited steps, counted from the last, with β = 0.
+
+    Example:
+        >>> Variant("gd", 100.0, late_off_share=0.5).guide_ratios(4).tolist()
+        [100.0, 100.0, 0.0, 0.0]
+    """
+
+    method: str
+    guide_ratio: float
+    late_off_share: float = 0.0
+
+    def __post_init__(self):
+        guided = [m for m, row in METHOD_TABLE.items() if row.guide]
+        if self.method not in guided:
+            raise ValueError(f"a variant steers with a method that reads β ({guided}), got {self.method!r}")
+        if not math.isfinite(self.guide_ratio) or self.guide_ratio < 0:
+            raise ValueError(f"guide_ratio must be finite and >= 0, got {self.guide_ratio!r}")
+        if not 0.0 <= self.late_off_share < 1.0:
+            raise ValueError(f"late_off_share must lie in [0, 1), got {self.late_off_share!r}")
+
+    def n_off(self, n_visit: int) -> int:
+        """How many of ``n_visit`` visited steps, counted from the last, run with β = 0."""
+        return math.floor(self.late_off_share * n_visit)
+
+    def guide_ratios(self, n_visit: int) -> np.ndarray:
+        """The per-visited-step β ``(n_visit,)`` float32, in the order the sampler visits them
+        (highest noise first), as ``itps_jax.steer``'s ``guide_ratio`` takes it."""
+        if n_visit < 1:
+            raise ValueError(f"need at least one visited step, got {n_visit}")
+        g = np.full(n_visit, self.guide_ratio, np.float32)
+        g[n_visit - self.n_off(n_visit):] = 0.0
+        return g
+
+    def describe(self, n_visit: int) -> str:
+        """One phrase for a table caption, e.g. ``"GD β=100 for the first 5 of 10 steps then 0"``."""
+        off = self.n_off(n_visit)
+        head = f"{self.method.upper()} β={self.guide_ratio:g}"
+        return f"{head} for the first {n_visit - off} of {n_visit} steps then 0" if off else head
+
+
+@dataclasses.dataclass(frozen=True)
 class Table:
     """What a scene's benchmark reproduces of the paper, kept out of the scene (as MuJoCo
     Playground keeps training settings out of an environment).
 
     Attributes:
+      methods: ``{role: method names}`` the benchmark runs for each policy role: names of
+        ``itps_jax.METHOD_TABLE`` (the paper's six, ``gd_clip``, ...) or of ``variants``; the table's columns.
       paper: the paper's reported numbers, ``{role: {method: {metric: value}}}``.
       metric_rows: ``((key, label), ...)`` the results table shows, in order.
       units: one phrase for the table caption.
       paired_findings: ``((method, baseline, metric), ...)``: the paper's findings compared on
-        the same trials; ``metric`` is ``"collision"`` or a key of the scene's ``proportion_metrics``.
+        the same trials; ``metric`` is ``"collision"`` or a key of the task's ``proportion_metrics``.
+      variants: ``{name: Variant}``, the named settings beside the plain methods; may be empty.
       quick: ``{"trials": int, "sweep_trials": int, "beta_grid": (β, ...)}``, what ``--quick`` runs.
+
+    Raises:
+      ValueError: for a method name that is neither a steering method nor one of ``variants``,
+        or a variant that shadows a steering method.
     """
 
+    methods: Mapping[str, Sequence[str]]
     paper: Mapping[str, Mapping[str, Mapping[str, float]]]
     metric_rows: Sequence[tuple[str, str]]
     units: str
     paired_findings: Sequence[tuple[str, str, str]] = ()
+    variants: Mapping[str, Variant] = dataclasses.field(default_factory=dict)
     quick: Mapping[str, Any] = dataclasses.field(default_factory=lambda: dict(QUICK))
+
+    def __post_init__(self):
+        unknown = sorted({m for ms in self.methods.values() for m in ms} - set(METHOD_TABLE) - set(self.variants))
+        clash = sorted(set(self.variants) & set(METHOD_TABLE))
+        if unknown:
+            raise ValueError(f"method names {unknown} are neither steering methods nor variants")
+        if clash:
+            raise ValueError(f"variants {clash} shadow steering methods")
+
+    def base_method(self, name: str) -> str:
+        """The steering method that method name ``name`` runs (a variant's base method)."""
+        variant = self.variants.get(name)
+        return name if variant is None else variant.method
+
+    def resolve(self, name: str, n_visit: int, guide_ratio: Mapping[str, float]) -> tuple[str, object]:
+        """``(base method, β)`` that method name ``name`` runs with ``n_visit`` visited steps.
+
+        A variant gives its base method and its per-visited-step β (``(n_visit,)``); a plain
+        method runs at the task's β (``guide_ratio``, 0 for the methods that do not read it).
+        """
+        variant = self.variants.get(name)
+        if variant is not None:
+            return variant.method, variant.guide_ratios(n_visit)
+        return name, default_guide_ratio(name, guide_ratio)
 
 
 def table_of(scene_name: str) -> Table:
@@ -86,24 +173,6 @@ def table_of(scene_name: str) -> Table:
         raise ValueError(f"scene {scene_name!r} has no benchmark table: benchmarks/{scene_name}.py must define "
                          "TABLE = benchmarks.sweep.Table(...)")
     return table
-
-
-def base_method(scene, name: str) -> str:
-    """The steering method that method name ``name`` of ``scene`` runs (a variant's base method)."""
-    variant = scene.variants.get(name)
-    return name if variant is None else variant.method
-
-
-def resolve_method(scene, name: str, n_visit: int) -> tuple[str, object]:
-    """``(base method, β)`` that method name ``name`` of ``scene`` runs with ``n_visit`` visited steps.
-
-    A variant gives its base method and its per-visited-step β (``(n_visit,)``); a plain method
-    runs at the scene's β (``scene.guide_ratio``, 0 for the methods that do not read it).
-    """
-    variant = scene.variants.get(name)
-    if variant is not None:
-        return variant.method, variant.guide_ratios(n_visit)
-    return name, default_guide_ratio(name, scene.guide_ratio)
 
 
 def proportion_intervals(per_trial: dict, proportion_metrics: dict) -> dict:
@@ -172,13 +241,13 @@ def paired_table(paired: dict, labels: Optional[dict] = None) -> str:
     return "\n".join(blocks)
 
 
-def markdown_table(scene, table: Table, results: dict, caption: str = "") -> str:
+def markdown_table(table: Table, results: dict, caption: str = "") -> str:
     """Rows: each role x metric of ``table.metric_rows``; columns: methods (variants included);
     cells ``ours (paper)``, or ``ours [95% interval] (paper)`` where the result holds a ``ci95``."""
-    methods = list(dict.fromkeys(m for ms in scene.methods.values() for m in ms))
+    methods = list(dict.fromkeys(m for ms in table.methods.values() for m in ms))
     lines = ["| Policy | Metric | " + " | ".join(m.upper() for m in methods) + " |",
              "|---|---|" + "---|" * len(methods)]
-    for role in scene.methods:
+    for role in table.methods:
         if role not in results:
             continue
         for key, label in table.metric_rows:
@@ -205,6 +274,14 @@ def run_mode(args: argparse.Namespace, platform: str, quick_trials: int = 20) ->
     return False, f"the default on a {platform.upper()}; --quick runs {quick_trials} trials"
 
 
+def run_size(args: argparse.Namespace, quick: bool, table: Table, n_available: int) -> tuple[int, int]:
+    """``(trials, β-sweep trials)`` a run takes of ``n_available``: ``--n-trials`` and
+    ``--sweep-trials`` as given; else a ``--trials`` file someone names runs whole, and ``--quick``
+    takes the table's quick sizes of the shipped trials."""
+    n = min(args.n_trials or (table.quick["trials"] if quick and args.trials is None else n_available), n_available)
+    return n, min(args.sweep_trials or (table.quick["sweep_trials"] if quick else n), n)
+
+
 def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None,
                  quick: Optional[Mapping[str, Any]] = None) -> argparse.ArgumentParser:
     """The sweep's options for ``scene``; ``out`` is ``--out``'s default (``results/<scene>_sweep``),
@@ -220,8 +297,11 @@ def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None,
     ap.add_argument("--out", type=Path, default=Path(out or f"results/{scene.name}_sweep"))
     for role, name in scene.policies.items():
         ap.add_argument(f"--{role}", default=name, help="shipped name or pretrained_model folder ('none' skips)")
-    ap.add_argument("--trials", type=Path, default=None, help="trial file (default: the scene's shipped trials)")
-    ap.add_argument("--n-trials", type=int, default=None, help=f"first N trials (default: all; quick: {q['trials']})")
+    ap.add_argument("--task", choices=list(scene.tasks), default=next(iter(scene.tasks)),
+                    help="the scene's task whose trials run (default: %(default)s)")
+    ap.add_argument("--trials", type=Path, default=None, help="trial file (default: the task's shipped trials)")
+    ap.add_argument("--n-trials", type=int, default=None, help=f"first N trials (default: all; quick: {q['trials']} of the task's shipped "
+                         "trials, every trial of a --trials file)")
     ap.add_argument("--sweep-trials", type=int, default=None,
                     help=f"trials in the β sweep (default: all; quick: {q['sweep_trials']})")
     ap.add_argument("--batch", type=int, default=32)
@@ -266,10 +346,10 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
                 else load_policies({role: getattr(args, role) for role in scene.policies}))
     if "dp" in policies:
         policies["dp"] = dataclasses.replace(policies["dp"], compute_dtype=args.dtype, unet_impl=args.unet_impl)
-    trials = scene.load_trials(args.trials)
-    n = args.n_trials or (table.quick["trials"] if quick else len(trials))
+    task = task_of(scene, args.task)
+    trials = task.load_trials(args.trials)
+    n, n_sweep = run_size(args, quick, table, len(trials))
     trials = trials[:n]
-    n_sweep = min(args.sweep_trials or (table.quick["sweep_trials"] if quick else n), n)
     chunk = default_chunk(args.chunk, info["platform"])
     print(f"{'quick' if quick else 'full'} run: {why}.\ndevice: {info['device']} ({info['platform']}) "
           f"x {info['n_devices']} (trials sharded); {len(trials)} trials x batch {args.batch}")
@@ -277,23 +357,23 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     results, per, samples, timing, programs, betas = {}, {}, {}, {}, {}, {}
     for role, policy in policies.items():
         results[role], per[role], samples[role], timing[role], betas[role] = {}, {}, {}, {}, {}
-        for m in scene.methods[role]:
-            base = base_method(scene, m)
+        for m in table.methods[role]:
+            base = table.base_method(m)
             if (role, base) not in programs:  # a variant reuses its base method's executable
-                programs[role, base] = Program(scene, policy, base, trials, args.batch, args.steps, args.seed, chunk,
+                programs[role, base] = Program(task, policy, base, trials, args.batch, args.steps, args.seed, chunk,
                                                compiler_options=CI_COMPILER_OPTIONS if args.tiny else None)
             prog = programs[role, base]
-            _, beta = resolve_method(scene, m, prog.n_visit)
+            _, beta = table.resolve(m, prog.n_visit, task.guide_ratio)
             betas[role][m] = np.asarray(beta).tolist()
             t0 = time.perf_counter()
             prog.compiled(min(prog.chunk, n))
             t1 = time.perf_counter()
             out = prog(beta, desc=f"{role}/{m}")
             t2 = time.perf_counter()
-            summary, per[role][m] = scene.evaluate(base, out, trials, args.seed)
+            summary, per[role][m] = task.evaluate(base, out, trials, args.seed)
             summary["non_finite"] = float(1.0 - np.mean(np.isfinite(out["actions"]).all(axis=(-2, -1))))
-            if scene.proportion_metrics:
-                summary["ci95"] = proportion_intervals(per[role][m], scene.proportion_metrics)
+            if task.proportion_metrics:
+                summary["ci95"] = proportion_intervals(per[role][m], task.proportion_metrics)
             results[role][m] = summary
             timing[role][m] = {"compile_s": round(t1 - t0, 3), "run_s": round(t2 - t1, 3)}
             samples[role][m] = out["policy_actions"] if base == "op" else out["actions"]
@@ -301,45 +381,45 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     sweep, sweep_timing = {}, {}
     if "dp" in policies and not args.no_sweep:
         grid = sorted(set(table.quick["beta_grid"] if quick else BETA_GRID))
-        for m in (x for x in ("gd", "ss") if x in scene.methods["dp"]):
+        for m in (x for x in ("gd", "ss") if x in table.methods["dp"]):
             rows, t0 = [], time.perf_counter()
-            default = scene.guide_ratio[m]
+            default = task.guide_ratio[m]
             for beta in tqdm(sorted(set(grid) | {default}), desc=f"dp/{m} β sweep ({n_sweep} trials)", unit="β"):
                 if beta == default:  # the main run's trials already hold this point
                     sub = {k: v[:n_sweep] for k, v in per["dp"][m].items()}
-                    summary = scene.summarize(sub)
+                    summary = task.summarize(sub)
                 else:
                     out = programs["dp", m](beta, n=n_sweep)
-                    summary, _ = scene.evaluate(m, out, trials[:n_sweep], args.seed)
+                    summary, _ = task.evaluate(m, out, trials[:n_sweep], args.seed)
                 rows.append({"beta": beta, **{k: v for k, v in summary.items() if not isinstance(v, dict)}})
             sweep[m], sweep_timing[m] = rows, round(time.perf_counter() - t0, 3)
 
-    run_methods = {m for ms in (scene.methods[r] for r in policies) for m in ms}
+    run_methods = {m for ms in (table.methods[r] for r in policies) for m in ms}
     steering = [f"{m.upper()} β={b:g}" + (f" M={itps_jax.DEFAULTS['ss_mcmc_steps']}" if m == "ss" else "")
-                for m, b in scene.guide_ratio.items() if m in run_methods]
+                for m, b in task.guide_ratio.items() if m in run_methods]
     steering += [f"{name.upper()} = {v.describe(programs['dp', v.method].n_visit)}"
-                 for name, v in scene.variants.items() if name in run_methods and ("dp", v.method) in programs]
-    cells = "ours [95% Wilson interval over trials] (paper)" if scene.proportion_metrics else "ours (paper)"
+                 for name, v in table.variants.items() if name in run_methods and ("dp", v.method) in programs]
+    cells = "ours [95% Wilson interval over trials] (paper)" if task.proportion_metrics else "ours (paper)"
     caption = (f"{scene.name} steering: {cells}. {len(trials)} trials x {args.batch} samples, "
                f"{args.steps} DDIM steps, {', '.join(steering)}; "
                f"{table.units}; DP U-Net {args.unet_impl}/{args.dtype}; device {info['device']}.")
-    groups = scene.trial_groups(trials)
+    groups = task.trial_groups(trials)
     by_group = collision_by_group(per, groups)
-    paired = paired_findings(per, table.paired_findings, scene.proportion_metrics)
-    markdown = markdown_table(scene, table, results, caption) + "\n" + group_table(by_group, groups)
+    paired = paired_findings(per, table.paired_findings, task.proportion_metrics)
+    markdown = markdown_table(table, results, caption) + "\n" + group_table(by_group, groups)
     if paired:
         markdown += "\n" + paired_table(paired, dict(table.metric_rows))
     plots.plot_tradeoff(results, table.paper, table.metric_rows, table.units, args.out / "tradeoff.png")
-    plots.plot_qualitative(scene, samples, trials, per, args.out / "qualitative.png")
+    plots.plot_qualitative(scene, task, samples, trials, per, args.out / "qualitative.png")
     if sweep:
         plots.plot_beta_sweep(sweep, table.metric_rows, table.units, args.out / "beta_sweep.png")
     wall = time.perf_counter() - t_start
     report = {
         **info,
         "scene": scene.name,
-        "settings": {"trials": str(args.trials or scene.default_trials), "n_trials": len(trials),
-                     "batch_size": args.batch, "num_inference_steps": args.steps, "beta": dict(scene.guide_ratio),
-                     "variants": {k: dataclasses.asdict(v) for k, v in scene.variants.items()},
+        "settings": {"task": task.name, "trials": str(args.trials or task.default_trials), "n_trials": len(trials),
+                     "batch_size": args.batch, "num_inference_steps": args.steps, "beta": dict(task.guide_ratio),
+                     "variants": {k: dataclasses.asdict(v) for k, v in table.variants.items()},
                      "guide_ratios": betas,
                      "ss_mcmc_steps": itps_jax.DEFAULTS["ss_mcmc_steps"], "op_steps": itps_jax.DEFAULTS["op_steps"],
                      "seed": args.seed, "chunk": min(chunk or len(trials), len(trials)), "quick": quick,
@@ -358,8 +438,8 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
         "per_trial_collision": {p: {m: [round(float(x), 6) for x in r["collision"]] for m, r in d.items()}
                                 for p, d in per.items()},
     }
-    if len(scene.methods) == 1 and next(iter(scene.methods)) in results:
-        report["methods"] = results[next(iter(scene.methods))]
+    if len(table.methods) == 1 and next(iter(table.methods)) in results:
+        report["methods"] = results[next(iter(table.methods))]
     if extra_run is not None:
         entries, extra = extra_run(args, report, policies, quick)
         report.update(entries)

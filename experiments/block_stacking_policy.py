@@ -201,7 +201,7 @@ def main(argv=None) -> dict:
     t_start = time.perf_counter()
     policy = tiny_policies(SCENE, args.seed)["dp"] if args.tiny else load_policies({"dp": args.dp})["dp"]
     trials = synthesize_trials(args.n_states, args.seed + STATE_SEED_OFFSET)
-    prog = Program(SCENE, policy, "rs", trials, args.batch, args.steps, args.seed,
+    prog = Program(SCENE.tasks["pick"], policy, "rs", trials, args.batch, args.steps, args.seed,
                    compiler_options=CI_COMPILER_OPTIONS if args.tiny else None)
     samples = prog()["actions"]                                                # (N, B, T, 4)
     t_sample = time.perf_counter()
@@ -212,7 +212,7 @@ def main(argv=None) -> dict:
     n, b = target.shape
     states = np.stack([t.qpos for t in trials]).astype(np.float32)
     rep_states = np.repeat(states, b, axis=0)
-    rec = SCENE.execute(samples.reshape(n * b, *samples.shape[2:]), rep_states)
+    rec = SCENE.world.execute(samples.reshape(n * b, *samples.shape[2:]), rep_states)
     success = metrics.pick_success(rep_states, rec["qpos"][:, -1], rec["held"][:, -1],
                                    target.reshape(-1)).reshape(n, b)
     picked = (rec["held"][:, -1] >= 0).reshape(n, b)

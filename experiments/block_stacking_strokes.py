@@ -21,7 +21,7 @@ steered with their stroke replaced by one of four kinds, from a hand's to the de
 
 Every method (names of the scene, variants included, at the scene's β) runs on every kind, as
 the steering benchmark runs it (:class:`benchmarks.runner.Program`, the sample closest to the
-stroke executed in C MuJoCo: :meth:`envs.block_stacking.stacking.BlockStacking.evaluate`). Beside
+stroke executed in C MuJoCo: :meth:`envs.block_stacking.tasks.StackingTask.evaluate`). Beside
 TA, CS and AS with 95% Wilson intervals it reports what the batch does: Min L2 (m), the share of
 the batch's samples that go for the intended cube, the share of trials with at least one such
 sample, and where the executed sample goes when it misses (another cube, or none); and each
@@ -52,7 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks import sweep
+from benchmarks.block_stacking import TABLE
 from benchmarks.runner import CI_COMPILER_OPTIONS, Program, device_info, load_policies, tiny_policies, write_text
 from benchmarks.stats import paired_difference, wilson_interval
 from envs.block_stacking.stacking import SCENE
@@ -98,7 +98,7 @@ def restroke(trials, kind: str, seed: int = 0) -> list[Trial]:
 
 
 def batch_measures(per: dict, intended: np.ndarray) -> dict:
-    """What the batch did, from :meth:`~envs.block_stacking.stacking.BlockStacking.evaluate`'s per-trial arrays.
+    """What the batch did, from :meth:`~envs.block_stacking.tasks.StackingTask.evaluate`'s per-trial arrays.
 
     Args:
         per: with ``target`` ``(N, B)`` (the cube each sample goes for, -1 none) and ``chosen`` ``(N,)``.
@@ -152,7 +152,8 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m experiments.block_stacking_strokes", description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=Path("results/block_stacking_strokes"))
     ap.add_argument("--dp", default=SCENE.policies["dp"], help="shipped name or pretrained_model folder")
-    ap.add_argument("--trials", type=Path, default=None, help="trial file (default: the shipped trials)")
+    ap.add_argument("--task", choices=list(SCENE.tasks), default="pick", help="whose trials (default: %(default)s)")
+    ap.add_argument("--trials", type=Path, default=None, help="trial file (default: the task's shipped trials)")
     ap.add_argument("--n-trials", type=int, default=None, help="first N trials (default: all)")
     ap.add_argument("--methods", default="pr,gd,ss", help="comma-separated method names of the scene")
     ap.add_argument("--strokes", default=",".join(STROKES), help="comma-separated stroke kinds")
@@ -166,7 +167,7 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     methods = [m for m in args.methods.split(",") if m]
     kinds = [k for k in args.strokes.split(",") if k]
-    known = SCENE.methods["dp"]
+    known = TABLE.methods["dp"]
     bad = [m for m in methods if m not in known] + [k for k in kinds if k not in STROKES]
     if bad or not methods or not kinds:
         ap.error(f"unknown or missing names {bad}: methods from {list(known)}, strokes from {list(STROKES)}")
@@ -174,7 +175,8 @@ def main(argv=None) -> dict:
     t_start = time.perf_counter()
     policy = tiny_policies(SCENE, args.seed)["dp"] if args.tiny else load_policies({"dp": args.dp})["dp"]
     variants = ([("", policy)] if args.clip != "off" else []) + ([("/noclip", without_clip(policy))] if args.clip != "on" else [])
-    trials = SCENE.load_trials(args.trials)[:args.n_trials]
+    task = SCENE.tasks[args.task]
+    trials = task.load_trials(args.trials)[:args.n_trials]
     intended = np.array([t.intended_block for t in trials])
     options = CI_COMPILER_OPTIONS if args.tiny else None
     results, betas, programs = {}, {}, {}
@@ -185,14 +187,14 @@ def main(argv=None) -> dict:
         per_by_m = {}
         for suffix, pol in variants:
             for m in methods:
-                base, name = sweep.base_method(SCENE, m), m + suffix
+                base, name = TABLE.base_method(m), m + suffix
                 if (base, suffix) not in programs:
-                    programs[base, suffix] = Program(SCENE, pol, base, stroked, args.batch, args.steps, args.seed,
+                    programs[base, suffix] = Program(task, pol, base, stroked, args.batch, args.steps, args.seed,
                                                      chunk=args.chunk, compiler_options=options)
                 prog = programs[base, suffix]
-                _, beta = sweep.resolve_method(SCENE, m, prog.n_visit)
+                _, beta = TABLE.resolve(m, prog.n_visit, task.guide_ratio)
                 betas[m] = beta if np.isscalar(beta) else [float(b) for b in np.ravel(beta)]
-                summary, per = SCENE.evaluate(base, prog(beta), stroked)
+                summary, per = task.evaluate(base, prog(beta), stroked)
                 per_by_m[name] = per
                 results.setdefault(kind, {})[name] = {
                     "ta": _rate(per["aligned"]), "cs": _rate(per["success"]), "as": _rate(per["as"]),

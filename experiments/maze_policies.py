@@ -66,7 +66,7 @@ def end_cells(actions: np.ndarray, grid: np.ndarray = MAZE2D_LARGE) -> np.ndarra
 def _rs(policy, starts: np.ndarray, batch: int, seed: int, compiler_options=None) -> np.ndarray:
     # RS ignores the interaction; a one-point sketch at the start fills the fixed-shape slot.
     trials = [Trial(start=s, sketch=s[None]) for s in starts]
-    return Program(MAZE, policy, "rs", trials, batch, seed=seed, compiler_options=compiler_options)()["actions"]
+    return Program(MAZE.tasks["sketch"], policy, "rs", trials, batch, seed=seed, compiler_options=compiler_options)()["actions"]
 
 
 def plot_samples(samples: dict, starts: np.ndarray, path: Path, n_show: int = 6) -> None:

@@ -109,12 +109,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=Path("results/profile"))
     args = ap.parse_args(argv)
 
-    trials = MAZE.load_trials()
+    trials = MAZE.tasks["sketch"].load_trials()
     if not 1 <= args.trials <= len(trials):
         ap.error(f"--trials must be in 1..{len(trials)} (the shipped trials), got {args.trials}")
     policy = paper_dp() if args.policy == "paper_dp" else itps_jax.load_pretrained(args.policy)
     policy = dataclasses.replace(policy, compute_dtype=args.dtype, unet_impl=args.impl)
-    prog = Program(MAZE, policy, args.method, trials[:args.trials], batch_size=32)
+    prog = Program(MAZE.tasks["sketch"], policy, args.method, trials[:args.trials], batch_size=32)
     fn = prog.compiled(args.trials)
     fn_args = prog.args(np.arange(args.trials), default_guide_ratio(args.method))
     hlo = hlo_op_counts(fn.as_text())

@@ -144,8 +144,8 @@ def test_random_init_runs_under_jit():
     # parameter or dropout mask) would dominate this file's runtime.
     model = ACTModel(
         state_dim=3, env_state_dim=2, action_dim=4, chunk_size=5, dim_model=16, n_heads=2,
-        dim_feedforward=24, n_encoder_layers=1, n_decoder_layers=1, n_vae_encoder_layers=1,
-        latent_dim=6, pre_norm=True,
+        dim_feedforward=24, feedforward_activation="relu", n_encoder_layers=1, n_decoder_layers=1,
+        n_vae_encoder_layers=1, latent_dim=6, use_vae=True, pre_norm=True, dropout=0.0,
     )  # fmt: skip
     b = 2
     rng = np.random.default_rng(0)

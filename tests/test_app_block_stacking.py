@@ -35,7 +35,7 @@ def tiny_policy(seed: int = 0):
     rng = np.random.default_rng(seed)
     # Random weights without running the initialisers (which compile op by op on a CPU).
     params = jax.tree.map(lambda s: jnp.asarray(rng.normal(0.0, 0.3, s.shape), s.dtype), shapes)
-    lo, hi = SCENE.bounds
+    lo, hi = SCENE.world.bounds
     cubes_lo = np.concatenate([np.tile([-0.2, -0.2, 0.0], 4), -np.ones(16)])
     cubes_hi = np.concatenate([np.tile([0.2, 0.2, 0.2], 4), np.ones(16)])
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
@@ -126,7 +126,7 @@ def test_a_sketch_steers_the_batch_toward_it(client, scene):
         np.testing.assert_allclose(r["cost"], metrics.sample_l2(a, lifted), atol=1e-3)
         assert r["mean_cost"] < out["unconditional"]["mean_cost"], method
     best = a[r["best"]]
-    hits = np.asarray(jax.jit(lambda p: SCENE.collision(SCENE.mjx_model(), jnp.asarray(LAYOUT.qpos), p)[0])(
+    hits = np.asarray(jax.jit(lambda p: SCENE.world.collision(SCENE.world.mjx_model(), jnp.asarray(LAYOUT.qpos), p)[0])(
         jnp.asarray(best, jnp.float32)))
     assert r["collision_steps"][r["best"]] == np.flatnonzero(hits).tolist()
 
@@ -176,7 +176,7 @@ def test_play_executes_the_plan_and_reports_the_pick(client):
     assert out["success"] is True and not out["collided"]
     assert cubes[-1, 3, 2] > cube[2] + 0.08 and np.linalg.norm(cubes[-1, :3] - t.block_pos[:3]) < 0.01
     # The benchmark's executor gives the same path.
-    rec = SCENE.execute(plan[None], t.qpos[None].astype(np.float64))
+    rec = SCENE.world.execute(plan[None], t.qpos[None].astype(np.float64))
     np.testing.assert_allclose(path, rec["qpos"][0, 1:, 0:3], atol=1e-4)
     # Closing beside the cube picks nothing.
     beside = plan.copy()
@@ -228,14 +228,14 @@ def test_recorded_strokes_are_saved_as_benchmark_trials_and_read_back_in_their_l
 
 def test_guided_methods_run_at_the_scenes_beta_when_the_request_leaves_it_out(client):
     """One β rule: the page's GD and SS without a β run at the scene's (the benchmark's) β."""
-    from envs.block_stacking.stacking import SCENE
+    PICK = SCENE.tasks["pick"]
     from itps_jax.steering import guide_schedule
 
     for m in ("gd", "ss"):
         out = client.post("/api/steer", json=steer_body(method=m)).json()
-        assert out["methods"][m]["guide_ratio"] == SCENE.guide_ratio[m] == guide_schedule(
-            m, None, 10, SCENE.guide_ratio)[0], m
-    assert SCENE.guide_ratio["gd"] == 25.0            # the paper's block-stacking GD (§IV-B)
+        assert out["methods"][m]["guide_ratio"] == PICK.guide_ratio[m] == guide_schedule(
+            m, None, 10, PICK.guide_ratio)[0], m
+    assert PICK.guide_ratio["gd"] == 25.0            # the paper's block-stacking GD (§IV-B)
     given = client.post("/api/steer", json=steer_body(method="gd", guide_ratio=7.0)).json()
     assert given["methods"]["gd"]["guide_ratio"] == 7.0
 

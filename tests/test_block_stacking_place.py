@@ -90,14 +90,14 @@ def test_a_scripted_place_succeeds_in_the_physics_and_3cm_off_fails(scripted):
     for shift, want in ((0.0, True), (0.03, False)):
         plans = acts.copy()
         plans[:, :, 0] += shift
-        rec = SCENE.execute(plans, qpos)
+        rec = SCENE.world.execute(plans, qpos, np.ones(len(qpos)))
         ok = metrics.place_success(qpos, rec["qpos"][:, -1], rec["held"][:, -1], held, np.where(stack, dst, -1))
         assert ok[stack].tolist() == [want] * int(stack.sum()), shift
         if shift == 0.0:      # the planner's places on the table succeed too
             assert (~stack).any() and ok[~stack].all()
     # the held cube travels with the gripper in the collision check: the planner's place is clean
-    assert not SCENE.collided(acts[:, None], qpos, held).any()
-    assert SCENE.collided(acts[:, None], qpos).any()       # left behind, it would be in the gripper's way
+    assert not SCENE.world.collided(acts[:, None], qpos, held).any()
+    assert SCENE.world.collided(acts[:, None], qpos).any()       # left behind, it would be in the gripper's way
 
 
 def test_the_scene_scores_place_trials_by_the_release(scripted):
@@ -106,12 +106,13 @@ def test_the_scene_scores_place_trials_by_the_release(scripted):
     trials = [_trial(qpos[i], dst[i]) for i in stack]
     wrong = [_trial(qpos[i], next(k for k in range(4) if k not in (dst[i], held[i]))) for i in stack]
     outputs = {"actions": np.repeat(acts[stack][:, None], 3, axis=1)}
-    summary, per = SCENE.evaluate("pr", outputs, trials)
+    place = SCENE.tasks["place"]
+    summary, per = place.evaluate("pr", outputs, trials)
     assert summary["ta"] == 1.0 and summary["cs"] == 1.0 and summary["collision"] == 0.0
-    summary, _ = SCENE.evaluate("pr", outputs, wrong)
+    summary, _ = place.evaluate("pr", outputs, wrong)
     assert summary["ta"] == 0.0 and summary["cs"] == 1.0        # a clean place, on the wrong cube
-    with pytest.raises(ValueError, match="either pick trials or place trials"):
-        SCENE.evaluate("pr", {"actions": np.repeat(acts[:2, None], 3, axis=1)}, [trials[0], load_trials()[0]])
+    with pytest.raises(ValueError, match="are not place trials"):
+        place.evaluate("pr", {"actions": np.repeat(acts[:2, None], 3, axis=1)}, [trials[0], load_trials()[0]])
 
 
 def test_synthetic_place_trials_ask_for_a_clear_cube_and_round_trip(tmp_path):
@@ -137,8 +138,9 @@ def test_shipped_place_trials_are_place_trials():
 def test_tiny_sweep_on_place_trials(tmp_path):
     from benchmarks import sweep
 
-    report = sweep.main("block_stacking", ["--tiny", "--trials", str(PLACE_PATH), "--n-trials", "2", "--batch", "4",
+    report = sweep.main("block_stacking", ["--tiny", "--task", "place", "--n-trials", "2", "--batch", "4",
                                            "--steps", "2", "--no-sweep", "--out", str(tmp_path)])
+    assert report["settings"]["task"] == "place" and report["settings"]["trials"] == str(PLACE_PATH)
     for m in ("pr", "gd", "ss"):
         r = report["results"]["dp"][m]
         assert r["as"] + r["af"] + r["ms"] + r["mf"] == pytest.approx(1.0)

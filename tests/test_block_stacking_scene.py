@@ -13,7 +13,8 @@ from envs.block_stacking import metrics
 from envs.block_stacking.planner import minimum_jerk
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, load_trials, save_trials, sketch_cuts,
                                         synthesize_trials)
-from itps_jax.scenes import Scene, load_scene, scene_names
+from benchmarks.block_stacking import TABLE as BS_TABLE
+from itps_jax.scenes import Scene, Task, World, load_scene, scene_names
 
 
 @pytest.fixture(scope="module")
@@ -22,18 +23,35 @@ def scene():
 
 
 @pytest.fixture(scope="module")
-def trials(scene):
-    return scene.load_trials()
+def pick(scene):
+    return scene.tasks["pick"]
+
+
+@pytest.fixture(scope="module")
+def trials(pick):
+    return pick.load_trials()
 
 
 # --- contract and trials ---------------------------------------------------------------------
 
 def test_scene_satisfies_the_contract(scene):
-    assert "block_stacking" in scene_names() and isinstance(scene, Scene)
-    assert (scene.action_dim, scene.interaction_dim) == (4, 3)
+    assert "block_stacking" in scene_names() and isinstance(scene, Scene) and isinstance(scene.world, World)
+    assert list(scene.tasks) == ["pick", "place"] and all(isinstance(t, Task) for t in scene.tasks.values())
+    # Pick and place are two tasks of one world.
+    assert all(t.world is scene.world for t in scene.tasks.values())
+    assert (scene.world.action_dim, scene.tasks["pick"].interaction_dim) == (4, 3)
     assert scene.policies == {"dp": "block_stacking_dp"}
-    lo, hi = scene.bounds
+    lo, hi = scene.world.bounds
     assert lo.shape == hi.shape == (4,) and (lo < hi).all()
+
+
+def test_each_task_refuses_the_other_tasks_trials(scene):
+    pick, place = scene.tasks["pick"], scene.tasks["place"]
+    with pytest.raises(ValueError, match="are place trials, not pick trials.*--task place"):
+        pick.load_trials(place.default_trials)
+    with pytest.raises(ValueError, match="are pick trials, not place trials.*--task pick"):
+        place.load_trials(pick.default_trials)
+    assert all(t.placement is not None for t in place.load_trials())
 
 
 def test_shipped_trials_pick_a_clear_cube_with_a_3d_stroke(trials):
@@ -57,7 +75,7 @@ def test_trials_reproduce_from_the_seed_and_round_trip(tmp_path, trials):
     # The shipped trials' user watched the shipped DP's 32 unconditional samples (seed 0).
     import itps_jax
 
-    watch = load_scene("block_stacking").samples_fn(itps_jax.load_pretrained("block_stacking_dp"), 32, 0)
+    watch = load_scene("block_stacking").tasks["pick"].samples_fn(itps_jax.load_pretrained("block_stacking_dp"), 32, 0)
     again = synthesize_trials(5, seed=0, samples_fn=watch)
     for a, b in zip(again, trials[:5]):
         np.testing.assert_allclose(a.sketch, b.sketch, atol=1e-6)
@@ -199,6 +217,21 @@ def test_pick_success_needs_the_targeted_cube_held_and_the_rest_undisturbed():
     assert got.tolist() == [c[3] for c in cases]
 
 
+@pytest.mark.parametrize("degrees, kept", [(8.0, True), (12.0, False), (90.0, True)])
+def test_a_pick_reads_upright_by_the_one_rule_the_tower_and_place_checks_use(degrees, kept):
+    # success.upright: some face within 10 degrees of level. A cube left tilted 12 degrees is
+    # disturbed (the old 15-degree z-axis rule let it pass); one turned onto another face stands.
+    from envs.block_stacking.success import upright
+
+    lifted = BLOCKS.copy()
+    lifted[2, 2] += 0.08
+    quats = np.tile([1.0, 0, 0, 0], (4, 1))
+    half = np.deg2rad(degrees) / 2
+    quats[0] = [np.cos(half), np.sin(half), 0.0, 0.0]
+    got = metrics.pick_success(_qpos(BLOCKS)[None], _qpos(lifted, quats)[None], np.array([2]), np.array([2]))[0]
+    assert bool(got) == kept == bool(upright(quats[0]))
+
+
 def test_collision_rate_is_the_mean_share_of_colliding_samples():
     assert metrics.collision_rate(np.array([[True, False], [False, False]])) == 0.25
 
@@ -224,17 +257,17 @@ class _Pol28:
     config = _Cfg28()
 
 
-def test_observation_layout_matches_the_demonstrations(scene, trials):
+def test_observation_layout_matches_the_demonstrations(pick, trials):
     t = trials[0]
-    obs = scene.observation(t, _Pol())
+    obs = pick.observation(t, _Pol())
     assert obs["observation.state"].shape == (2, 4) and obs["observation.environment_state"].shape == (2, 12)
     np.testing.assert_allclose(obs["observation.state"][0, :3], t.gripper_pos)
     np.testing.assert_allclose(obs["observation.environment_state"][0], t.block_pos.reshape(-1))
     # A policy trained on centres and quaternions (the first shipped DP) gets both.
-    obs28 = scene.observation(t, _Pol28())["observation.environment_state"]
+    obs28 = pick.observation(t, _Pol28())["observation.environment_state"]
     np.testing.assert_allclose(obs28[0, :12], t.block_pos.reshape(-1))
     np.testing.assert_allclose(obs28[0, 12:], t.block_quat.reshape(-1))
-    z = scene.interaction(t, "gd", _Pol())
+    z = pick.interaction(t, "gd", _Pol())
     assert np.asarray(z.points).shape == t.sketch.shape and z.steps == metrics.SKETCH_STEPS
 
 
@@ -250,27 +283,27 @@ def test_policy_inputs_take_the_centres_or_the_whole_pose():
         policy_inputs(flat, 16)
 
 
-def test_op_observation_moves_the_gripper_and_keeps_the_trials_cubes(scene, trials):
+def test_op_observation_moves_the_gripper_and_keeps_the_trials_cubes(pick, trials):
     t = trials[1]
-    obs = scene.observation(t, _Pol())
+    obs = pick.observation(t, _Pol())
     states = jnp.asarray([[0.1, 0.1, 0.1, 0.0], [0.05, -0.02, 0.12, 0.0]])
-    for fn, args in ((scene.op_obs_fn(_Pol()), (states, obs)), (scene.op_obs_fn(_Pol(), trial=t), (states,))):
+    for fn, args in ((pick.op_obs_fn(_Pol()), (states, obs)), (pick.op_obs_fn(_Pol(), trial=t), (states,))):
         out = fn(*args)
         np.testing.assert_allclose(out["observation.state"][:, :3], np.tile([0.05, -0.02, 0.12], (2, 1)), atol=1e-6)
         np.testing.assert_allclose(out["observation.state"][:, 3], t.grip)
         np.testing.assert_allclose(out["observation.environment_state"], obs["observation.environment_state"], atol=1e-6)
     with pytest.raises(ValueError, match="needs the cubes"):
-        scene.op_obs_fn(_Pol())(states)
+        pick.op_obs_fn(_Pol())(states)
 
 
 @pytest.mark.parametrize("pol", [_Pol(), _Pol28()])
-def test_op_observation_carries_a_held_cube_with_the_gripper(scene, pol):
-    place = scene.load_trials(DEFAULT_PATH.parent / "place_trials.jsonl")[0]
+def test_op_observation_carries_a_held_cube_with_the_gripper(pick, pol):
+    place = load_scene("block_stacking").tasks["place"].load_trials()[0]
     assert place.held >= 0 and place.grip > 0.5
-    obs = scene.observation(place, pol)
+    obs = pick.observation(place, pol)
     to = np.array([0.08, -0.1, 0.2], np.float32)
     states = jnp.asarray([[0.0, 0.0, 0.3, 1.0], [*to, 1.0]])
-    for fn, args in ((scene.op_obs_fn(pol), (states, obs)), (scene.op_obs_fn(pol, trial=place), (states,))):
+    for fn, args in ((pick.op_obs_fn(pol), (states, obs)), (pick.op_obs_fn(pol, trial=place), (states,))):
         env = np.asarray(fn(*args)["observation.environment_state"])
         before = np.asarray(obs["observation.environment_state"][-1])
         centres, was = env[:, :12].reshape(2, 4, 3), before[:12].reshape(4, 3)
@@ -281,7 +314,7 @@ def test_op_observation_carries_a_held_cube_with_the_gripper(scene, pol):
     # The same state with the grip open holds nothing: every cube stays.
     opened = {k: np.array(v) for k, v in obs.items()}
     opened["observation.state"][:, 3] = 0.0
-    env = np.asarray(scene.op_obs_fn(pol)(states, opened)["observation.environment_state"])
+    env = np.asarray(pick.op_obs_fn(pol)(states, opened)["observation.environment_state"])
     np.testing.assert_allclose(env, np.broadcast_to(before, env.shape), atol=1e-6)
 
 
@@ -301,7 +334,7 @@ def _pick(t: Trial, k: int, offset=(0.0, 0.0)) -> np.ndarray:
                            _seg(c, c + [0, 0, 0.08], 8, 1)]).astype(np.float32)
 
 
-def test_evaluate_scores_physical_picks(scene, trials):
+def test_evaluate_scores_physical_picks(pick, trials):
     """Per trial, three samples: a clean pick of the intended cube, a clean pick of another clear
     cube, and a pick 2.5 cm off the intended cube's centre. Which one is executed is decided by
     the fake sketch each trial gets (it traces one of them exactly)."""
@@ -319,7 +352,7 @@ def test_evaluate_scores_physical_picks(scene, trials):
         if len(chosen_trials) == 6:
             break
     samples = np.stack(samples)
-    summary, per = scene.evaluate("gd", {"actions": samples, "policy_actions": samples}, chosen_trials)
+    summary, per = pick.evaluate("gd", {"actions": samples, "policy_actions": samples}, chosen_trials)
     assert per["chosen"].tolist() == expect
     want_aligned = [w == 0 for w in expect]          # the off-centre pick may target nothing
     assert per["aligned"][np.array(expect) != 2].tolist() == [a for a, w in zip(want_aligned, expect) if w != 2]
@@ -339,13 +372,13 @@ def test_collision_wraps_plan_collision_with_the_trials_state(scene, trials):
     plan = jnp.asarray(_pick(t, t.intended_block, (0.025, 0.0)))
     import jax
 
-    mx = scene.mjx_model()
-    check = jax.jit(lambda p, q: scene.collision(mx, q, p))
+    mx = scene.world.mjx_model()
+    check = jax.jit(lambda p, q: scene.world.collision(mx, q, p))
     per_step, hit = check(plan, jnp.asarray(t.qpos))
     assert per_step.shape == (32,) and bool(hit) and not per_step[:12].any()   # over the cube, then into it
     assert not bool(check(jnp.asarray(_pick(t, t.intended_block)), jnp.asarray(t.qpos))[1])
     with pytest.raises(ValueError, match="state"):
-        scene.collision(scene.mjx_model(), None, plan)
+        scene.world.collision(scene.world.mjx_model(), None, plan)
 
 
 def test_draw_puts_a_3d_scene_on_a_2d_axis(scene, trials, tmp_path):
@@ -389,7 +422,7 @@ def test_the_shipped_dp_loads_by_name_and_fits_the_scene(scene):
 
     policy = itps_jax.load_pretrained(scene.policies["dp"])
     cfg = policy.config
-    assert cfg.action_dim == scene.action_dim and dict(cfg.input_shapes)["observation.state"] == (4,)
+    assert cfg.action_dim == scene.world.action_dim and dict(cfg.input_shapes)["observation.state"] == (4,)
     assert policy.horizon == 32 and cfg.n_action_steps == 30
     # Its weights are float16 on disk and small: all shipped weights together stay under 20 MB.
     from pathlib import Path
@@ -401,7 +434,7 @@ def test_the_shipped_dp_loads_by_name_and_fits_the_scene(scene):
 def test_the_user_can_watch_a_policys_unconditional_samples(scene):
     from benchmarks.runner import tiny_policies
 
-    fn = scene.samples_fn(tiny_policies(scene)["dp"], batch_size=4, num_inference_steps=2)
+    fn = scene.tasks["pick"].samples_fn(tiny_policies(scene)["dp"], batch_size=4, num_inference_steps=2)
     out = synthesize_trials(2, seed=1, samples_fn=fn)
     assert [t.choice for t in out] == ["missed_by_samples"] * 2
     assert np.asarray(fn(out[0].qpos, 0.0)).shape == (4, 15, 4)
@@ -412,7 +445,7 @@ def test_tiny_sweep_runs_end_to_end(tmp_path):
 
     report = sweep.main("block_stacking", ["--tiny", "--n-trials", "2", "--batch", "4", "--steps", "2",
                                            "--no-sweep", "--out", str(tmp_path)])
-    assert list(report["results"]["dp"]) == list(load_scene("block_stacking").methods["dp"])  # variants too
+    assert list(report["results"]["dp"]) == list(BS_TABLE.methods["dp"])  # variants too
     for m in ("rs", "pr", "bi", "gd", "gd_late0", "gd_beta100", "ss"):
         r = report["results"]["dp"][m]
         assert r["as"] + r["af"] + r["ms"] + r["mf"] == pytest.approx(1.0)
@@ -429,12 +462,12 @@ def test_every_shipped_trial_is_pickable_and_off_centre_picks_fail(scene, trials
         plans = np.stack([_pick(t, t.intended_block, (offset, 0.0)) for t in trials])
         target = metrics.targeted_block(plans[:, None], blocks)[:, 0]
         assert (target == [t.intended_block for t in trials]).all()
-        rec = scene.execute(plans, states)
+        rec = scene.world.execute(plans, states)
         ok = metrics.pick_success(states, rec["qpos"][:, -1], rec["held"][:, -1], target)
         assert ok.tolist() == [want] * len(trials)
 
 
-def test_op_steers_from_the_corrected_gripper_with_the_trials_cubes(scene, trials):
+def test_op_steers_from_the_corrected_gripper_with_the_trials_cubes(pick, trials):
     import dataclasses
 
     import jax
@@ -442,14 +475,14 @@ def test_op_steers_from_the_corrected_gripper_with_the_trials_cubes(scene, trial
     import itps_jax
     from benchmarks.runner import tiny_policies
 
-    policy = tiny_policies(scene)["dp"]
+    policy = tiny_policies(load_scene("block_stacking"))["dp"]
     t = trials[2]
     moved = dataclasses.replace(t, qpos=t.qpos + np.concatenate([np.zeros(3), np.tile([0.05, 0, 0, 0, 0, 0, 0], 4)]))
     z = itps_jax.Sketch(t.sketch[:5])                  # a 5-state correction, then the policy's plan
 
     def op(trial):
-        out = itps_jax.steer(policy, z, method="op", obs=scene.observation(trial, policy), key=jax.random.key(0),
-                             batch_size=2, num_inference_steps=2, obs_fn=scene.op_obs_fn(policy))
+        out = itps_jax.steer(policy, z, method="op", obs=pick.observation(trial, policy), key=jax.random.key(0),
+                             batch_size=2, num_inference_steps=2, obs_fn=pick.op_obs_fn(policy))
         return np.asarray(out.actions)
 
     a, b = op(t), op(moved)

@@ -98,7 +98,7 @@ def test_linear_lift_and_cube_under():
 
 
 def test_restroke_replaces_the_stroke_and_rejudges_cuts():
-    trials = SCENE.load_trials()[:5]
+    trials = SCENE.tasks["pick"].load_trials()[:5]
     for kind in bss.STROKES:
         out = bss.restroke(trials, kind)
         assert [t.intended_block for t in out] == [t.intended_block for t in trials]
@@ -144,7 +144,7 @@ def test_cli_tiny_run_writes_a_report(tmp_path):
         assert "ta_minus_pr" in saved["results"][kind]["ss/noclip"]
         for k in ("ta", "cs", "as"):
             assert 0.0 <= ss[k]["rate"] <= 1.0
-    assert saved["settings"]["betas"]["ss"] == SCENE.guide_ratio["ss"]
+    assert saved["settings"]["betas"]["ss"] == SCENE.tasks["pick"].guide_ratio["ss"]
     assert "| reach | SS |" in (tmp_path / "strokes.md").read_text()
     with pytest.raises(SystemExit):
         bss.main(["--tiny", "--methods", "pr,xx", "--out", str(tmp_path)])

@@ -95,9 +95,9 @@ def test_cli_trains_and_exports_a_block_stacking_dp(trained):
 def test_exported_policy_steers_with_a_3d_sketch(trained):
     scene = load_scene("block_stacking")
     policy = itps_jax.load_pretrained(trained / "pretrained_model")
-    trial = scene.load_trials()[0]
+    trial = scene.tasks["pick"].load_trials()[0]
     out = itps_jax.steer(policy, itps_jax.Sketch(trial.sketch), method="gd",
-                         obs=scene.observation(trial, policy), key=jax.random.key(0), batch_size=4,
+                         obs=scene.tasks["pick"].observation(trial, policy), key=jax.random.key(0), batch_size=4,
                          num_inference_steps=3)
     actions = np.asarray(out.actions)
     assert actions.shape == (4, 8, 4) and np.isfinite(actions).all()
@@ -118,8 +118,8 @@ def test_folding_the_quaternion_inputs_keeps_the_policy_for_upright_cubes():
     fold_mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(fold_mod)
     scene = load_scene("block_stacking")
-    wide = types.SimpleNamespace(**{k: getattr(scene, k) for k in ("action_dim", "bounds", "policies")},
-                                 input_dims={"observation.state": 4, "observation.environment_state": 28})
+    wide = types.SimpleNamespace(world=scene.world, policies=scene.policies, tasks={"pick": types.SimpleNamespace(
+        input_dims={"observation.state": 4, "observation.environment_state": 28})})
     old = tiny_policies(wide, seed=3)["dp"]
     new = fold_mod.fold(old)
     assert dict(new.config.input_shapes)["observation.environment_state"] == (12,)

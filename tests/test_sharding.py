@@ -53,7 +53,7 @@ policy = itps_jax.load_pretrained(Path("tests/data/reference/dp_small"))
 trials = load_trials()[:5]
 outs = {}
 for name, d, chunk in (("multi", devs, 0), ("single", devs[:1], 0), ("single_chunk2", devs[:1], 2)):
-    prog = runner.Program(SCENE, policy, "gd", trials, batch_size=2, num_inference_steps=4, seed=0, chunk=chunk,
+    prog = runner.Program(SCENE.tasks["sketch"], policy, "gd", trials, batch_size=2, num_inference_steps=4, seed=0, chunk=chunk,
                           compiler_options=runner.CI_COMPILER_OPTIONS, devices=d)
     outs[name] = prog(default_guide_ratio("gd"))
     report[f"sweep_{name}_call_sizes"] = sorted(prog.executables)

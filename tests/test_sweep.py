@@ -12,8 +12,10 @@ import pytest
 import itps_jax
 from benchmarks import runner
 from benchmarks.stats import wilson_interval
-from benchmarks.sweep import paired_findings, proportion_intervals, resolve_method
-from itps_jax.scenes import Variant, load_scene
+from benchmarks.block_stacking import TABLE as BS_TABLE
+from benchmarks.maze2d import TABLE as MAZE_TABLE
+from benchmarks.sweep import Table, Variant, paired_findings, proportion_intervals
+from itps_jax.scenes import load_scene, task_of
 from itps_jax.steering import DEFAULT_GUIDE_RATIO
 
 
@@ -39,38 +41,54 @@ def test_variant_rejects_what_cannot_run(kwargs):
         Variant(**kwargs)
 
 
-def test_scenes_resolve_their_methods():
-    bs, maze = load_scene("block_stacking"), load_scene("maze2d")
-    assert bs.methods["dp"] == ("rs", "pr", "bi", "gd", "gd_late0", "gd_beta100", "ss")
-    assert resolve_method(bs, "gd", 10) == ("gd", 25.0)
-    assert resolve_method(bs, "ss", 10) == ("ss", 60.0)
-    assert resolve_method(bs, "rs", 10) == ("rs", 0.0)
-    base, beta = resolve_method(bs, "gd_late0", 10)
+def test_tables_resolve_their_methods_at_the_tasks_beta():
+    pick, sketch = task_of(load_scene("block_stacking")), task_of(load_scene("maze2d"))
+    assert BS_TABLE.methods["dp"] == ("rs", "pr", "bi", "gd", "gd_late0", "gd_beta100", "ss")
+    assert BS_TABLE.resolve("gd", 10, pick.guide_ratio) == ("gd", 25.0)
+    assert BS_TABLE.resolve("ss", 10, pick.guide_ratio) == ("ss", 60.0)
+    assert BS_TABLE.resolve("rs", 10, pick.guide_ratio) == ("rs", 0.0)
+    base, beta = BS_TABLE.resolve("gd_late0", 10, pick.guide_ratio)
     assert base == "gd" and beta.tolist() == [100.0] * 5 + [0.0] * 5
-    base, beta = resolve_method(bs, "gd_beta100", 10)
+    base, beta = BS_TABLE.resolve("gd_beta100", 10, pick.guide_ratio)
     assert base == "gd" and beta.tolist() == [100.0] * 10
-    assert "first 5 of 10 steps" in bs.variants["gd_late0"].describe(10)
+    assert BS_TABLE.base_method("gd_late0") == "gd" and BS_TABLE.base_method("pr") == "pr"
+    assert "first 5 of 10 steps" in BS_TABLE.variants["gd_late0"].describe(10)
     # The maze runs the library's defaults and no variants, as before variants existed.
-    assert dict(maze.guide_ratio) == dict(DEFAULT_GUIDE_RATIO) and maze.variants == {}
-    assert maze.proportion_metrics == {}
+    assert dict(sketch.guide_ratio) == dict(DEFAULT_GUIDE_RATIO) and MAZE_TABLE.variants == {}
+    assert sketch.proportion_metrics == {}
+    assert MAZE_TABLE.methods == {"act": ("rs", "pr", "op"), "dp": ("rs", "pr", "op", "bi", "gd", "ss")}
     # Every paper column of block stacking is a method it runs.
-    from benchmarks.block_stacking import TABLE
-
-    assert set(TABLE.paper["dp"]) <= set(bs.methods["dp"])
+    assert set(BS_TABLE.paper["dp"]) <= set(BS_TABLE.methods["dp"])
 
 
-def test_load_scene_refuses_an_unknown_method_name(monkeypatch):
-    scene = load_scene("block_stacking")
-    monkeypatch.setattr(type(scene), "methods", {"dp": ("rs", "gd_typo")})
+def test_a_table_refuses_an_unknown_method_name_and_a_shadowing_variant():
     with pytest.raises(ValueError, match="gd_typo"):
-        load_scene("block_stacking")
+        Table(methods={"dp": ("rs", "gd_typo")}, paper={}, metric_rows=(), units="")
+    with pytest.raises(ValueError, match="shadow"):
+        Table(methods={"dp": ("gd",)}, paper={}, metric_rows=(), units="", variants={"gd": Variant("gd", 1.0)})
+
+
+def test_a_named_trial_file_runs_whole_and_quick_trims_only_the_shipped_trials():
+    from argparse import Namespace
+
+    from benchmarks.sweep import run_size
+
+    q = dict(trials=20, sweep_trials=5, beta_grid=(0.0,))
+    table = Table(methods={"dp": ("rs",)}, paper={}, metric_rows=(), units="", quick=q)
+    ns = lambda **kw: Namespace(**{"n_trials": None, "sweep_trials": None, "trials": None, **kw})  # noqa: E731
+    assert run_size(ns(), True, table, 100) == (20, 5)                    # quick, shipped trials
+    assert run_size(ns(trials="mine.jsonl"), True, table, 60) == (60, 5)  # quick, a named file: all of it
+    assert run_size(ns(trials="mine.jsonl"), False, table, 60) == (60, 60)
+    assert run_size(ns(n_trials=8), True, table, 100) == (8, 5)
+    assert run_size(ns(n_trials=500), False, table, 100) == (100, 100)
+    assert run_size(ns(sweep_trials=3), False, table, 10) == (10, 3)
 
 
 # --- Program's β against steer ---------------------------------------------------------------
 
 @pytest.fixture(scope="module")
 def gd_program(dp_policy):
-    scene = load_scene("maze2d")
+    scene = task_of(load_scene("maze2d"))
     trials = scene.load_trials()[:2]
     prog = runner.Program(scene, dp_policy, "gd", trials, batch_size=2, num_inference_steps=4, seed=3,
                           compiler_options=runner.CI_COMPILER_OPTIONS)
@@ -104,7 +122,7 @@ def test_program_beta_schedule_changes_the_samples_and_checks_its_length(gd_prog
 
 
 def test_program_retargeted_to_other_trials_gives_a_new_programs_samples_without_compiling(dp_policy):
-    scene = load_scene("maze2d")
+    scene = task_of(load_scene("maze2d"))
     trials = scene.load_trials()
     make = lambda ts: runner.Program(scene, dp_policy, "gd", ts, batch_size=2, num_inference_steps=4, seed=3,  # noqa: E731
                                      compiler_options=runner.CI_COMPILER_OPTIONS)
@@ -151,12 +169,12 @@ def test_intervals_and_paired_findings_from_per_trial_indicators():
 def test_block_stacking_entry_runs_every_variant_with_intervals(tmp_path):
     from benchmarks import block_stacking
 
-    scene = load_scene("block_stacking")
+    scene = task_of(load_scene("block_stacking"))
     report = block_stacking.main(["--tiny", "--quick", "--n-trials", "2", "--sweep-trials", "1", "--batch", "4",
                                   "--steps", "2", "--towers", "1", "--out", str(tmp_path)])
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["device"] and saved["date"] and saved["methods"] == saved["results"]["dp"]
-    assert list(saved["methods"]) == list(scene.methods["dp"])
+    assert list(saved["methods"]) == list(BS_TABLE.methods["dp"]) and saved["settings"]["task"] == "pick"
     for m, r in saved["methods"].items():
         assert {"ta", "cs", "as", "af", "ms", "mf", "collision"} <= set(r)
         assert r["as"] + r["af"] + r["ms"] + r["mf"] == pytest.approx(1.0)
@@ -173,7 +191,7 @@ def test_block_stacking_entry_runs_every_variant_with_intervals(tmp_path):
     assert "GD_LATE0 = GD β=100 for the first 1 of 2 steps then 0" in table
     assert report["methods"].keys() == saved["methods"].keys()
     # The full-tower run: every method (a variant at its own β), one tower each, in the table.
-    assert list(saved["towers"]) == list(scene.methods["dp"])
+    assert list(saved["towers"]) == list(BS_TABLE.methods["dp"])
     for m, r in saved["towers"].items():
         lo, hi = r["ci95"]
         assert r["n"] == 1 and 0.0 <= lo <= r["tower"] <= hi <= 1.0

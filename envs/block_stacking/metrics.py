@@ -18,7 +18,8 @@ gripper above it); ``-1`` when none is.
 
 Success (:func:`pick_success`) is decided by physics: after the executed actions, the gripper
 holds (the grasp weld, :mod:`envs.tabletop.grasp`) the cube the sample went for, and every other
-cube is within ``DISTURB_TOL`` of where it started and upright.
+cube is within ``DISTURB_TOL`` of where it started and upright
+(:func:`envs.block_stacking.success.upright`, the one rule the tower and place checks use too).
 
 A **place trial** (the gripper starts holding a cube; the user sketches to where it should go,
 on top of another cube) reads the same way with the release in place of the grasp: a sample
@@ -43,7 +44,7 @@ import numpy as np
 
 from envs.block_stacking.planner import MOVE_SEGMENTS
 from envs.block_stacking.scene import CUBE_HALF
-from envs.block_stacking.success import on_table, on_top
+from envs.block_stacking.success import on_table, on_top, upright
 from itps_jax.objectives import mean_l2, sketch_targets
 
 __all__ = [
@@ -51,7 +52,6 @@ __all__ = [
     "OUTCOMES",
     "SKETCH_STEPS",
     "TARGET_RADIUS",
-    "UPRIGHT_COS",
     "aligned",
     "close_point",
     "closest_sample",
@@ -71,8 +71,6 @@ __all__ = [
 TARGET_RADIUS = 0.03
 #: Largest displacement (m) of a cube that was not picked for the pick to count as clean.
 DISTURB_TOL = 0.015
-#: Least cosine between a cube's z axis and the world's for it to be upright (about 15 degrees).
-UPRIGHT_COS = float(np.cos(np.deg2rad(15.0)))
 #: The four outcome keys, in the paper's order.
 OUTCOMES = ("as", "af", "ms", "mf")
 #: Executed steps a user's stroke spans: a demonstrated move's reach from rest to the grasp
@@ -194,8 +192,7 @@ def pick_success(start_qpos: np.ndarray, end_qpos: np.ndarray, held: np.ndarray,
 def _disturbed(start: np.ndarray, end: np.ndarray, others: np.ndarray) -> np.ndarray:
     """Whether any cube of ``others`` ``(N, K)`` moved beyond DISTURB_TOL or tipped: ``(N,)``."""
     moved = np.linalg.norm(end[..., :3] - start[..., :3], axis=-1) > DISTURB_TOL
-    x, y = end[..., 4], end[..., 5]
-    tipped = 1.0 - 2.0 * (x * x + y * y) < UPRIGHT_COS     # world z of the cube's z axis (unit quaternion)
+    tipped = ~np.asarray(upright(end[..., 3:7]), bool)
     return ((moved | tipped) & others).any(-1)
 
 

@@ -13,11 +13,11 @@ centimetres) and the person steers the pick policy there:
   straight down onto the grasp height of the cube under the stroke's end. (Lifted instead by a
   height falling linearly to the grasp, the shipped trials' strokes steer PR to the intended
   cube in 0.61 of the trials, against 0.99 lifted as the reach: docs/block_stacking.md.) It is
-  then the benchmark's interaction (:meth:`envs.block_stacking.SCENE.interaction`).
+  then the benchmark's interaction (:meth:`envs.block_stacking.tasks.StackingTask.interaction`).
 * **Score**: the benchmark's ranking distance (:func:`envs.block_stacking.metrics.sample_l2`) and
   the collision rule's per-step flags.
 * **Play**: the plan executed in C MuJoCo as the benchmark executes it
-  (:meth:`envs.block_stacking.SCENE.execute`), with the collision rule's contact test on the
+  (:meth:`envs.block_stacking.world.BlockStackingWorld.execute`), with the collision rule's contact test on the
   executed states and the benchmark's success rule (:func:`envs.block_stacking.metrics.pick_success`).
 * **Trials**: recorded strokes are saved as the benchmark's pick trials (the intended cube is the
   one under the stroke's end), in the format ``python -m benchmarks.block_stacking --trials``
@@ -33,13 +33,10 @@ import hashlib
 from pathlib import Path
 from typing import Sequence
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 import itps_jax
-from envs.block_stacking import (BLOCK_COLORS, BLOCK_NAMES, CUBE_HALF, WORKSPACE, configuration_collides,
-                                 finite_plans, metrics)
+from envs.block_stacking import BLOCK_COLORS, BLOCK_NAMES, CUBE_HALF, WORKSPACE, metrics
 from envs.block_stacking.scene import ACTION_BOUNDS
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, cube_under, lift_as_reach, load_trials,
                                         save_trials, sketch_cuts)
@@ -58,10 +55,6 @@ _CM = 100.0
 lift_stroke = lift_as_reach
 # Gripper heights a start may have: the z joint's lower limit to the policy's action range.
 _Z_LIMITS = (float(Z_RANGE[0]), float(ACTION_BOUNDS[1][2]))
-# Collision checks run on batches padded to a power of two, at least this, so that a few
-# programs serve every batch size; the page's default batch, so that checking a start and
-# scoring its batch share one program.
-_MIN_CHUNK = 32
 # Collision results kept: a person draws many strokes from one start, and every stroke scores
 # the same unconditional batch again.
 _MAX_CACHED = 32
@@ -72,12 +65,6 @@ _SAME_POSE = 1e-4
 
 def _hex(rgba) -> str:
     return "#" + "".join(f"{int(round(255 * c)):02x}" for c in rgba[:3])
-
-
-def _padded(a: np.ndarray) -> tuple[np.ndarray, int]:
-    n = len(a)
-    size = max(_MIN_CHUNK, 1 << max(n - 1, 0).bit_length())
-    return np.concatenate([a, np.repeat(a[-1:], size - n, axis=0)]), n
 
 
 class BlockStackingView(View):
@@ -93,7 +80,7 @@ class BlockStackingView(View):
 
     name = "block_stacking"
     def __init__(self, scene, policy=None, trials_path: Path = DEFAULT_PATH, layout: int = 0):
-        self.scene = scene
+        self.scene, self.world, self.task = scene, scene.world, scene.tasks["pick"]
         self.policy = itps_jax.load_pretrained("block_stacking_dp") if policy is None else policy
         self.layouts: list[Trial] = load_trials(trials_path)
         if not self.layouts:
@@ -102,7 +89,7 @@ class BlockStackingView(View):
             raise ValueError(f"layout {layout} is out of range; {trials_path} has {len(self.layouts)} layouts")
         self.horizon = int(self.policy.config.n_action_steps)
         # Shared by every layout's view: compiled programs and the views themselves.
-        self._shared = {"views": {}, "collide": None, "contact": None, "hits": collections.OrderedDict()}
+        self._shared = {"views": {}, "hits": collections.OrderedDict()}
         self._set_layout(layout)
 
     def _set_layout(self, index: int) -> None:
@@ -113,16 +100,16 @@ class BlockStackingView(View):
         self.block_pos = np.asarray(trial.block_pos, np.float64)
 
     def op_obs_fn(self):
-        """The scene's OP observation (:meth:`envs.block_stacking.SCENE.op_obs_fn`): the cubes stay,
+        """The pick task's OP observation (:meth:`envs.block_stacking.tasks.StackingTask.op_obs_fn`): the cubes stay,
         a cube the closed gripper holds moves with it."""
         if "op_obs_fn" not in self._shared:
-            self._shared["op_obs_fn"] = self.scene.op_obs_fn(self.policy)
+            self._shared["op_obs_fn"] = self.task.op_obs_fn(self.policy)
         return self._shared["op_obs_fn"]
 
     @property
     def guide_ratio(self) -> dict:
-        """The scene's β (GD 25, as the paper's block stacking and its benchmark)."""
-        return dict(self.scene.guide_ratio)
+        """The pick task's β (GD 25, as the paper's block stacking and its benchmark)."""
+        return dict(self.task.guide_ratio)
 
     @property
     def start_dim(self) -> int:
@@ -184,18 +171,13 @@ class BlockStackingView(View):
 
     def _collision_steps(self, plans: np.ndarray) -> np.ndarray:
         """The collision rule's per-step flags of ``(B, T, 4)`` plans in this layout: ``(B, T)``."""
-        if self._shared["collide"] is None:
-            mx = self.scene.mjx_model()
-            one = lambda state, plan: self.scene.collision(mx, state, plan)[0]  # noqa: E731
-            self._shared["collide"] = jax.jit(jax.vmap(one, in_axes=(None, 0)))
-        plans = np.ascontiguousarray(finite_plans(plans))  # as the benchmark checks a diverged sample
+        plans = np.ascontiguousarray(np.asarray(plans, np.float32))
         cache = self._shared["hits"]
         key = (self.layout, plans.shape, hashlib.sha1(plans.tobytes()).hexdigest())
         if key in cache:
             cache.move_to_end(key)
             return cache[key]
-        padded, n = _padded(plans)
-        hits = np.asarray(self._shared["collide"](jnp.asarray(self.qpos, jnp.float32), jnp.asarray(padded)))[:n]
+        hits = self.world.collision_steps(plans, np.broadcast_to(self.qpos, (len(plans), len(self.qpos))))
         cache[key] = hits
         while len(cache) > _MAX_CACHED:
             cache.popitem(last=False)
@@ -236,14 +218,14 @@ class BlockStackingView(View):
                      cuts=False)
 
     def observation(self, start: np.ndarray) -> dict:
-        return self.scene.observation(self._trial(np.asarray(start, np.float64), np.zeros((0, 3))), self.policy)
+        return self.task.observation(self._trial(np.asarray(start, np.float64), np.zeros((0, 3))), self.policy)
 
     def interaction(self, kind: str, points: np.ndarray, method: str):
         if kind == "none":
             return None
         if kind != "sketch":
             raise InputError("kind", f"block stacking is steered by a sketch, not a {kind}.")
-        return self.scene.interaction(self._trial(self.qpos[0:3], points), method, self.policy)
+        return self.task.interaction(self._trial(self.qpos[0:3], points), method, self.policy)
 
     def score(self, actions: np.ndarray, kind: str, points: np.ndarray) -> Scored:
         a = np.asarray(actions, np.float64)
@@ -252,17 +234,12 @@ class BlockStackingView(View):
 
     def _contact(self, qpos: np.ndarray, held: np.ndarray) -> np.ndarray:
         """The collision rule's contact test on executed configurations ``(K, 31)``: ``(K,)`` bool."""
-        if self._shared["contact"] is None:
-            mx = self.scene.mjx_model()
-            self._shared["contact"] = jax.jit(jax.vmap(lambda q, h: configuration_collides(mx, q, h)))
-        q, n = _padded(np.asarray(qpos, np.float32))
-        h, _ = _padded(np.asarray(held, np.int32))
-        return np.asarray(self._shared["contact"](jnp.asarray(q), jnp.asarray(h)))[:n]
+        return self.world.contacts(qpos, held)
 
     def rollout(self, start: np.ndarray, plan: np.ndarray) -> Rollout:
         state = self._state(start)
         plan = np.asarray(plan, np.float64)
-        rec = self.scene.execute(plan[None], state[None])
+        rec = self.world.execute(plan[None], state[None], np.array([self.grip]))
         qpos, held = np.asarray(rec["qpos"][0, 1:]), np.asarray(rec["held"][0, 1:])
         target = metrics.targeted_block(plan[None], self.block_pos)[0]
         success = metrics.pick_success(state[None], qpos[-1:], held[-1:], np.array([target]))[0]

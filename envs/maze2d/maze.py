@@ -6,61 +6,41 @@ maze2d-large, steered by 2-D sketches. The state is the observation (``observati
 
 Example:
     >>> from envs.maze2d import SCENE
-    >>> trials = SCENE.load_trials()
-    >>> len(trials), SCENE.action_dim
+    >>> trials = SCENE.tasks["sketch"].load_trials()
+    >>> len(trials), SCENE.world.action_dim
     (100, 2)
 """
 
 from __future__ import annotations
 
-import functools
 from typing import Mapping, Sequence
 
-import jax.numpy as jnp
 import numpy as np
 
 import itps_jax
 from itps_jax.steering import DEFAULT_GUIDE_RATIO
 from envs.maze2d import metrics
-from envs.maze2d.collision import grid_rule
-from envs.maze2d.scene import MAZE2D_LARGE, put_model
+from envs.maze2d.scene import MAZE2D_LARGE
+from envs.maze2d.world import Maze2DWorld
 from envs.maze2d.trials import DEFAULT_PATH, Trial, load_trials, sketch_collides, synthesize_trials
 
-__all__ = ["Maze2D", "SCENE"]
+__all__ = ["Maze2D", "SCENE", "SketchTask"]
 
 
-class Maze2D:
-    """The maze scene; see :class:`itps_jax.scenes.Scene` for what each member means."""
+class SketchTask:
+    """The paper's maze task: reach along a 2-D sketch; see :class:`itps_jax.scenes.Task` for
+    what each member means."""
 
-    name = "maze2d"
-    action_dim = 2
+    name = "sketch"
     interaction_dim = 2
     #: Both inputs are the xy position (the maze's state is its observation).
     input_dims = {"observation.state": 2, "observation.environment_state": 2}
-    policies = {"act": "maze2d_act", "dp": "maze2d_dp"}
-    methods = {"act": ("rs", "pr", "op"), "dp": itps_jax.METHODS}
     #: GD and SS at the library's defaults (the paper's maze settings, §III-A).
     guide_ratio = DEFAULT_GUIDE_RATIO
-    variants = {}
     #: None: the L2 metrics are distances and a trial's collision is its share of colliding
     #: samples, not a yes/no per trial.
     proportion_metrics = {}
-    bounds = (np.array([0.5, 0.5], np.float32), np.array([7.5, 10.5], np.float32))
     default_trials = DEFAULT_PATH
-
-    @functools.cached_property
-    def _mx(self):
-        return put_model()
-
-    def mjx_model(self):
-        return self._mx
-
-    def collision(self, mx, state, plan):
-        """The paper's grid rule on one plan ``(T, 2)``; the walls never move, so ``state`` is
-        not read (pass None), nor is the MJX model (:func:`envs.maze2d.mjx_collision` is the
-        physical sphere-vs-wall check)."""
-        per_step = grid_rule(plan, jnp.asarray(MAZE2D_LARGE), jnp)
-        return per_step, per_step.any(-1)
 
     def load_trials(self, path=None) -> list[Trial]:
         return load_trials(DEFAULT_PATH if path is None else path)
@@ -100,6 +80,16 @@ class Maze2D:
     def trial_groups(self, trials: Sequence[Trial]) -> dict[str, np.ndarray]:
         crossing = np.array([sketch_collides(t.sketch) for t in trials], bool)
         return {"crossing": crossing, "free": ~crossing}
+
+
+class Maze2D:
+    """The maze scene: its world, its one task (``"sketch"``), view and demonstrations; see
+    :class:`itps_jax.scenes.Scene` for what each member means."""
+
+    name = "maze2d"
+    world = Maze2DWorld()
+    tasks = {"sketch": SketchTask()}
+    policies = {"act": "maze2d_act", "dp": "maze2d_dp"}
 
     def view(self, policy=None, **options):
         """The steering page's view (:class:`envs.maze2d.view.Maze2DView`) over ``policy``

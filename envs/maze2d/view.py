@@ -11,23 +11,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 import itps_jax
-from envs.maze2d import MAZE2D_LARGE, grid_rule, put_model, reset_data, step
+from envs.maze2d import MAZE2D_LARGE, grid_rule
 from envs.maze2d import metrics
 from itps_jax.objectives import mean_l2, resample_sketch
 from envs.maze2d import trials as maze_trials
 from itps_jax.app.view import InputError, Rollout, Scored, View
 
 __all__ = ["Maze2DView"]
-
-# Waypoint tracking: a PD force on D4RL's point mass (gear 100, ~4.2 kg). kp = 2 gives a
-# stiffness of 200 N per maze unit and kd = 0.57 about critical damping with the joint damping
-# of 1; each waypoint is held for 10 physics steps of 0.01 s.
-_KP, _KD, _SUBSTEPS = 2.0, 0.57, 10
 
 
 class Maze2DView(View):
@@ -41,17 +34,15 @@ class Maze2DView(View):
 
     name = "maze2d"
     def __init__(self, scene, policy=None, grid: np.ndarray = MAZE2D_LARGE):
-        self.scene = scene
+        self.scene, self.task = scene, scene.tasks["sketch"]
         self.policy = itps_jax.load_pretrained("maze2d_dp") if policy is None else policy
         self.grid = np.asarray(grid)
         self.horizon = int(self.policy.config.n_action_steps)
-        self._mx = None
-        self._roll = None
 
     @property
     def guide_ratio(self) -> dict:
-        """The scene's β (what its benchmark runs)."""
-        return dict(self.scene.guide_ratio)
+        """The sketch task's β (what its benchmark runs)."""
+        return dict(self.task.guide_ratio)
 
     def describe(self) -> dict:
         rows, cols = self.grid.shape
@@ -93,7 +84,7 @@ class Maze2DView(View):
 
     def observation(self, start: np.ndarray) -> dict:
         # The agent is at rest, so every observed step sees the start (as the benchmark).
-        return self.scene.observation(maze_trials.Trial(start=np.asarray(start), sketch=None), self.policy)
+        return self.task.observation(maze_trials.Trial(start=np.asarray(start), sketch=None), self.policy)
 
     def _nudge(self, points: np.ndarray):
         return metrics.op_nudge(points, grid=self.grid, max_len=self.horizon)
@@ -126,34 +117,9 @@ class Maze2DView(View):
             cost = mean_l2(a, target, np.arange(a.shape[1]) < len(corr), xp=np)
         return Scored(cost=cost, collision_steps=hits)
 
-    def _rollout_fn(self):
-        if self._roll is None:
-            self._mx = put_model()
-
-            def roll(mx, start, plan):
-                # Feed-forward on the waypoints' velocity, so a plan moving at constant speed
-                # is tracked without lag; the PD terms pull the agent back onto the path.
-                prev = jnp.concatenate([start[None], plan[:-1]])
-                vel = (plan - prev) / (_SUBSTEPS * mx.opt.timestep)
-
-                def substep(d, target):
-                    pos, v = target
-                    u = jnp.clip(_KP * (pos - d.qpos) + _KD * (v - d.qvel), -1.0, 1.0)
-                    return step(mx, d, u), None
-
-                def waypoint(d, target):
-                    d, _ = jax.lax.scan(lambda dd, _: substep(dd, target), d, None, length=_SUBSTEPS)
-                    return d, d.qpos
-
-                _, path = jax.lax.scan(waypoint, reset_data(mx, start), (plan, vel))
-                return path
-
-            self._roll = jax.jit(roll)
-        return self._roll
-
     def rollout(self, start: np.ndarray, plan: np.ndarray) -> Rollout:
-        path = np.asarray(self._rollout_fn()(self._mx, jnp.asarray(start, jnp.float32),
-                                             jnp.asarray(plan, jnp.float32)), np.float64)
+        """The plan tracked in the physics as the world executes it (:meth:`envs.maze2d.world.Maze2DWorld.execute`)."""
+        path = self.scene.world.execute(np.asarray(plan)[None], np.asarray(start)[None])["qpos"][0, 1:]
         return Rollout(path=path, collision_steps=metrics.collision_steps(path, self.grid))
 
     def load_trials(self, path: Path) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -11,139 +11,80 @@ Everything above the library finds scenes through :func:`load_scene` and :func:`
 alone, so a new scene is a new package and one registry line; no code here imports it.
 
 Example:
-    >>> scene = load_scene("maze2d")  # doctest: +SKIP
-    >>> scene.action_dim, sorted(scene.policies)  # doctest: +SKIP
-    (2, ['act', 'dp'])
+    >>> scene = load_scene("block_stacking")  # doctest: +SKIP
+    >>> scene.world.action_dim, list(scene.tasks), task_of(scene).name  # doctest: +SKIP
+    (4, ['pick', 'place'], 'pick')
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import math
 from importlib import metadata
-from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Any, Callable, Mapping, Optional, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-__all__ = ["ENTRY_POINT_GROUP", "Scene", "Variant", "load_scene", "scene_names"]
+__all__ = ["ENTRY_POINT_GROUP", "Scene", "Task", "World", "load_scene", "scene_names", "task_of"]
 
 #: The entry point group scenes register under.
 ENTRY_POINT_GROUP = "itps_jax.scenes"
 
 
-@dataclasses.dataclass(frozen=True)
-class Variant:
-    """A named steering setting a scene benchmarks beside its plain methods: a base method and
-    its guide ratio β, optionally switched off for the last share of the visited denoising steps.
-
-    The paper's β_{i≤I} = 0 (§IV-B) with N = 100, I = 50 keeps β on for i = N..51 (the high-noise
-    first half) and off for i = 50..1; ``late_off_share = 0.5`` says the same for any N: the last
-    ``floor(0.5 · S)`` of the S visited steps have β = 0 (with 10 DDIM steps, the last 5).
+@runtime_checkable
+class World(Protocol):
+    """A scene's physics: what exists and moves, independent of what anyone asks of it.
 
     Attributes:
-      method: the steering method it runs (``"gd"`` or ``"ss"``: the methods that read β).
-      guide_ratio: β while guidance is on.
-      late_off_share: share in [0, 1) of the visited steps, counted from the last, with β = 0.
-
-    Example:
-        >>> Variant("gd", 100.0, late_off_share=0.5).guide_ratios(4).tolist()
-        [100.0, 100.0, 0.0, 0.0]
+      action_dim: D of the actions the world executes (the maze: xy; block stacking: xyz + grip).
+      bounds: ``(low (D,), high (D,))`` of the action space.
     """
 
-    method: str
-    guide_ratio: float
-    late_off_share: float = 0.0
+    action_dim: int
+    bounds: tuple[np.ndarray, np.ndarray]
 
-    def __post_init__(self):
-        if self.method not in ("gd", "ss"):
-            raise ValueError(f"a variant steers with a method that reads β ('gd' or 'ss'), got {self.method!r}")
-        if not math.isfinite(self.guide_ratio) or self.guide_ratio < 0:
-            raise ValueError(f"guide_ratio must be finite and >= 0, got {self.guide_ratio!r}")
-        if not 0.0 <= self.late_off_share < 1.0:
-            raise ValueError(f"late_off_share must lie in [0, 1), got {self.late_off_share!r}")
+    def mjx_model(self) -> Any:
+        """The world's MJX model, built from its MJCF once and cached."""
 
-    def n_off(self, n_visit: int) -> int:
-        """How many of ``n_visit`` visited steps, counted from the last, run with β = 0."""
-        return math.floor(self.late_off_share * n_visit)
+    def collision(self, model: Any, state: Any, plan: Any) -> tuple[Any, Any]:
+        """Pure check of one plan ``(T, D)`` in a trial's ``state`` (None for a world whose
+        obstacles never move): ``(per_step (T,), any ())`` booleans; callers vmap it."""
 
-    def guide_ratios(self, n_visit: int) -> np.ndarray:
-        """The per-visited-step β ``(n_visit,)`` float32, in the order the sampler visits them
-        (highest noise first), as ``itps_jax.steer``'s ``guide_ratio`` takes it."""
-        if n_visit < 1:
-            raise ValueError(f"need at least one visited step, got {n_visit}")
-        g = np.full(n_visit, self.guide_ratio, np.float32)
-        g[n_visit - self.n_off(n_visit):] = 0.0
-        return g
-
-    def describe(self, n_visit: int) -> str:
-        """One phrase for a table caption, e.g. ``"GD β=100 for the first 5 of 10 steps then 0"``."""
-        off = self.n_off(n_visit)
-        head = f"{self.method.upper()} β={self.guide_ratio:g}"
-        return f"{head} for the first {n_visit - off} of {n_visit} steps then 0" if off else head
+    def execute(self, plans: np.ndarray, states: np.ndarray, **kwargs) -> dict:
+        """Runs one plan per state ``(N, T, D)`` in the physics; ``{name: (N, T + 1, ...)}`` of
+        what happened (at least ``"qpos"``)."""
 
 
 @runtime_checkable
-class Scene(Protocol):
-    """What a scene provides. Arrays are in env units unless a name says otherwise.
-
-    The members fall in four parts:
-
-    * **World**: :meth:`mjx_model` (built once) and :meth:`collision`, the scene's physical
-      check of plans.
-    * **Task**: trials and the synthetic user (:meth:`load_trials`, :meth:`synthesize_trials`),
-      what a policy observes (:meth:`observation`, :meth:`op_obs_fn`), the interaction a method
-      gets (:meth:`interaction`), and the metrics (:meth:`evaluate`, :meth:`summarize`,
-      :meth:`trial_groups`), with the default β of the methods that guide (``guide_ratio``).
-    * **View**: :meth:`view`, what the steering page draws and how a drawing becomes the
-      scene's interaction (:class:`itps_jax.app.View`); :meth:`draw` for figures.
-    * **Demonstrations**: :meth:`training_arrays`, the named arrays the trainer takes.
-
-    What a benchmark reproduces of the paper (its table's numbers, rows, units, findings and run
-    sizes) is the benchmark's, not the scene's (``benchmarks.sweep.Table``).
+class Task(Protocol):
+    """What is asked of a world: trials, the synthetic user, what a policy observes, the
+    interaction a method gets and how its outcome is scored.
 
     Attributes:
-      name: the registry name, e.g. ``"maze2d"``.
-      action_dim: D of the policy's actions (the maze: xy; block stacking: xyz + grip).
+      name: the task's name within its scene, e.g. ``"pick"``.
       interaction_dim: the dimensions a person's Point/Sketch/Nudge gives (the first
-        ``interaction_dim`` action dimensions; ≤ ``action_dim``).
+        ``interaction_dim`` action dimensions; ≤ the world's ``action_dim``).
       input_dims: ``{input key: size}`` of what a policy observes; :meth:`observation` fills them.
-      policies: ``{role: shipped policy name}`` (roles are table rows, e.g. ``"dp"``, ``"act"``).
-      methods: ``{role: methods}`` the benchmark runs for each role: names of
-        ``itps_jax.METHODS`` or of ``variants``.
-      guide_ratio: ``{method: β}``, the scene's default β for the methods that read it (GD, SS);
-        the benchmarks and the steering page both take β from here.
-      variants: ``{name: Variant}``, the scene's named settings beside the plain methods; may be empty.
+      guide_ratio: ``{method: β}``, the task's default β for the methods that read it (GD, SS):
+        the benchmarks and the steering page both take β from here
+        (:func:`itps_jax.steering.default_guide_ratio`).
       proportion_metrics: ``{metric key: per-trial key}`` for the summary metrics that are a
         fraction of trials (their per-trial indicator in :meth:`evaluate`'s arrays); may be empty.
-      bounds: ``(low (D,), high (D,))`` of the action space.
       default_trials: the path of the shipped trials.
     """
 
     name: str
-    action_dim: int
     interaction_dim: int
     input_dims: Mapping[str, int]
-    policies: Mapping[str, str]
-    methods: Mapping[str, Sequence[str]]
     guide_ratio: Mapping[str, float]
-    variants: Mapping[str, Variant]
     proportion_metrics: Mapping[str, str]
-    bounds: tuple[np.ndarray, np.ndarray]
     default_trials: Any
 
-    def mjx_model(self) -> Any:
-        """The scene's MJX model, built from its MJCF once and cached."""
-
-    def collision(self, mx: Any, state: Any, plan: Any) -> tuple[Any, Any]:
-        """Pure check of one plan ``(T, D)`` in a trial's ``state`` (None for a scene whose
-        obstacles never move): ``(per_step (T,), any ())`` booleans; callers vmap it."""
-
     def load_trials(self, path=None) -> list:
-        """The shipped trials (or those at ``path``): each holds a start and an interaction."""
+        """The shipped trials (or those at ``path``): each holds a start and an interaction.
+        Raises ValueError for a file holding another task's trials."""
 
     def synthesize_trials(self, n: int, seed: int = 0) -> list:
-        """``n`` new trials from the scene's documented synthetic user."""
+        """``n`` new trials from the task's documented synthetic user."""
 
     def interaction(self, trial, method: str, policy) -> Any:
         """The ``Point``/``Sketch``/``Nudge`` a method gets for this trial (OP gets a correction)."""
@@ -160,7 +101,7 @@ class Scene(Protocol):
 
         ``outputs`` holds ``"actions"`` (N, B, T, D) as steer returns them and
         ``"policy_actions"``, the policy's own samples (OP: without the correction in front).
-        Per-trial arrays must include ``"collision"`` (N,) for the paired comparisons.
+        Per-trial arrays must include ``"collision"`` (N,) and ``"collided"`` (N, B).
         """
 
     def summarize(self, per_trial: Mapping[str, np.ndarray]) -> dict:
@@ -169,9 +110,38 @@ class Scene(Protocol):
     def trial_groups(self, trials: Sequence) -> dict[str, np.ndarray]:
         """Named boolean masks over trials for breakdowns (e.g. sketches that cross a wall)."""
 
+
+@runtime_checkable
+class Scene(Protocol):
+    """What a scene provides, split by concern as MuJoCo Playground splits an environment from
+    its training settings:
+
+    * **World** (:attr:`world`, a :class:`World`): the MJX model, the collision check, execution.
+    * **Tasks** (:attr:`tasks`, each a :class:`Task`): what is asked of the world — one scene may
+      hold several (block stacking: ``"pick"`` and ``"place"``); the first is the default
+      (:func:`task_of`).
+    * **View**: :meth:`view`, what the steering page draws and how a drawing becomes a task's
+      interaction (:class:`itps_jax.app.View`); :meth:`draw` for figures.
+    * **Demonstrations**: :meth:`training_arrays`, the named arrays the trainer takes.
+
+    What a benchmark reproduces of the paper (its methods, variants, table numbers, rows, units,
+    findings and run sizes) is the benchmark's, not the scene's (``benchmarks.sweep.Table``).
+
+    Attributes:
+      name: the registry name, e.g. ``"maze2d"``.
+      world: the scene's :class:`World`.
+      tasks: ``{name: Task}``, in order; the first is the default.
+      policies: ``{role: shipped policy name}`` (roles are table rows, e.g. ``"dp"``, ``"act"``).
+    """
+
+    name: str
+    world: World
+    tasks: Mapping[str, Task]
+    policies: Mapping[str, str]
+
     def draw(self, ax, trial, samples: np.ndarray, collided: np.ndarray, widths: np.ndarray,
              method: str) -> None:
-        """Draws the scene, one trial's interaction and a batch of samples on a matplotlib axis."""
+        """Draws the world, one trial's interaction and a batch of samples on a matplotlib axis."""
 
     def view(self, policy=None, **options) -> Any:
         """The steering page's view of the scene (an :class:`itps_jax.app.View`) over ``policy``
@@ -180,6 +150,19 @@ class Scene(Protocol):
     def training_arrays(self, demos: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The trainer's named arrays (``observation.*``, ``action``, ``episode_ends``, optional
         ``sample_weight``) from the scene's saved demonstrations."""
+
+
+def task_of(scene: Scene, name: Optional[str] = None) -> Task:
+    """The task ``name`` of ``scene`` (default: its first).
+
+    Raises:
+      ValueError: for a name the scene has no task under (the message lists those it has).
+    """
+    if name is None:
+        return next(iter(scene.tasks.values()))
+    if name not in scene.tasks:
+        raise ValueError(f"scene {scene.name!r} has no task {name!r}; its tasks: {list(scene.tasks)}")
+    return scene.tasks[name]
 
 
 @functools.lru_cache(maxsize=1)
@@ -196,29 +179,30 @@ def load_scene(name: str) -> Scene:
     """The scene registered as ``name``, checked against the contract.
 
     Raises:
-      ValueError: for a name no scene is registered under (the message lists those that are),
-        or a scene whose ``methods`` name something that is neither a steering method nor one of
-        its ``variants``.
-      TypeError: if the registered object lacks part of the contract.
+      ValueError: for a name no scene is registered under (the message lists those that are).
+      TypeError: if the registered object, its world or one of its tasks lacks part of the contract.
     """
-    from itps_jax.steering import METHODS
-
     eps = _entry_points()
     if not isinstance(name, str) or name not in eps:
         raise ValueError(f"unknown scene {name!r}; registered scenes: {list(scene_names())} "
                          f"(entry point group {ENTRY_POINT_GROUP!r}; reinstall the package after adding one)")
     scene = eps[name].load()
-    if not isinstance(scene, Scene):
-        missing = [a for a in _members() if not hasattr(scene, a)]
-        raise TypeError(f"scene {name!r} ({eps[name].value}) does not satisfy the Scene contract; it lacks {missing}")
-    unknown = sorted({m for ms in scene.methods.values() for m in ms} - set(METHODS) - set(scene.variants))
-    clash = sorted(set(scene.variants) & set(METHODS))
-    if unknown or clash:
-        raise ValueError(f"scene {name!r}: method names {unknown} are neither steering methods nor variants"
-                         if unknown else f"scene {name!r}: variants {clash} shadow steering methods")
+    where = eps[name].value
+    _check(Scene, scene, f"scene {name!r} ({where})")
+    _check(World, scene.world, f"scene {name!r}'s world")
+    if not scene.tasks:
+        raise TypeError(f"scene {name!r} ({where}) has no task")
+    for key, task in scene.tasks.items():
+        _check(Task, task, f"scene {name!r}'s task {key!r}")
     return scene
 
 
-def _members() -> list[str]:
-    return sorted(set(Scene.__annotations__) | {k for k, v in vars(Scene).items()
-                                                if callable(v) and not k.startswith("_")})
+def _check(protocol, obj, what: str) -> None:
+    if not isinstance(obj, protocol):
+        missing = [a for a in _members(protocol) if not hasattr(obj, a)]
+        raise TypeError(f"{what} does not satisfy the {protocol.__name__} contract; it lacks {missing}")
+
+
+def _members(protocol) -> list[str]:
+    return sorted(set(protocol.__annotations__) | {k for k, v in vars(protocol).items()
+                                                   if callable(v) and not k.startswith("_")})

@@ -289,17 +289,18 @@ class ACTModel(nn.Module):
     env_state_dim: int
     action_dim: int
     chunk_size: int
-    dim_model: int = 512
-    n_heads: int = 8
-    dim_feedforward: int = 3200
-    feedforward_activation: str = "relu"
-    n_encoder_layers: int = 4
-    n_decoder_layers: int = 1
-    n_vae_encoder_layers: int = 4
-    latent_dim: int = 32
-    use_vae: bool = True
-    pre_norm: bool = False
-    dropout: float = 0.0
+    # No defaults: the one place ACT's defaults live is ACTConfig (ACTPolicy.model builds this).
+    dim_model: int
+    n_heads: int
+    dim_feedforward: int
+    feedforward_activation: str
+    n_encoder_layers: int
+    n_decoder_layers: int
+    n_vae_encoder_layers: int
+    latent_dim: int
+    use_vae: bool
+    pre_norm: bool
+    dropout: float
 
     def _layer_kwargs(self, xavier: bool) -> dict:
         return dict(
