@@ -3,8 +3,16 @@
 Importing the tabletop package first sets its CPU XLA flag (a scan over a vmapped contact-rich
 MJX step can hang under XLA's concurrency-optimised CPU scheduler) before any test starts a JAX
 backend: XLA reads the flags once, at the first computation of the session.
+
+Many tests compile the same program again (the same tiny policies in the same steering program,
+built by different callers): a compilation cache for the session, in a fresh temporary folder
+removed at the end, serves those from the first compile. ``ITPS_TEST_COMPILE_CACHE=0`` turns it
+off; it never outlives the run, so every run starts cold.
 """
 
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import envs.tabletop  # noqa: F401  (XLA_FLAGS before JAX initialises)
@@ -13,6 +21,24 @@ import numpy as np
 import pytest
 
 REF = Path(__file__).parent / "data" / "reference"
+_CACHE_DIR = None
+
+
+def pytest_configure(config):
+    global _CACHE_DIR
+    if os.environ.get("ITPS_TEST_COMPILE_CACHE", "1") == "0":
+        return
+    import jax
+
+    _CACHE_DIR = tempfile.mkdtemp(prefix="itps_jax_test_xla_")
+    jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_unconfigure(config):
+    if _CACHE_DIR is not None:
+        shutil.rmtree(_CACHE_DIR, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
