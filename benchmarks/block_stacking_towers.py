@@ -16,7 +16,8 @@ run goes. The protocol here is ours:
       to the grasp point of cube ``order[m + 1]`` (its centre, where it is now). The method
       draws ``batch_size`` samples steered by that stroke; the one closest to it
       (:func:`envs.block_stacking.metrics.sample_l2`, :func:`~envs.block_stacking.metrics.closest_sample`:
-      a non-finite sample never wins) is executed for the policy's ``n_action_steps``. Then the
+      a non-finite sample never wins; RS, which reads no stroke, an unranked one,
+      :func:`~envs.block_stacking.metrics.executed_sample`) is executed for the policy's ``n_action_steps``. Then the
       policy runs unconditionally (RS, one sample per replan) until the gripper holds a cube, at
       most ``replan_budget`` replans.
    b. **place**: a stroke from the gripper to where the held cube's centre must go, one cube
@@ -78,6 +79,7 @@ from envs.block_stacking.trials import draw_reach_stroke, draw_stroke, reach_sta
 from envs.tabletop import closed_loop, loop_start
 from itps_jax.checkpoints import atomic_write_bytes
 from itps_jax.program import actions_output, cached_program, stack_trials
+from itps_jax.steering import METHOD_TABLE
 
 #: The task a tower's moves are steered in (its β, OP's observation; its world executes them).
 PICK = SCENE.tasks["pick"]
@@ -173,7 +175,7 @@ def _padded(strokes: Sequence[np.ndarray]) -> np.ndarray:
 def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action_steps: int,
                    n_obs_steps: int = 2, n_towers: int = 10, seed: int = 0,
                    replan_budget: int = REPLAN_BUDGET, nthread: Optional[int] = None,
-                   stroke: str = "hand") -> dict:
+                   stroke: str = "hand", ranked: bool = True) -> dict:
     """The full-tower protocol (module docstring) around any sampler of the block scene's actions.
 
     :func:`run_towers` passes a policy's compiled steering programs; a scripted sampler tests
@@ -191,6 +193,8 @@ def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action
         replan_budget: unconditional replans after each steered sample, at most.
         nthread: C MuJoCo rollout threads (default: the CPU count).
         stroke: how the user draws, one of :data:`STROKES`.
+        ranked: whether the sample closest to the stroke is executed, or an unranked one (a
+            method that reads no stroke: RS; :func:`envs.block_stacking.metrics.executed_sample`).
 
     Returns:
         The per-tower and per-move records and ``rates`` of :func:`run_towers`.
@@ -222,7 +226,7 @@ def tower_protocol(steered_fn: Callable, unconditional_fn: Callable, *, n_action
         obs = obs_fn(state.qpos, state.grip)
         samples = np.asarray(steered_fn(obs, strokes, key), np.float64)        # (N, B, T, 4)
         l2 = np.stack([metrics.sample_l2(samples[i], strokes[i]) for i in idx])
-        chosen = metrics.closest_sample(l2)
+        chosen = metrics.executed_sample(l2, ranked)
         plan = hold_non_finite(samples[idx, chosen], np.asarray(obs)[:, -1, :4])
         state, _ = closed_loop(model, state, lambda o, k: plan, num_replans=1,
                                n_action_steps=n_action_steps, **loop)
@@ -334,6 +338,7 @@ def run_towers(policy, method: str, guide_ratio: Union[float, Sequence[float], N
         return np.asarray(out)[:, 0]
 
     out = tower_protocol(steered_fn, unconditional_fn, n_action_steps=policy.config.n_action_steps,
+                         ranked=METHOD_TABLE[method].needs_z,
                          n_obs_steps=policy.config.n_obs_steps, n_towers=n_towers, seed=seed,
                          replan_budget=replan_budget, nthread=nthread, stroke=stroke)
     out["traces"] = {"steered": steered.traces - traces0[0], "unconditional": uncond.traces - traces0[1]}

@@ -274,6 +274,16 @@ def run_mode(args: argparse.Namespace, platform: str, quick_trials: int = 20) ->
     return False, f"the default on a {platform.upper()}; --quick runs {quick_trials} trials"
 
 
+def _shown_path(path) -> str:
+    """``path`` relative to the working directory when it lies inside it (results name the
+    shipped trials the same way wherever the repository is), else as given."""
+    path = Path(path)
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def run_size(args: argparse.Namespace, quick: bool, table: Table, n_available: int) -> tuple[int, int]:
     """``(trials, β-sweep trials)`` a run takes of ``n_available``: ``--n-trials`` and
     ``--sweep-trials`` as given; else a ``--trials`` file someone names runs whole, and ``--quick``
@@ -305,7 +315,9 @@ def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None,
     ap.add_argument("--sweep-trials", type=int, default=None,
                     help=f"trials in the β sweep (default: all; quick: {q['sweep_trials']})")
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--steps", type=int, default=10, help="DDIM steps")
+    ap.add_argument("--steps", type=int, default=10, help="denoising steps the DP visits")
+    ap.add_argument("--scheduler", type=str.upper, default="DDIM", choices=("DDIM", "DDPM"),
+                    help="the DP's reverse step (DDIM with eta 0, or DDPM's stochastic step; default %(default)s)")
     ap.add_argument("--chunk", type=int, default=None,
                     help="trials per compiled call (0: all at once; default: 10 on a CPU, else all)")
     ap.add_argument("--seed", type=int, default=0)
@@ -345,7 +357,10 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     policies = (tiny_policies(scene, args.seed) if args.tiny
                 else load_policies({role: getattr(args, role) for role in scene.policies}))
     if "dp" in policies:
-        policies["dp"] = dataclasses.replace(policies["dp"], compute_dtype=args.dtype, unet_impl=args.unet_impl)
+        dp = dataclasses.replace(policies["dp"], compute_dtype=args.dtype, unet_impl=args.unet_impl)
+        if dp.config.noise_scheduler_type != args.scheduler:
+            dp = dataclasses.replace(dp, config=dataclasses.replace(dp.config, noise_scheduler_type=args.scheduler))
+        policies["dp"] = dp
     task = task_of(scene, args.task)
     trials = task.load_trials(args.trials)
     n, n_sweep = run_size(args, quick, table, len(trials))
@@ -401,7 +416,7 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
                  for name, v in table.variants.items() if name in run_methods and ("dp", v.method) in programs]
     cells = "ours [95% Wilson interval over trials] (paper)" if task.proportion_metrics else "ours (paper)"
     caption = (f"{scene.name} steering: {cells}. {len(trials)} trials x {args.batch} samples, "
-               f"{args.steps} DDIM steps, {', '.join(steering)}; "
+               f"{args.steps} {args.scheduler} steps, {', '.join(steering)}; "
                f"{table.units}; DP U-Net {args.unet_impl}/{args.dtype}; device {info['device']}.")
     groups = task.trial_groups(trials)
     by_group = collision_by_group(per, groups)
@@ -417,8 +432,9 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     report = {
         **info,
         "scene": scene.name,
-        "settings": {"task": task.name, "trials": str(args.trials or task.default_trials), "n_trials": len(trials),
-                     "batch_size": args.batch, "num_inference_steps": args.steps, "beta": dict(task.guide_ratio),
+        "settings": {"task": task.name, "trials": _shown_path(args.trials or task.default_trials), "n_trials": len(trials),
+                     "batch_size": args.batch, "num_inference_steps": args.steps, "scheduler": args.scheduler,
+                     "beta": dict(task.guide_ratio),
                      "variants": {k: dataclasses.asdict(v) for k, v in table.variants.items()},
                      "guide_ratios": betas,
                      "ss_mcmc_steps": itps_jax.DEFAULTS["ss_mcmc_steps"], "op_steps": itps_jax.DEFAULTS["op_steps"],

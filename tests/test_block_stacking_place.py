@@ -2,6 +2,8 @@
 should go. States, the release metrics on hand-made cases, the physics of a scripted place
 (success, and failure 3 cm off), the scene's scoring and a tiny end-to-end sweep."""
 
+from pathlib import Path
+
 import jax
 import numpy as np
 import pytest
@@ -139,8 +141,10 @@ def test_tiny_sweep_on_place_trials(tmp_path):
     from benchmarks import sweep
 
     report = sweep.main("block_stacking", ["--tiny", "--task", "place", "--n-trials", "2", "--batch", "4",
-                                           "--steps", "2", "--no-sweep", "--out", str(tmp_path)])
-    assert report["settings"]["task"] == "place" and report["settings"]["trials"] == str(PLACE_PATH)
+                                           "--steps", "2", "--scheduler", "ddpm", "--no-sweep", "--out", str(tmp_path)])
+    assert report["settings"]["task"] == "place" and Path(report["settings"]["trials"]).resolve() == PLACE_PATH.resolve()
+    # The DP ran DDPM's stochastic step (the author's block-stacking configuration), as recorded.
+    assert report["settings"]["scheduler"] == "DDPM" and "2 DDPM steps" in (tmp_path / "table.md").read_text()
     for m in ("pr", "gd", "ss"):
         r = report["results"]["dp"][m]
         assert r["as"] + r["af"] + r["ms"] + r["mf"] == pytest.approx(1.0)

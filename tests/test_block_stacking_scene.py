@@ -365,6 +365,18 @@ def test_evaluate_scores_physical_picks(pick, trials):
     from benchmarks.block_stacking import TABLE
 
     assert set(k for k, _ in TABLE.metric_rows) <= set(summary)
+    # RS reads no sketch: it executes an unranked sample (the first), whatever the sketch traces.
+    _, rs = pick.evaluate("rs", {"actions": samples, "policy_actions": samples}, chosen_trials)
+    assert rs["chosen"].tolist() == [0] * len(chosen_trials)
+    assert rs["aligned"].all() and rs["success"].all()
+
+
+def test_which_sample_is_executed_ranked_or_not():
+    nan = np.nan
+    l2 = np.array([[0.3, 0.1, 0.2], [nan, 0.5, 0.1], [nan, nan, nan]])
+    assert metrics.executed_sample(l2, ranked=True).tolist() == [1, 2, 0]
+    # Unranked: the first finite sample, whatever its distance; the first when none is finite.
+    assert metrics.executed_sample(l2, ranked=False).tolist() == [0, 1, 0]
 
 
 def test_collision_wraps_plan_collision_with_the_trials_state(scene, trials):

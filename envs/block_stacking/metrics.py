@@ -55,6 +55,7 @@ __all__ = [
     "aligned",
     "close_point",
     "closest_sample",
+    "executed_sample",
     "collision_rate",
     "outcome_rates",
     "outcomes",
@@ -107,6 +108,22 @@ def closest_sample(l2: np.ndarray) -> np.ndarray:
     """Index of the least-L2 sample per trial, ``(N, B) -> (N,)``; a non-finite L2 never wins."""
     l2 = np.where(np.isfinite(l2), l2, np.inf)
     return np.argmin(l2, axis=-1)
+
+
+def executed_sample(l2: np.ndarray, ranked: bool) -> np.ndarray:
+    """Which sample of each batch is executed, ``(N, B) -> (N,)``.
+
+    A method that reads the interaction executes the sample closest to it (the paper's "the
+    conditional sample with the smallest L2 distance to the sketch", :func:`closest_sample`).
+    One that does not (RS: "a trajectory sampled directly from the pre-trained model")
+    executes an unranked sample: the first finite one of its batch (the batch is i.i.d., so
+    the first is a random draw; a diverged one is drawn again), the first when none is finite.
+    """
+    l2 = np.asarray(l2)
+    if ranked:
+        return closest_sample(l2)
+    finite = np.isfinite(l2)
+    return np.where(finite.any(-1), finite.argmax(-1), 0)
 
 
 def _first_point(samples: np.ndarray, closed: bool) -> np.ndarray:

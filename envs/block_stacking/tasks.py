@@ -4,8 +4,9 @@ holding a cube; steer which cube it is put on), two tasks of one world
 (:class:`envs.block_stacking.world.BlockStackingWorld`).
 
 Both are steered by a 3-D sketch (:mod:`envs.block_stacking.trials`) and scored the same way:
-the sample closest to the sketch is executed in C MuJoCo from the trial's state, so CS is a
-physical outcome, and TA/CS/AS/AF/MS/MF come with the collision rate of the whole batch
+the sample closest to the sketch (RS, which reads no sketch: an unranked sample,
+:func:`~envs.block_stacking.metrics.executed_sample`) is executed in C MuJoCo from the trial's
+state, so CS is a physical outcome, and TA/CS/AS/AF/MS/MF come with the collision rate of the whole batch
 (:mod:`envs.block_stacking.metrics`). They differ in what a sample "goes for" and what success
 is: the grasp (:func:`~envs.block_stacking.metrics.targeted_block`,
 :func:`~envs.block_stacking.metrics.pick_success`) or the release
@@ -27,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import itps_jax
+from itps_jax.steering import METHOD_TABLE
 from envs.block_stacking import metrics
 from envs.block_stacking.scene import CUBE_CENTRE_DIMS, ENV_KEY, STATE_KEY, policy_env_dim
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, load_trials, observation_now, policy_samples_fn,
@@ -154,7 +156,7 @@ class StackingTask:
         blocks = np.stack([t.block_pos for t in trials])
         held = np.array([t.held for t in trials])
         l2 = np.stack([metrics.sample_l2(s, t.sketch) for s, t in zip(samples, trials)])
-        chosen = metrics.closest_sample(l2)
+        chosen = metrics.executed_sample(l2, ranked=METHOD_TABLE[method].needs_z)
         target = self._targets(samples, blocks, held)                          # (N, B)
         idx = np.arange(len(trials))
         chosen_target = target[idx, chosen]
