@@ -314,6 +314,9 @@ def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None,
                          "trials, every trial of a --trials file)")
     ap.add_argument("--sweep-trials", type=int, default=None,
                     help=f"trials in the β sweep (default: all; quick: {q['sweep_trials']})")
+    ap.add_argument("--methods", default=None,
+                    help="comma list of the DP's methods (default: the table's); any steering method "
+                         "(e.g. gd_clip) or the table's variants")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--steps", type=int, default=10, help="denoising steps the DP visits")
     ap.add_argument("--scheduler", type=str.upper, default="DDIM", choices=("DDIM", "DDPM"),
@@ -350,6 +353,12 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     if add_arguments is not None:
         add_arguments(parser)
     args = parser.parse_args(argv)
+    if args.methods:
+        names = tuple(dict.fromkeys(m.strip().lower() for m in args.methods.split(",") if m.strip()))
+        try:
+            table = dataclasses.replace(table, methods={**table.methods, "dp": names})
+        except ValueError as e:
+            parser.error(f"--methods: {e}")
     t_start = time.perf_counter()
     info = device_info()
     quick, why = run_mode(args, info["platform"], table.quick["trials"])

@@ -141,10 +141,12 @@ def test_tiny_sweep_on_place_trials(tmp_path):
     from benchmarks import sweep
 
     report = sweep.main("block_stacking", ["--tiny", "--task", "place", "--n-trials", "2", "--batch", "4",
-                                           "--steps", "2", "--scheduler", "ddpm", "--no-sweep", "--out", str(tmp_path)])
+                                           "--steps", "2", "--scheduler", "ddpm", "--methods", "pr,gd,gd_clip,ss",
+                                           "--no-sweep", "--out", str(tmp_path)])
+    assert list(report["methods"]) == ["pr", "gd", "gd_clip", "ss"]
     assert report["settings"]["task"] == "place" and Path(report["settings"]["trials"]).resolve() == PLACE_PATH.resolve()
     # The DP ran DDPM's stochastic step (the author's block-stacking configuration), as recorded.
     assert report["settings"]["scheduler"] == "DDPM" and "2 DDPM steps" in (tmp_path / "table.md").read_text()
-    for m in ("pr", "gd", "ss"):
+    for m in ("pr", "gd", "gd_clip", "ss"):
         r = report["results"]["dp"][m]
         assert r["as"] + r["af"] + r["ms"] + r["mf"] == pytest.approx(1.0)

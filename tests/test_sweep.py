@@ -84,6 +84,14 @@ def test_a_named_trial_file_runs_whole_and_quick_trims_only_the_shipped_trials()
     assert run_size(ns(sweep_trials=3), False, table, 10) == (10, 3)
 
 
+def test_methods_option_refuses_a_name_that_is_neither_a_method_nor_a_variant(capsys):
+    from benchmarks import block_stacking
+
+    with pytest.raises(SystemExit):
+        block_stacking.main(["--tiny", "--methods", "gd,gd_clipp", "--out", "/nonexistent/never_written"])
+    assert "gd_clipp" in capsys.readouterr().err
+
+
 # --- Program's β against steer ---------------------------------------------------------------
 
 @pytest.fixture(scope="module")
