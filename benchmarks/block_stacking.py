@@ -1,18 +1,21 @@
 """Block stacking sketch steering: the paper's Table "Block Stacking Results" (§IV-B) and a β sweep.
 
 The block-stacking instance of the scene-generic sweep (:mod:`benchmarks.sweep`): every trial
-is a 3-D sketch toward the cube the synthetic user wants picked next
-(``envs/block_stacking/data/trials.jsonl`` unless ``--trials``). The DP runs RS, PR, BI, GD at
+is a 3-D sketch toward the cube the synthetic user wants picked next (the pick task,
+``envs/block_stacking/data/trials.jsonl`` unless ``--trials``), or, with ``--task place``, the cube
+the held one should go on (``place_trials.jsonl``). The DP runs RS, PR, BI, GD at
 the paper's β = 25, the table's two GD columns (``gd_late0``: β = 100 for the first half of the
 denoising steps and 0 after; ``gd_beta100``: β = 100 throughout) and SS at β = 60 with M = 4,
-32 samples each with 10 DDIM steps; the sample closest to the sketch is executed in C MuJoCo
+32 samples each with 10 DDIM steps (``--steps``, ``--scheduler ddpm``; ``--methods`` picks others,
+e.g. ``gd_clip``); the sample closest to the sketch (RS: an unranked one) is executed in C MuJoCo
 and scored as TA/CS/AS/AF/MS/MF with 95% Wilson intervals, beside the collision rate
 (:mod:`envs.block_stacking.metrics`).
 
 Usage::
 
     python -m benchmarks.block_stacking [--quick | --full] [--out results/block_stacking]
-        [--dp block_stacking_dp] [--trials path] [--towers N] [--stroke hand|reach_hand]
+        [--dp block_stacking_dp] [--task pick|place] [--trials path] [--methods a,b]
+        [--steps N] [--scheduler DDIM|DDPM] [--towers N] [--stroke hand|reach_hand]
 
 Then the full-tower run (:mod:`benchmarks.block_stacking_towers`): every method builds ``--towers``
 four-cube towers (10 quick, 50 full) in a random chosen order, one steered pick and place per
