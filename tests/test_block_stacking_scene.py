@@ -11,9 +11,7 @@ import pytest
 
 from envs.block_stacking import metrics
 from envs.block_stacking.planner import minimum_jerk
-from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, load_trials, save_trials, sketch_cuts,
-                                        synthesize_trials)
-from benchmarks.block_stacking import TABLE as BS_TABLE
+from envs.block_stacking.trials import Trial, clear_blocks, load_trials, save_trials, sketch_cuts, synthesize_trials
 from itps_jax.scenes import Scene, Task, World, load_scene, scene_names
 
 
@@ -450,19 +448,6 @@ def test_the_user_can_watch_a_policys_unconditional_samples(scene):
     out = synthesize_trials(2, seed=1, samples_fn=fn)
     assert [t.choice for t in out] == ["missed_by_samples"] * 2
     assert np.asarray(fn(out[0].qpos, 0.0)).shape == (4, 15, 4)
-
-
-def test_tiny_sweep_runs_end_to_end(tmp_path):
-    from benchmarks import sweep
-
-    report = sweep.main("block_stacking", ["--tiny", "--n-trials", "2", "--batch", "4", "--steps", "2",
-                                           "--no-sweep", "--out", str(tmp_path)])
-    assert list(report["results"]["dp"]) == list(BS_TABLE.methods["dp"])  # variants too
-    for m in ("rs", "pr", "bi", "gd", "gd_late0", "gd_beta100", "ss"):
-        r = report["results"]["dp"][m]
-        assert r["as"] + r["af"] + r["ms"] + r["mf"] == pytest.approx(1.0)
-        assert 0.0 <= r["collision"] <= 1.0
-    assert (tmp_path / "qualitative.png").is_file() and (tmp_path / "results.json").is_file()
 
 
 def test_every_shipped_trial_is_pickable_and_off_centre_picks_fail(scene, trials):

@@ -182,6 +182,7 @@ def test_block_stacking_entry_runs_every_variant_with_intervals(tmp_path):
                                   "--steps", "2", "--towers", "1", "--out", str(tmp_path)])
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["device"] and saved["date"] and saved["methods"] == saved["results"]["dp"]
+    assert (tmp_path / "qualitative.png").is_file() and (tmp_path / "table.md").is_file()
     assert list(saved["methods"]) == list(BS_TABLE.methods["dp"]) and saved["settings"]["task"] == "pick"
     for m, r in saved["methods"].items():
         assert {"ta", "cs", "as", "af", "ms", "mf", "collision"} <= set(r)
