@@ -152,9 +152,8 @@ class Table:
         A variant gives its base method and its per-visited-step β (``(n_visit,)``); a plain
         method runs at the task's β (``guide_ratio``, 0 for the methods that do not read it).
         """
-        variant = self.variants.get(name)
-        if variant is not None:
-            return variant.method, variant.guide_ratios(n_visit)
+        if name in self.variants:
+            return self.base_method(name), self.variants[name].guide_ratios(n_visit)
         return name, default_guide_ratio(name, guide_ratio)
 
 

@@ -75,12 +75,16 @@ class StackingTask:
         """
         path = self.default_trials if path is None else path
         trials = load_trials(path)
-        wrong = [i for i, t in enumerate(trials) if (t.placement is not None) != self._holding]
+        wrong = self._others(trials)
         if wrong:
             other = "pick" if self._holding else "place"
             raise ValueError(f"{path}: trials {wrong[:5]}{'...' if len(wrong) > 5 else ''} are {other} trials, "
                              f"not {self.name} trials; run them as the {other} task (--task {other})")
         return trials
+
+    def _others(self, trials: Sequence[Trial]) -> list[int]:
+        """Indices of the trials that belong to the other task (a place trial holds a cube)."""
+        return [i for i, t in enumerate(trials) if (t.placement is not None) != self._holding]
 
     def samples_fn(self, policy, batch_size: int = 32, seed: int = 0, num_inference_steps: int = 10):
         """The synthetic user's view of a policy (:func:`envs.block_stacking.trials.policy_samples_fn`)."""
@@ -148,7 +152,7 @@ class StackingTask:
         Raises:
           ValueError: for a trial of the other task.
         """
-        wrong = [i for i, t in enumerate(trials) if (t.placement is not None) != self._holding]
+        wrong = self._others(trials)
         if wrong:
             raise ValueError(f"trials {wrong[:5]} are not {self.name} trials: score each task's trials with its task")
         samples = np.asarray(outputs["policy_actions"] if method == "op" else outputs["actions"])
