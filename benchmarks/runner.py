@@ -27,7 +27,7 @@ from itps_jax.program import SteerProgram, stack_trials
 from itps_jax.scenes import task_of
 
 __all__ = [
-    "CPU_CHUNK", "CI_COMPILER_OPTIONS", "Program", "default_chunk", "device_info", "load_policies",
+    "CPU_CHUNK", "CI_COMPILER_OPTIONS", "Program", "default_chunk", "device_info", "load_policies", "skips_role",
     "random_variables", "tiny_policies", "trial_inputs", "write_text",
 ]
 
@@ -120,10 +120,14 @@ def tiny_policies(scene, seed: int = 0) -> dict:
     return {role: p for role, p in out.items() if role in scene.policies}
 
 
+def skips_role(src) -> bool:
+    """Whether a policy source (``--dp``, ``--act``) skips its role: ``None``, empty or ``"none"``."""
+    return not src or str(src).lower() == "none"
+
+
 def load_policies(sources: dict) -> dict:
-    """``{role: policy}`` from ``{role: shipped name or folder}``; ``None``/"none" skips a role."""
-    return {role: itps_jax.load_pretrained(src) for role, src in sources.items()
-            if src and str(src).lower() != "none"}
+    """``{role: policy}`` from ``{role: shipped name or folder}``; a role :func:`skips_role` is left out."""
+    return {role: itps_jax.load_pretrained(src) for role, src in sources.items() if not skips_role(src)}
 
 
 def trial_inputs(task, policy, trials: Sequence, method: str):

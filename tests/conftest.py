@@ -5,9 +5,11 @@ MJX step can hang under XLA's concurrency-optimised CPU scheduler) before any te
 backend: XLA reads the flags once, at the first computation of the session.
 
 Many tests compile the same program again (the same tiny policies in the same steering program,
-built by different callers): a compilation cache for the session, in a fresh temporary folder
-removed at the end, serves those from the first compile. ``ITPS_TEST_COMPILE_CACHE=0`` turns it
-off; it never outlives the run, so every run starts cold.
+built by different callers): a compilation cache for the run, in a fresh temporary folder
+removed at the end, serves those from the first compile. The pytest-xdist workers the suite runs
+on (``-n 2`` in ``pyproject.toml``; ``-n 0`` for one process) share the controller's folder, so a
+program one worker compiled serves the other. ``ITPS_TEST_COMPILE_CACHE=0`` turns it off; it never
+outlives the run, so every run starts cold.
 """
 
 import os
@@ -30,8 +32,14 @@ def pytest_configure(config):
         return
     import jax
 
-    _CACHE_DIR = tempfile.mkdtemp(prefix="itps_jax_test_xla_")
-    jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
+    shared = os.environ.get("ITPS_TEST_CACHE_DIR")
+    if shared:  # a pytest-xdist worker: the controller's folder, shared by every worker
+        _CACHE_DIR = None
+        cache = shared
+    else:
+        _CACHE_DIR = cache = tempfile.mkdtemp(prefix="itps_jax_test_xla_")
+        os.environ["ITPS_TEST_CACHE_DIR"] = cache
+    jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 

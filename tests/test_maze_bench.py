@@ -189,8 +189,10 @@ def test_main_job_is_quick_on_a_cpu_and_full_elsewhere():
 def test_sweep_runs_the_dp_in_the_asked_arithmetic(tmp_path):
     from benchmarks import maze_sweep
 
-    argv = ["--tiny", "--no-sweep", "--n-trials", "1", "--batch", "2", "--out", str(tmp_path)]
+    argv = ["--tiny", "--no-sweep", "--n-trials", "1", "--batch", "2", "--act", "none", "--methods", "gd",
+            "--out", str(tmp_path)]
     report = maze_sweep.main(argv + ["--dtype", "bfloat16", "--unet-impl", "gemm"])
+    assert list(report["results"]) == ["dp"] and list(report["results"]["dp"]) == ["gd"]
     assert report["settings"]["dp_compute_dtype"] == "bfloat16"
     assert report["settings"]["dp_unet_impl"] == "gemm"
     assert all(np.isfinite(r["avg_l2"]) for r in report["results"]["dp"].values())

@@ -56,10 +56,12 @@ def test_tokens_must_split_the_environment_state_evenly():
 def test_precomputed_conditioning_gives_the_same_eps():
     p = _policy()
     x, t, cond = _inputs()
-    direct = p.unet.apply(p.params, x, t, cond)
-    films = p.unet.apply(p.params, t, cond, method=type(p.unet).conditioning)
+    # Compiled, as the sampler runs them.
+    direct = jax.jit(lambda params: p.unet.apply(params, x, t, cond))(p.params)
+    films = jax.jit(lambda params: p.unet.apply(params, t, cond, method=type(p.unet).conditioning))(p.params)
     assert films[OBJECT_TOKENS].shape == (2, 3, 64)
-    np.testing.assert_allclose(np.asarray(p.unet.apply(p.params, x, films=films)), np.asarray(direct), atol=1e-6)
+    from_films = jax.jit(lambda params, films: p.unet.apply(params, x, films=films))(p.params, films)
+    np.testing.assert_allclose(np.asarray(from_films), np.asarray(direct), atol=1e-6)
     with pytest.raises(ValueError, match="object_tokens"):
         p.unet.apply(p.params, x, films={k: v for k, v in films.items() if k != OBJECT_TOKENS})
 
