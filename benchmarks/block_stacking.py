@@ -1,15 +1,18 @@
 """Block stacking sketch steering: the paper's Table "Block Stacking Results" (§IV-B) and a β sweep.
 
 The block-stacking instance of the scene-generic sweep (:mod:`benchmarks.sweep`): every trial
-is a 3-D sketch toward the cube the synthetic user wants picked next (the pick task,
-``envs/block_stacking/data/trials.jsonl`` unless ``--trials``), or, with ``--task place``, the cube
-the held one should go on (``place_trials.jsonl``). The DP runs RS, PR, BI, GD at
-the paper's β = 25, the table's two GD columns (``gd_late0``: β = 100 for the first half of the
-denoising steps and 0 after; ``gd_beta100``: β = 100 throughout) and SS at β = 60 with M = 4,
-32 samples each with 10 DDIM steps (``--steps``, ``--scheduler ddpm``; ``--methods`` picks others,
-e.g. ``gd_clip``); the sample closest to the sketch (RS: an unranked one) is executed in C MuJoCo
-and scored as TA/CS/AS/AF/MS/MF with 95% Wilson intervals, beside the collision rate
-(:mod:`envs.block_stacking.metrics`).
+is a 3-D sketch toward the cube the synthetic user wants picked next (the pick task's shipped
+trials unless ``--trials``), or, with ``--task place``, the cube the held one should go on. The DP
+samples as the paper's author configured it, DDPM with N = 100 steps and the x̂₀ clip
+(``--scheduler DDIM``, ``--steps`` for the others), and runs RS, PR, BI, GD at the paper's text's
+β = 25, GD with β = 25 and with β = 100 switched off for the last half of the steps
+(``gd25_late0``, ``gd_late0``: the paper's "β_{i≤50} = 0"), GD at β = 100 throughout
+(``gd_beta100``, the table's other column), the clip-correct GD (``gd_clip``, β = 25) and SS at
+β = 60 with M = 4, 32 samples each (``--methods`` picks a subset or others); the sample closest to
+the sketch (RS: an unranked one) is executed in C MuJoCo and scored as TA/CS/AS/AF/MS/MF with 95%
+Wilson intervals, beside the collision rate (:mod:`envs.block_stacking.metrics`), and again split
+by trial group: whether the batch PR ranks holds a sample for the intended cube (``in_batch``),
+and whether the stroke passes through another cube (``cuts_cube``).
 
 Usage::
 
@@ -18,13 +21,13 @@ Usage::
         [--steps N] [--scheduler DDIM|DDPM] [--towers N] [--stroke hand|reach_hand]
 
 Then the full-tower run (:mod:`benchmarks.block_stacking_towers`): every method builds ``--towers``
-four-cube towers (10 quick, 50 full) in a random chosen order, one steered pick and place per
+four-cube towers (2 quick, 50 full) in a random chosen order, one steered pick and place per
 move, executed in C MuJoCo; the rate of towers that stand in order, with its interval.
 
-On a CPU the default is ``--quick`` (20 trials, a three-point β sweep on 5 of them); elsewhere
-``--full``. Writes ``table.md``, ``results.json`` (with ``"methods"``: the DP's results by
-method, beside ``"device"`` and ``"date"``), ``tradeoff.png``, ``qualitative.png`` and
-``beta_sweep.png`` to ``--out``.
+On a CPU the default is ``--quick`` (8 trials, a three-point β sweep on 4 of them: fewer trials,
+not fewer denoising steps); elsewhere ``--full``. Writes ``table.md``, ``results.json`` (with
+``"methods"``: the DP's results by method, beside ``"device"`` and ``"date"``), ``tradeoff.png``,
+``qualitative.png`` and ``beta_sweep.png`` to ``--out``.
 """
 
 from __future__ import annotations
@@ -42,6 +45,10 @@ from benchmarks.block_stacking_towers import STROKES, run_towers
 __all__ = ["DEFAULT_OUT", "TABLE", "TOWERS_FULL", "TOWERS_QUICK", "main", "tower_table", "towers"]
 
 
+#: Trials a ``--quick`` run takes: fewer trials rather than fewer denoising steps.
+QUICK_TRIALS = 8
+
+
 def _paper(ta, cs, as_, af, ms, mf):
     return {"ta": ta, "cs": cs, "as": as_, "af": af, "ms": ms, "mf": mf}
 
@@ -56,8 +63,9 @@ def _paper(ta, cs, as_, af, ms, mf):
 #: after. The paper does not state that variant's β while on; we take 100, the other column's,
 #: so that ``gd_late0`` vs ``gd_beta100`` differ in the schedule alone.
 TABLE = sweep.Table(
-    methods={"dp": ("rs", "pr", "bi", "gd", "gd_late0", "gd_beta100", "ss")},
-    variants={"gd_late0": sweep.Variant("gd", 100.0, late_off_share=0.5), "gd_beta100": sweep.Variant("gd", 100.0)},
+    methods={"dp": ("rs", "pr", "bi", "gd", "gd25_late0", "gd_late0", "gd_beta100", "gd_clip", "ss")},
+    variants={"gd_late0": sweep.Variant("gd", 100.0, late_off_share=0.5), "gd_beta100": sweep.Variant("gd", 100.0),
+              "gd25_late0": sweep.Variant("gd", 25.0, late_off_share=0.5)},
     paper={"dp": {"pr": _paper(0.33, 1.00, 0.33, 0.00, 0.67, 0.00),
                   "gd_late0": _paper(0.83, 0.84, 0.67, 0.16, 0.17, 0.00),
                   "gd_beta100": _paper(0.86, 0.15, 0.15, 0.71, 0.00, 0.14)}},
@@ -67,11 +75,13 @@ TABLE = sweep.Table(
     paired_findings=(("gd_late0", "gd_beta100", "as"), ("gd_late0", "gd_beta100", "cs"),
                      ("ss", "gd_late0", "as"), ("gd_beta100", "pr", "ta"), ("gd_beta100", "pr", "cs"),
                      ("gd", "pr", "ta"), ("ss", "gd", "collision")),
+    quick={"trials": QUICK_TRIALS, "sweep_trials": 4, "beta_grid": (0.0, 150.0)},
+    sampler=("DDPM", 100),
 )
 
 DEFAULT_OUT = Path("results/block_stacking")
 #: Full-tower runs per method: ``--quick`` and ``--full`` (``--towers`` overrides).
-TOWERS_QUICK, TOWERS_FULL = 10, 50
+TOWERS_QUICK, TOWERS_FULL = 2, 50
 
 
 def _add_arguments(ap: argparse.ArgumentParser) -> None:
@@ -87,7 +97,7 @@ def towers(methods, policy, guide_ratios: dict, n_towers: int, seed: int = 0, ba
     """The full-tower run of each method name (a variant runs its base method at its β).
 
     Args:
-        methods: method names of the table (``TABLE.methods["dp"]``).
+        methods: method names of the table (``TABLE.methods["dp"]``) or its variants.
         policy: the block-stacking DP.
         guide_ratios: ``{name: β}`` as the sweep resolved them (scalar or one per visited step).
         n_towers: towers per method (the same layouts, orders and strokes for every method).
@@ -131,7 +141,8 @@ def _tower_run(args, report, policies, quick):
     n = args.towers if args.towers is not None else (TOWERS_QUICK if quick else TOWERS_FULL)
     if n <= 0 or "dp" not in policies:
         return {}, ""
-    res = towers(TABLE.methods["dp"], policies["dp"], report["settings"]["guide_ratios"]["dp"], n,
+    ratios = report["settings"]["guide_ratios"]["dp"]                # the methods this run ran (--methods)
+    res = towers(list(ratios), policies["dp"], ratios, n,
                  seed=args.seed, batch_size=args.batch, num_inference_steps=args.steps, stroke=args.stroke)
     return {"towers": res}, tower_table(res)
 

@@ -45,7 +45,7 @@ PUBLISHED = {
     "H100": {32: {"ss": 319.0, "pr": 59.0, "gd": 78.0}, 3200: {"ss": 1091.0}},
     "2-core CPU": {32: {"ss": 5000.0, "gd": 1200.0}},
 }
-METHODS = ("rs", "pr", "op", "bi", "gd", "ss")
+#: The methods ``--quick`` times (the full run times all of ``itps_jax.METHODS``).
 QUICK_METHODS = ("pr", "gd", "ss")
 
 
@@ -127,7 +127,7 @@ def main(argv=None) -> dict:
 
     info = device_info()
     print("device:", jax.devices()[0].device_kind, f"({info['platform']})")
-    methods = args.methods.split(",") if args.methods else list(QUICK_METHODS if args.quick else METHODS)
+    methods = args.methods.split(",") if args.methods else list(QUICK_METHODS if args.quick else itps_jax.METHODS)
     n_list = [int(x) for x in (args.batches or ("1" if args.quick else "1,100")).split(",")]
     runs = args.runs or (3 if args.quick else 5)
     trials = SKETCH.load_trials(args.trials)

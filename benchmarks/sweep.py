@@ -37,12 +37,12 @@ from itps_jax.policies.unet import IMPLS
 from itps_jax.steering import METHOD_TABLE, default_guide_ratio
 from benchmarks import plots
 from benchmarks.runner import (CI_COMPILER_OPTIONS, Program, default_chunk, device_info, load_policies,
-                               tiny_policies, write_text)
+                               skips_role, tiny_policies, write_text)
 from benchmarks.stats import paired_difference, wilson_interval
 from itps_jax.scenes import load_scene, task_of
 
 __all__ = [
-    "BETA_GRID", "QUICK", "Table", "Variant", "table_of", "proportion_intervals", "collision_by_group",
+    "BETA_GRID", "QUICK", "Table", "Variant", "table_of", "proportion_intervals", "collision_by_group", "outcomes_by_group",
     "group_table", "paired_findings", "paired_table", "markdown_table", "run_mode", "run_size", "build_parser", "main",
 ]
 
@@ -119,6 +119,8 @@ class Table:
         the same trials; ``metric`` is ``"collision"`` or a key of the task's ``proportion_metrics``.
       variants: ``{name: Variant}``, the named settings beside the plain methods; may be empty.
       quick: ``{"trials": int, "sweep_trials": int, "beta_grid": (β, ...)}``, what ``--quick`` runs.
+      sampler: ``(scheduler, steps)`` the DP samples with unless ``--scheduler`` / ``--steps`` say
+        otherwise: ``("DDIM", 10)`` (the published maze code) or ``("DDPM", 100)`` (block stacking's).
 
     Raises:
       ValueError: for a method name that is neither a steering method nor one of ``variants``,
@@ -132,8 +134,11 @@ class Table:
     paired_findings: Sequence[tuple[str, str, str]] = ()
     variants: Mapping[str, Variant] = dataclasses.field(default_factory=dict)
     quick: Mapping[str, Any] = dataclasses.field(default_factory=lambda: dict(QUICK))
+    sampler: tuple[str, int] = ("DDIM", 10)
 
     def __post_init__(self):
+        if self.sampler[0] not in ("DDIM", "DDPM") or int(self.sampler[1]) < 1:
+            raise ValueError(f"sampler must be ('DDIM' or 'DDPM', steps >= 1), got {self.sampler!r}")
         unknown = sorted({m for ms in self.methods.values() for m in ms} - set(METHOD_TABLE) - set(self.variants))
         clash = sorted(set(self.variants) & set(METHOD_TABLE))
         if unknown:
@@ -203,6 +208,31 @@ def group_table(by_group: dict, groups: dict) -> str:
     for p, d in by_group.items():
         for m, r in d.items():
             lines.append(f"| {p.upper()} | {m.upper()} | " + " | ".join(fmt(r[g]) for g in names) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def outcomes_by_group(per: dict, groups: dict, proportion_metrics: dict, keys=("ta", "cs", "as")) -> dict:
+    """Fraction-of-trials metrics (``keys``, of ``proportion_metrics``: metric -> per-trial key) per
+    role x method over each named trial group, ``None`` for an empty group: e.g. TA where the
+    batch PR ranks holds the intended cube, and where it does not."""
+    keys = [k for k in keys if k in proportion_metrics]
+    return {p: {m: {g: ({k: float(np.mean(np.asarray(r[proportion_metrics[k]], bool)[mask])) for k in keys}
+                        if mask.any() else None) for g, mask in groups.items()}
+                for m, r in d.items()} for p, d in per.items()}
+
+
+def outcome_group_table(by_group: dict, groups: dict) -> str:
+    """Markdown for :func:`outcomes_by_group`: one column per group, cells the metrics in order
+    (TA / CS / AS)."""
+    names = list(groups)
+    keys = next((list(v) for d in by_group.values() for r in d.values() for v in r.values() if v), [])
+    lines = [f"{' / '.join(k.upper() for k in keys)} by trial group: "
+             + ", ".join(f"{g} ({int(groups[g].sum())} trials)" for g in names) + ".",
+             "", "| Policy | Method | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for p, d in by_group.items():
+        for m, r in d.items():
+            cells = ["-" if r[g] is None else " / ".join(f"{v:.2f}" for v in r[g].values()) for g in names]
+            lines.append(f"| {p.upper()} | {m.upper()} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -292,9 +322,11 @@ def run_size(args: argparse.Namespace, quick: bool, table: Table, n_available: i
 
 
 def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None,
-                 quick: Optional[Mapping[str, Any]] = None) -> argparse.ArgumentParser:
+                 quick: Optional[Mapping[str, Any]] = None,
+                 sampler: tuple[str, int] = ("DDIM", 10)) -> argparse.ArgumentParser:
     """The sweep's options for ``scene``; ``out`` is ``--out``'s default (``results/<scene>_sweep``),
-    ``quick`` the table's quick-run sizes (default :data:`QUICK`)."""
+    ``quick`` the table's quick-run sizes (default :data:`QUICK`), ``sampler`` the table's
+    ``(scheduler, steps)``."""
     ap = argparse.ArgumentParser(prog=prog or f"python -m benchmarks.sweep {scene.name}",
                                  description=f"{scene.name}: steering sweep, every policy x method, beside the paper.")
     mode = ap.add_argument_group("run size (default: --quick on a CPU, --full elsewhere)")
@@ -317,8 +349,8 @@ def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None,
                     help="comma list of the DP's methods (default: the table's); any steering method "
                          "(e.g. gd_clip) or the table's variants")
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--steps", type=int, default=10, help="denoising steps the DP visits")
-    ap.add_argument("--scheduler", type=str.upper, default="DDIM", choices=("DDIM", "DDPM"),
+    ap.add_argument("--steps", type=int, default=int(sampler[1]), help="denoising steps the DP visits (default %(default)s)")
+    ap.add_argument("--scheduler", type=str.upper, default=sampler[0], choices=("DDIM", "DDPM"),
                     help="the DP's reverse step (DDIM with eta 0, or DDPM's stochastic step; default %(default)s)")
     ap.add_argument("--chunk", type=int, default=None,
                     help="trials per compiled call (0: all at once; default: 10 on a CPU, else all)")
@@ -348,7 +380,7 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     """
     scene = load_scene(scene_name)
     table = table_of(scene_name) if table is None else table
-    parser = build_parser(scene, prog, out, table.quick)
+    parser = build_parser(scene, prog, out, table.quick, table.sampler)
     if add_arguments is not None:
         add_arguments(parser)
     args = parser.parse_args(argv)
@@ -362,8 +394,10 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     info = device_info()
     quick, why = run_mode(args, info["platform"], table.quick["trials"])
     args.out.mkdir(parents=True, exist_ok=True)
-    policies = (tiny_policies(scene, args.seed) if args.tiny
-                else load_policies({role: getattr(args, role) for role in scene.policies}))
+    if args.tiny:  # CI's random policies, in the roles not skipped ('none')
+        policies = {r: p for r, p in tiny_policies(scene, args.seed).items() if not skips_role(getattr(args, r))}
+    else:
+        policies = load_policies({role: getattr(args, role) for role in scene.policies})
     if "dp" in policies:
         dp = dataclasses.replace(policies["dp"], compute_dtype=args.dtype, unet_impl=args.unet_impl)
         if dp.config.noise_scheduler_type != args.scheduler:
@@ -426,10 +460,13 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     caption = (f"{scene.name} steering: {cells}. {len(trials)} trials x {args.batch} samples, "
                f"{args.steps} {args.scheduler} steps, {', '.join(steering)}; "
                f"{table.units}; DP U-Net {args.unet_impl}/{args.dtype}; device {info['device']}.")
-    groups = task.trial_groups(trials)
+    groups = task.trial_groups(trials, per.get("dp"))
     by_group = collision_by_group(per, groups)
+    outcome_groups = outcomes_by_group(per, groups, task.proportion_metrics) if task.proportion_metrics else {}
     paired = paired_findings(per, table.paired_findings, task.proportion_metrics)
     markdown = markdown_table(table, results, caption) + "\n" + group_table(by_group, groups)
+    if outcome_groups:
+        markdown += "\n" + outcome_group_table(outcome_groups, groups)
     if paired:
         markdown += "\n" + paired_table(paired, dict(table.metric_rows))
     plots.plot_tradeoff(results, table.paper, table.metric_rows, table.units, args.out / "tradeoff.png")
@@ -456,6 +493,7 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
         "beta_sweep": sweep, "timing": timing, "beta_sweep_s": sweep_timing, "wall_s": round(wall, 3),
         "trial_groups": {g: int(mask.sum()) for g, mask in groups.items()},
         "collision_by_group": by_group,
+        **({"outcomes_by_group": outcome_groups} if outcome_groups else {}),
         "paired": paired,
         # The collision slice again under the key earlier result files use.
         "paired_collision": paired.get("collision", {}),

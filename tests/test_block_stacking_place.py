@@ -141,9 +141,9 @@ def test_tiny_sweep_on_place_trials(tmp_path):
     from benchmarks import sweep
 
     report = sweep.main("block_stacking", ["--tiny", "--task", "place", "--n-trials", "2", "--batch", "4",
-                                           "--steps", "2", "--scheduler", "ddpm", "--methods", "pr,gd,gd_clip,ss",
+                                           "--steps", "2", "--scheduler", "ddpm", "--methods", "rs,pr,gd,gd_clip,ss",
                                            "--no-sweep", "--out", str(tmp_path)])
-    assert list(report["methods"]) == ["pr", "gd", "gd_clip", "ss"]
+    assert list(report["methods"]) == ["rs", "pr", "gd", "gd_clip", "ss"]
     assert report["settings"]["task"] == "place" and Path(report["settings"]["trials"]).resolve() == PLACE_PATH.resolve()
     # The DP ran DDPM's stochastic step (the author's block-stacking configuration), as recorded.
     assert report["settings"]["scheduler"] == "DDPM" and "2 DDPM steps" in (tmp_path / "table.md").read_text()

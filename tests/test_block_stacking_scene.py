@@ -11,7 +11,8 @@ import pytest
 
 from envs.block_stacking import metrics
 from envs.block_stacking.planner import minimum_jerk
-from envs.block_stacking.trials import Trial, clear_blocks, load_trials, save_trials, sketch_cuts, synthesize_trials
+from envs.block_stacking.trials import (CUTTING_PATH, MIXED_PATH, P_CUT, Trial, choose_cube, clear_blocks, load_trials, save_trials, sketch_cuts,
+                                       synthesize_trials)
 from itps_jax.scenes import Scene, Task, World, load_scene, scene_names
 
 
@@ -53,31 +54,44 @@ def test_each_task_refuses_the_other_tasks_trials(scene):
 
 
 def test_shipped_trials_pick_a_clear_cube_with_a_3d_stroke(trials):
-    assert len(trials) >= 100
-    for t in trials:
-        assert t.qpos.shape == (31,) and t.sketch.ndim == 2 and t.sketch.shape[1] == 3
-        assert clear_blocks(t.block_pos)[t.intended_block]
-        assert t.choice == "missed_by_samples" and t.placement is None
-        np.testing.assert_allclose(t.target, t.block_pos[t.intended_block])
-        # The stroke runs from near the gripper to near the cube (the user's imprecision is cm).
-        assert np.linalg.norm(t.sketch[0] - t.gripper_pos) < 0.06
-        assert np.linalg.norm(t.sketch[-1] - t.target) < 0.06
-        assert t.cuts == sketch_cuts(t.sketch, t.block_pos, t.intended_block)
-    # Partial towers appear, and some strokes cut through another cube (but not all).
-    assert any((~clear_blocks(t.block_pos)).any() for t in trials)
-    assert 0 < sum(t.cuts for t in trials) < len(trials)
-    assert len({t.intended_block for t in trials}) == 4
+    # The paper's protocol (the default), its cutting stress set and the earlier set.
+    sets = {"paper": (trials, "least_visited"), "cutting": (load_trials(CUTTING_PATH), "least_visited"),
+            "mixed": (load_trials(MIXED_PATH), "missed_by_samples")}
+    for name, (shipped, choice) in sets.items():
+        assert len(shipped) == 100, name
+        for t in shipped:
+            assert t.qpos.shape == (31,) and t.sketch.ndim == 2 and t.sketch.shape[1] == 3
+            assert clear_blocks(t.block_pos)[t.intended_block]
+            assert t.choice == choice and t.placement is None
+            np.testing.assert_allclose(t.target, t.block_pos[t.intended_block])
+            # The stroke runs from near the gripper to near the cube (the user's imprecision is cm).
+            assert np.linalg.norm(t.sketch[0] - t.gripper_pos) < 0.06
+            assert np.linalg.norm(t.sketch[-1] - t.target) < 0.06
+            assert t.cuts == sketch_cuts(t.sketch, t.block_pos, t.intended_block)
+        # Partial towers appear, and the user asks for every cube.
+        assert any((~clear_blocks(t.block_pos)).any() for t in shipped)
+        assert len({t.intended_block for t in shipped}) == 4
+    # The stress set has the paper set's states and nearly all its asks (the user's generator breaks
+    # ties among unvisited cubes after drawing differently), every stroke drawn through another cube.
+    paper, cutting, mixed = (sets[k][0] for k in ("paper", "cutting", "mixed"))
+    np.testing.assert_array_equal(np.stack([t.qpos for t in cutting]), np.stack([t.qpos for t in paper]))
+    assert sum(a.intended_block == b.intended_block for a, b in zip(cutting, paper)) >= 90
+    assert sum(t.cuts for t in cutting) > 80 and sum(t.cuts for t in paper) < 20
+    assert 0 < sum(t.cuts for t in mixed) < len(mixed)
 
 
 def test_trials_reproduce_from_the_seed_and_round_trip(tmp_path, trials):
-    # The shipped trials' user watched the shipped DP's 32 unconditional samples (seed 0).
+    # The shipped trials' user watched the shipped DP's 32 unconditional samples (seed 0): 100 DDPM
+    # steps for the paper's protocol, 10 DDIM steps for the earlier set.
     import itps_jax
 
-    watch = load_scene("block_stacking").tasks["pick"].samples_fn(itps_jax.load_pretrained("block_stacking_dp"), 32, 0)
-    again = synthesize_trials(5, seed=0, samples_fn=watch)
-    for a, b in zip(again, trials[:5]):
-        np.testing.assert_allclose(a.sketch, b.sketch, atol=1e-6)
-        assert a.intended_block == b.intended_block
+    dp, pick = itps_jax.load_pretrained("block_stacking_dp"), load_scene("block_stacking").tasks["pick"]
+    paper = synthesize_trials(1, seed=0, samples_fn=pick.samples_fn(dp, 32, 0, 100, "DDPM"))
+    again = synthesize_trials(5, seed=0, samples_fn=pick.samples_fn(dp, 32, 0), rule="miss_share", p_cut=P_CUT)
+    for made, shipped in ((paper, trials), (again, load_trials(MIXED_PATH))):
+        for a, b in zip(made, shipped):
+            np.testing.assert_allclose(a.sketch, b.sketch, atol=1e-6)
+            assert a.intended_block == b.intended_block and a.choice == b.choice
     path = tmp_path / "t.jsonl"
     save_trials(path, again)
     back = load_trials(path)
@@ -115,11 +129,38 @@ def test_synthetic_user_prefers_the_cube_the_samples_miss():
         # Every clear cube but the last is the target of many samples; the last of none.
         return _samples_for(blocks, [k for k in clear[:-1] for _ in range(8)] or [clear[0]])
 
-    out = synthesize_trials(12, seed=3, samples_fn=samples_fn)
-    for t, clear in zip(out, seen):
-        assert t.choice == "missed_by_samples"
-        if len(clear) > 1:
-            assert t.intended_block == clear[-1]
+    for rule, choice in (("least_visited", "least_visited"), ("miss_share", "missed_by_samples")):
+        seen.clear()
+        out = synthesize_trials(12, seed=3, samples_fn=samples_fn, rule=rule)
+        for t, clear in zip(out, seen):
+            assert t.choice == choice
+            if len(clear) > 1:
+                assert t.intended_block == clear[-1]
+
+
+def test_the_papers_rule_asks_for_the_cube_a_hand_made_batch_goes_for_least():
+    rng = np.random.default_rng(0)
+    clear = np.array([0, 1, 3])
+    # 20 samples for cube 0, 9 for 1, 3 for 3 (and some for none): the user asks for 3.
+    batch = np.array([0] * 20 + [1] * 9 + [3] * 3 + [-1] * 4)
+    assert choose_cube(rng, clear, batch, "least_visited") == (3, "least_visited")
+    # The earlier rule takes any cube at most a quarter of the batch goes for: 1 or 3.
+    assert {choose_cube(np.random.default_rng(s), clear, batch, "miss_share")[0] for s in range(40)} == {1, 3}
+    # Two cubes the batch never goes for: either, never a visited one.
+    picks = {choose_cube(np.random.default_rng(s), clear, np.array([0] * 30), "least_visited")[0] for s in range(40)}
+    assert picks == {1, 3}
+    assert choose_cube(rng, clear, None)[1] == "uniform_clear"
+    with pytest.raises(ValueError, match="rule must be one of"):
+        choose_cube(rng, clear, batch, "most_visited")
+
+
+def test_without_deliberate_cuts_no_stroke_is_drawn_through_a_cube_on_purpose():
+    # p_cut 0 draws every stroke as a hand does (a stroke may still graze a cube by chance); p_cut 1
+    # draws each through another cube, and nearly all then cut one.
+    calm = synthesize_trials(30, seed=2, p_cut=0.0)
+    cutting = synthesize_trials(30, seed=2, p_cut=1.0)
+    assert sum(t.cuts for t in cutting) >= 25
+    assert sum(t.cuts for t in calm) < sum(t.cuts for t in cutting) / 3
 
 
 # --- metrics on hand-made cases ---------------------------------------------------------------
@@ -446,7 +487,7 @@ def test_the_user_can_watch_a_policys_unconditional_samples(scene):
 
     fn = scene.tasks["pick"].samples_fn(tiny_policies(scene)["dp"], batch_size=4, num_inference_steps=2)
     out = synthesize_trials(2, seed=1, samples_fn=fn)
-    assert [t.choice for t in out] == ["missed_by_samples"] * 2
+    assert [t.choice for t in out] == ["least_visited"] * 2
     assert np.asarray(fn(out[0].qpos, 0.0)).shape == (4, 15, 4)
 
 

@@ -93,7 +93,7 @@ def test_block_stacking_line_that_is_not_an_object_is_refused(tmp_path):
 
 
 def test_shipped_block_stacking_trials_load_as_before():
-    for name in ("trials.jsonl", "place_trials.jsonl"):
+    for name in ("paper_trials.jsonl", "cutting_trials.jsonl", "trials.jsonl", "place_trials.jsonl"):
         path = bs_trials.DEFAULT_PATH.parent / name
         got = bs_trials.load_trials(path)
         lines = path.read_text().splitlines()

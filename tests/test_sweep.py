@@ -43,7 +43,11 @@ def test_variant_rejects_what_cannot_run(kwargs):
 
 def test_tables_resolve_their_methods_at_the_tasks_beta():
     pick, sketch = task_of(load_scene("block_stacking")), task_of(load_scene("maze2d"))
-    assert BS_TABLE.methods["dp"] == ("rs", "pr", "bi", "gd", "gd_late0", "gd_beta100", "ss")
+    assert BS_TABLE.methods["dp"] == ("rs", "pr", "bi", "gd", "gd25_late0", "gd_late0", "gd_beta100", "gd_clip", "ss")
+    # The paper's sampler is block stacking's default (the maze keeps the published maze code's).
+    assert BS_TABLE.sampler == ("DDPM", 100) and MAZE_TABLE.sampler == ("DDIM", 10)
+    base, beta = BS_TABLE.resolve("gd25_late0", 100, pick.guide_ratio)
+    assert base == "gd" and beta.tolist() == [25.0] * 50 + [0.0] * 50
     assert BS_TABLE.resolve("gd", 10, pick.guide_ratio) == ("gd", 25.0)
     assert BS_TABLE.resolve("ss", 10, pick.guide_ratio) == ("ss", 60.0)
     assert BS_TABLE.resolve("rs", 10, pick.guide_ratio) == ("rs", 0.0)
@@ -172,18 +176,43 @@ def test_intervals_and_paired_findings_from_per_trial_indicators():
     assert paired["collision"]["a-b"]["mean"] == pytest.approx(0.125)
 
 
+def test_outcomes_split_by_a_group_the_ranked_batch_decides():
+    from benchmarks.sweep import outcome_group_table, outcomes_by_group
+
+    pick = task_of(load_scene("block_stacking"))
+    trials = pick.load_trials()[:3]
+    intended = [t.intended_block for t in trials]
+    # PR's batch (2 samples each) holds the intended cube in trials 0 and 2, not in trial 1.
+    targets = np.array([[intended[0], -1], [(intended[1] + 1) % 4, -1], [-1, intended[2]]])
+    groups = pick.trial_groups(trials, {"pr": {"target": targets}})
+    assert groups["in_batch"].tolist() == [True, False, True] and groups["not_in_batch"].tolist() == [False, True, False]
+    assert "in_batch" not in pick.trial_groups(trials)          # no run, no batch groups
+    per = {"dp": {"pr": {"aligned": np.array([1, 0, 0], bool), "success": np.array([1, 1, 0], bool),
+                         "as": np.array([1, 0, 0], bool)}}}
+    split = outcomes_by_group(per, groups, pick.proportion_metrics)
+    assert split["dp"]["pr"]["in_batch"] == {"ta": 0.5, "cs": 0.5, "as": 0.5}
+    assert split["dp"]["pr"]["not_in_batch"] == {"ta": 0.0, "cs": 1.0, "as": 0.0}
+    assert split["dp"]["pr"]["cuts_cube"] is None or "ta" in split["dp"]["pr"]["cuts_cube"]
+    assert "| DP | PR |" in outcome_group_table(split, groups) and "0.50 / 0.50 / 0.50" in outcome_group_table(split, groups)
+
+
 # --- the entry point ---------------------------------------------------------------------------
 
 def test_block_stacking_entry_runs_every_variant_with_intervals(tmp_path):
     from benchmarks import block_stacking
 
     scene = task_of(load_scene("block_stacking"))
+    # Every variant and the plain GD it varies (RS, BI, gd_clip and SS run in the place and maze
+    # sweeps' tests).
+    methods = ("pr", "gd", "gd25_late0", "gd_late0", "gd_beta100")
     report = block_stacking.main(["--tiny", "--quick", "--n-trials", "2", "--sweep-trials", "1", "--batch", "4",
-                                  "--steps", "2", "--towers", "1", "--out", str(tmp_path)])
+                                  "--steps", "2", "--towers", "1", "--methods", ",".join(methods),
+                                  "--out", str(tmp_path)])
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["device"] and saved["date"] and saved["methods"] == saved["results"]["dp"]
     assert (tmp_path / "qualitative.png").is_file() and (tmp_path / "table.md").is_file()
-    assert list(saved["methods"]) == list(BS_TABLE.methods["dp"]) and saved["settings"]["task"] == "pick"
+    assert list(saved["methods"]) == list(methods) and saved["settings"]["task"] == "pick"
+    assert saved["settings"]["scheduler"] == "DDPM" and saved["settings"]["num_inference_steps"] == 2
     for m, r in saved["methods"].items():
         assert {"ta", "cs", "as", "af", "ms", "mf", "collision"} <= set(r)
         assert r["as"] + r["af"] + r["ms"] + r["mf"] == pytest.approx(1.0)
@@ -192,15 +221,21 @@ def test_block_stacking_entry_runs_every_variant_with_intervals(tmp_path):
             assert 0.0 <= lo <= r[k] <= hi <= 1.0 and hi - lo > 0
     assert saved["settings"]["guide_ratios"]["dp"]["gd_late0"] == [100.0, 0.0]
     assert {row["beta"] for row in saved["beta_sweep"]["gd"]} == {0.0, 25.0, 150.0}
-    assert set(saved["paired"]) == {"as", "cs", "ta", "collision"}
+    assert set(saved["paired"]) == {"as", "cs", "ta"}          # the collision pair is SS − GD: SS did not run
     table = (tmp_path / "table.md").read_text()
-    assert "| Policy | Metric | RS | PR | BI | GD | GD_LATE0 | GD_BETA100 | SS |" in table
+    assert "| Policy | Metric | PR | GD | GD25_LATE0 | GD_LATE0 | GD_BETA100 |" in table
+    # Outcomes split by whether PR's batch holds the intended cube, each group's trials counted once.
+    split = saved["outcomes_by_group"]["dp"]["pr"]
+    assert saved["trial_groups"]["in_batch"] + saved["trial_groups"]["not_in_batch"] == 2
+    if saved["trial_groups"]["not_in_batch"]:
+        assert split["not_in_batch"]["ta"] == 0.0          # PR cannot align with a cube its batch lacks
+    assert "TA / CS / AS by trial group" in table
     r = saved["methods"]["gd_late0"]
     assert f"{r['ta']:.3f} [{r['ci95']['ta'][0]:.2f}, {r['ci95']['ta'][1]:.2f}] (0.83)" in table
     assert "GD_LATE0 = GD β=100 for the first 1 of 2 steps then 0" in table
     assert report["methods"].keys() == saved["methods"].keys()
     # The full-tower run: every method (a variant at its own β), one tower each, in the table.
-    assert list(saved["towers"]) == list(BS_TABLE.methods["dp"])
+    assert list(saved["towers"]) == list(methods)
     for m, r in saved["towers"].items():
         lo, hi = r["ci95"]
         assert r["n"] == 1 and 0.0 <= lo <= r["tower"] <= hi <= 1.0

@@ -53,6 +53,7 @@ __all__ = [
     "SKETCH_STEPS",
     "TARGET_RADIUS",
     "aligned",
+    "batch_holds",
     "close_point",
     "closest_sample",
     "executed_sample",
@@ -186,6 +187,22 @@ def aligned(chosen_target: np.ndarray, intended: np.ndarray) -> np.ndarray:
     """TA per trial: the executed sample goes for the intended cube, ``(N,)`` bool."""
     chosen_target, intended = np.asarray(chosen_target), np.asarray(intended)
     return (chosen_target == intended) & (intended >= 0)
+
+
+def batch_holds(targets: np.ndarray, intended: np.ndarray) -> np.ndarray:
+    """Whether each trial's batch holds a sample that goes for the intended cube, ``(N,)`` bool.
+
+    Args:
+        targets: ``(N, B)`` the cube each sample goes for (:func:`targeted_block`, or
+            :func:`placed_on` in a place trial), -1 for none.
+        intended: ``(N,)`` the cube the user asked for.
+
+    Example:
+      >>> batch_holds(np.array([[0, 1, -1], [2, 2, 2]]), np.array([1, 0])).tolist()
+      [True, False]
+    """
+    targets, intended = np.asarray(targets), np.asarray(intended)
+    return ((targets == intended[:, None]) & (intended[:, None] >= 0)).any(-1)
 
 
 def pick_success(start_qpos: np.ndarray, end_qpos: np.ndarray, held: np.ndarray,

@@ -86,9 +86,10 @@ class StackingTask:
         """Indices of the trials that belong to the other task (a place trial holds a cube)."""
         return [i for i, t in enumerate(trials) if (t.placement is not None) != self._holding]
 
-    def samples_fn(self, policy, batch_size: int = 32, seed: int = 0, num_inference_steps: int = 10):
+    def samples_fn(self, policy, batch_size: int = 32, seed: int = 0, num_inference_steps: int = 10,
+                   scheduler: Optional[str] = None):
         """The synthetic user's view of a policy (:func:`envs.block_stacking.trials.policy_samples_fn`)."""
-        return policy_samples_fn(policy, batch_size, seed, num_inference_steps)
+        return policy_samples_fn(policy, batch_size, seed, num_inference_steps, scheduler)
 
     def interaction(self, trial: Trial, method: str, policy):
         """The trial's 3-D Sketch over the reach (:func:`envs.block_stacking.metrics.stroke_steps`
@@ -179,9 +180,18 @@ class StackingTask:
         out["min_l2"] = float(np.mean(np.min(np.where(np.isfinite(per_trial["l2"]), per_trial["l2"], np.inf), -1)))
         return out
 
-    def trial_groups(self, trials: Sequence[Trial]) -> dict[str, np.ndarray]:
+    def trial_groups(self, trials: Sequence[Trial], runs=None) -> dict[str, np.ndarray]:
+        """``cuts_cube`` / ``clean``: whether the stroke passes through another cube; with
+        ``runs`` holding PR's (or RS's: the same batch) per-trial arrays, also ``in_batch`` /
+        ``not_in_batch``: whether the batch PR ranks holds a sample that goes for the intended
+        cube (:func:`~envs.block_stacking.metrics.batch_holds`) -- PR can only align where it does."""
         cuts = np.array([t.cuts for t in trials], bool)
-        return {"cuts_cube": cuts, "clean": ~cuts}
+        groups = {"cuts_cube": cuts, "clean": ~cuts}
+        ranked = next((runs[m] for m in ("pr", "rs") if runs and m in runs), None)
+        if ranked is not None:
+            holds = metrics.batch_holds(ranked["target"], np.array([t.intended_block for t in trials]))
+            groups.update(in_batch=holds, not_in_batch=~holds)
+        return groups
 
 
 class PickTask(StackingTask):

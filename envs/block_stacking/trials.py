@@ -8,17 +8,21 @@ those trials are not public. :func:`synthesize_trials` stands in for the user:
    trials see single cubes and partial towers; the gripper is where the last move left it (above
    the workspace centre before the first), open, holding nothing.
 2. **What the user wants.** A *clear* cube (nothing on it) to pick next. With ``samples_fn``
-   (the policy's unconditional samples from that state), the user first looks at them and
-   prefers a clear cube that at most ``MISS_SHARE`` of the samples go for (uniformly among
-   those; the least-covered clear cube when every one is popular): steering is asked for what the
-   policy mostly would not do. Without it (no trained policy yet) the cube is uniform among the
-   clear ones, and the trial says so (``choice = "uniform_clear"``).
+   (the policy's unconditional samples from that state) the user first watches them, as the
+   paper's users watched the rollouts before sketching, and asks for the clear cube that batch
+   goes for least (:func:`choose_cube`, rule ``"least_visited"``: one it never goes for, where
+   there is one); the benchmark then ranks a fresh batch, as a person's next call would.
+   ``trials.jsonl`` used the earlier rule ``"miss_share"`` (any clear cube at most
+   :data:`MISS_SHARE` of the batch goes for). Without a policy the cube is uniform among the clear
+   ones, and the trial says so (``choice = "uniform_clear"``).
 3. **The stroke.** From near the gripper to near the cube's centre (the grasp point), drawn
    the way a hand draws: a quadratic curve whose middle is lifted by 0-8 cm and bowed sideways
    by ~4 cm, start and end off by ~1 cm (the end a little high, ~1 cm), uneven pen speed
-   (minimum-jerk timing with jitter), and a 2 mm tremor. With probability ``P_CUT`` the stroke is
-   drawn low through another cube (its middle passes that cube's centre), as a hurried user does;
-   ``cuts`` records whether any point of the stroke lies inside another cube, whichever the cause.
+   (minimum-jerk timing with jitter), and a 2 mm tremor. With probability ``p_cut`` the stroke
+   is drawn low through another cube (its middle passes that cube's centre), as a hurried user
+   does: 0 in the paper's protocol, 1 in the cutting stress set, :data:`P_CUT` in
+   ``trials.jsonl``; ``cuts`` records whether any point of the stroke lies inside another cube,
+   whichever the cause.
 
 Trials are JSON lines, one object each: ``qpos`` (31,) the scene configuration
 (:mod:`envs.block_stacking.scene`), ``grip`` the gripper's last command, ``sketch`` (L, 3),
@@ -29,10 +33,14 @@ clear ones)::
 
     python -m envs.block_stacking.trials --n 100 --seed 0 --out trials_uniform.jsonl
 
-and trials whose user first sees a policy's 32 unconditional samples, as the shipped
-``envs/block_stacking/data/trials.jsonl`` (100 pick trials, against the shipped DP)::
+and the shipped trial sets, whose user first watches the shipped DP's 32 unconditional samples
+(100 DDPM steps, seed 0): the paper's protocol (``paper_trials.jsonl``), its cutting stress set
+(``cutting_trials.jsonl``: every stroke drawn through another cube) and the earlier set
+(``trials.jsonl``: rule ``miss_share``, 10 DDIM steps, ``p_cut`` 0.3)::
 
-    python -m envs.block_stacking.trials --n 100 --seed 0 --policy block_stacking_dp --out envs/block_stacking/data/trials.jsonl
+    python -m envs.block_stacking.trials --n 100 --seed 0 --policy block_stacking_dp --out envs/block_stacking/data/paper_trials.jsonl
+    python -m envs.block_stacking.trials --n 100 --seed 0 --policy block_stacking_dp --p-cut 1 --out envs/block_stacking/data/cutting_trials.jsonl
+    python -m envs.block_stacking.trials --n 100 --seed 0 --policy block_stacking_dp --rule miss_share --p-cut 0.3 --steps 10 --scheduler DDIM --out envs/block_stacking/data/trials.jsonl
 
 ``--place`` draws place trials instead (:func:`synthesize_place_trials`: the gripper holds a cube,
 the user wants it put on another; ``envs/block_stacking/data/place_trials.jsonl`` holds 100).
@@ -60,18 +68,26 @@ from envs.storage import json_array
 from envs.tabletop.gripper import WORKSPACE_HALF, Z_RANGE
 from itps_jax.checkpoints import atomic_write_bytes
 
-__all__ = ["DEFAULT_PATH", "MISS_SHARE", "P_CUT", "clear_blocks", "cube_under",
+__all__ = ["CUTTING_PATH", "DEFAULT_PATH", "MISS_SHARE", "MIXED_PATH", "P_CUT", "RULES", "choose_cube", "clear_blocks", "cube_under",
            "draw_reach_stroke", "draw_stroke", "lift_as_reach", "lift_linear", "load_trials",
            "observation_now", "pinned_stroke", "place_states", "policy_samples_fn", "reach_stacks",
            "reach_stroke", "save_trials", "sketch_cuts", "straight_stroke", "synthesize_place_trials",
            "synthesize_trials", "Trial", "trial_observation", "trial_states"]
 
-#: The shipped trials.
-DEFAULT_PATH = Path(__file__).parent / "data" / "trials.jsonl"
+#: The shipped pick trials of the paper's protocol (the pick task's default).
+DEFAULT_PATH = Path(__file__).parent / "data" / "paper_trials.jsonl"
+#: Its stress set: the same states and user (97 of the 100 asks the same), every stroke drawn
+#: through another cube.
+CUTTING_PATH = DEFAULT_PATH.parent / "cutting_trials.jsonl"
+#: The earlier pick trials: rule ``"miss_share"``, 30% of the strokes drawn through another cube.
+MIXED_PATH = DEFAULT_PATH.parent / "trials.jsonl"
 #: A cube at most this share of the unconditional samples go for counts as "mostly missed".
 MISS_SHARE = 0.25
-#: Probability that the stroke is drawn through another cube.
+#: Probability that the stroke is drawn through another cube, in ``trials.jsonl`` and
+#: ``place_trials.jsonl`` (the paper's protocol draws none on purpose: ``p_cut=0``).
 P_CUT = 0.3
+#: How the synthetic user chooses the cube to ask for (:func:`choose_cube`).
+RULES = ("least_visited", "miss_share")
 # Margin (m) around a cube inside which a sketch point counts as cutting through it.
 _CUT_MARGIN = 0.005
 # A probe height above any tower: the target rule then picks the top cube under the probe.
@@ -389,14 +405,15 @@ def place_states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return qpos.astype(np.float32), held.astype(np.int64)
 
 
-def synthesize_place_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = None) -> list[Trial]:
+def synthesize_place_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = None,
+                            rule: str = "least_visited", p_cut: float = 0.0) -> list[Trial]:
     """``n`` place trials from the synthetic user: the gripper holds a cube (:func:`place_states`)
     and the user wants it put on top of another clear cube.
 
     As :func:`synthesize_trials`, with the release in place of the grasp: with ``samples_fn``
-    the user prefers a cube at most :data:`MISS_SHARE` of the unconditional samples put the held
-    cube on (:func:`envs.block_stacking.metrics.placed_on`), and draws a hand's stroke
-    (:func:`draw_stroke`, through another cube with probability :data:`P_CUT`) from the gripper
+    the user chooses by ``rule`` (:func:`choose_cube`) from the cubes the unconditional samples put
+    the held cube on (:func:`envs.block_stacking.metrics.placed_on`), and draws a hand's stroke
+    (:func:`draw_stroke`, through another cube with probability ``p_cut``) from the gripper
     to the place point, one cube height above that cube's centre.
     """
     from envs.block_stacking.metrics import placed_on
@@ -408,17 +425,11 @@ def synthesize_place_trials(n: int, seed: int = 0, samples_fn: Optional[Callable
         blocks = q[3:3 + 7 * NUM_BLOCKS].reshape(NUM_BLOCKS, 7)[:, :3]
         # Clear with the held cube where it is, over the cube it came off: that one is not offered.
         clear = np.array([k for k in np.flatnonzero(clear_blocks(blocks)) if k != h])
-        if samples_fn is None:
-            dest, choice = int(rng.choice(clear)), "uniform_clear"
-        else:
-            on = placed_on(np.asarray(samples_fn(q, 1.0)), blocks, h)
-            share = np.array([(on == k).mean() for k in clear])
-            missed = clear[share <= MISS_SHARE]
-            pool = missed if missed.size else clear[share == share.min()]
-            dest, choice = int(rng.choice(pool)), "missed_by_samples"
+        watched = None if samples_fn is None else placed_on(np.asarray(samples_fn(q, 1.0)), blocks, h)
+        dest, choice = choose_cube(rng, clear, watched, rule)
         goal = blocks[dest] + np.array([0.0, 0.0, 2 * CUBE_HALF], np.float32)
         through = None
-        if rng.uniform() < P_CUT:
+        if rng.uniform() < p_cut:
             mid = (q[0:3] + goal) / 2
             others = [k for k in range(NUM_BLOCKS) if k not in (h, dest)]
             through = blocks[min(others, key=lambda k: np.linalg.norm(blocks[k] - mid))]
@@ -431,14 +442,51 @@ def synthesize_place_trials(n: int, seed: int = 0, samples_fn: Optional[Callable
     return out
 
 
-def synthesize_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = None) -> list[Trial]:
+def choose_cube(rng: np.random.Generator, candidates: np.ndarray, goes_for: Optional[np.ndarray],
+                rule: str = "least_visited") -> tuple[int, str]:
+    """The cube the synthetic user asks for, among ``candidates`` (the clear cubes), and how it
+    was chosen (the trial's ``choice``).
+
+    Args:
+        rng: the user's generator.
+        candidates: ``(C,)`` cube numbers the user may ask for.
+        goes_for: ``(B,)`` the cube each watched unconditional sample goes for (-1 none), or
+            ``None`` when the user watched nothing: uniform among the candidates.
+        rule: ``"least_visited"`` (the paper's, §IV-B: the user watches the rollouts, then asks
+            for what the policy would not do): the candidate the watched batch goes for least,
+            uniform among ties -- so one it never goes for, where there is one;
+            ``"miss_share"``: uniform among those at most :data:`MISS_SHARE` of the batch goes
+            for, the least-covered where every one is popular (the rule of ``trials.jsonl``).
+
+    Example:
+      >>> choose_cube(np.random.default_rng(0), np.array([0, 1, 2]), np.array([0, 0, 0, 1]))
+      (2, 'least_visited')
+    """
+    candidates = np.asarray(candidates)
+    if goes_for is None:
+        return int(rng.choice(candidates)), "uniform_clear"
+    share = np.array([(np.asarray(goes_for) == k).mean() for k in candidates])
+    if rule == "least_visited":
+        return int(rng.choice(candidates[share == share.min()])), "least_visited"
+    if rule == "miss_share":
+        missed = candidates[share <= MISS_SHARE]
+        pool = missed if missed.size else candidates[share == share.min()]
+        return int(rng.choice(pool)), "missed_by_samples"
+    raise ValueError(f"rule must be one of {list(RULES)}, got {rule!r}")
+
+
+def synthesize_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = None,
+                      rule: str = "least_visited", p_cut: float = 0.0) -> list[Trial]:
     """``n`` pick trials from the synthetic user (see the module docstring).
 
     Args:
         n: trials.
         seed: seeds the states and the user.
         samples_fn: optional ``(qpos (31,), grip) -> (B, T, 4)`` unconditional samples of the
-            policy from that state; the user prefers cubes they mostly miss.
+            policy from that state, which the user watches before asking (:func:`choose_cube`).
+        rule: how the user chooses from what they watched (:func:`choose_cube`).
+        p_cut: probability that the stroke is drawn through another cube on purpose (0 for the
+            paper's protocol, 1 for the cutting stress set, :data:`P_CUT` in ``trials.jsonl``).
     """
     qpos, grips = trial_states(n, seed)
     rng = np.random.default_rng([seed, 1])
@@ -446,17 +494,11 @@ def synthesize_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = No
     for q, g in zip(qpos, grips):
         blocks = q[3:3 + 7 * NUM_BLOCKS].reshape(NUM_BLOCKS, 7)[:, :3]
         clear = np.flatnonzero(clear_blocks(blocks))
-        if samples_fn is None:
-            intended, choice = int(rng.choice(clear)), "uniform_clear"
-        else:
-            samples = np.asarray(samples_fn(q, g))
-            share = np.array([(targeted_block(samples, blocks) == k).mean() for k in clear])
-            missed = clear[share <= MISS_SHARE]
-            pool = missed if missed.size else clear[share == share.min()]
-            intended, choice = int(rng.choice(pool)), "missed_by_samples"
+        watched = None if samples_fn is None else targeted_block(np.asarray(samples_fn(q, g)), blocks)
+        intended, choice = choose_cube(rng, clear, watched, rule)
         through = None
         others = [k for k in range(NUM_BLOCKS) if k != intended]
-        if rng.uniform() < P_CUT:
+        if rng.uniform() < p_cut:
             mid = (q[0:3] + blocks[intended]) / 2
             through = blocks[min(others, key=lambda k: np.linalg.norm(blocks[k] - mid))]
         sketch = draw_stroke(rng, q[0:3], blocks[intended], through)
@@ -610,15 +652,24 @@ def trial_observation(trial: Trial, policy) -> dict:
     return {k: np.repeat(now[k][None], policy.config.n_obs_steps, axis=0) for k in policy.config.input_keys}
 
 
-def policy_samples_fn(policy, batch_size: int = 32, seed: int = 0, num_inference_steps: int = 10) -> Callable:
+def policy_samples_fn(policy, batch_size: int = 32, seed: int = 0, num_inference_steps: int = 10,
+                      scheduler: Optional[str] = None) -> Callable:
     """The synthetic user's view of a policy: ``(qpos, grip) -> (B, T, 4)`` unconditional samples
-    (RS) from that state, for :func:`synthesize_trials` and :func:`synthesize_place_trials`."""
+    (RS) from that state, for :func:`synthesize_trials` and :func:`synthesize_place_trials`.
+
+    Every state is watched with the key ``key(seed)``; the benchmark's batches use
+    ``split(key(seed), N)``, so the batch a method ranks is a fresh one. ``scheduler``
+    (``"DDIM"`` or ``"DDPM"``) replaces a diffusion policy's reverse step; ``None`` keeps its own.
+    """
     import jax
 
     import itps_jax
 
     key = jax.random.key(seed)
-    steps = num_inference_steps if isinstance(policy, itps_jax.DiffusionPolicy) else None
+    diffusion = isinstance(policy, itps_jax.DiffusionPolicy)
+    steps = num_inference_steps if diffusion else None
+    if diffusion and scheduler is not None:
+        policy = dataclasses.replace(policy, config=dataclasses.replace(policy.config, noise_scheduler_type=scheduler))
 
     def fn(qpos, grip):
         t = Trial(np.asarray(qpos, np.float32), float(grip), np.zeros((2, 3), np.float32), -1,
@@ -640,15 +691,27 @@ def main(argv=None) -> None:
                     help="shipped name or folder of a policy whose unconditional samples the user sees first "
                          "(default: none, the intended cube is uniform among the clear ones)")
     ap.add_argument("--batch", type=int, default=32, help="unconditional samples the user sees")
+    ap.add_argument("--steps", type=int, default=100, help="denoising steps of the watched samples")
+    ap.add_argument("--scheduler", choices=("DDIM", "DDPM"), default="DDPM",
+                    help="the watched samples' reverse step (default DDPM, the paper's sampler)")
+    ap.add_argument("--rule", choices=RULES, default="least_visited",
+                    help="how the user chooses from the watched samples (default: the cube they go for least)")
+    ap.add_argument("--p-cut", type=float, default=0.0,
+                    help="probability a stroke is drawn through another cube on purpose (default 0; 1: the "
+                         "cutting stress set; trials.jsonl: 0.3)")
     ap.add_argument("--place", action="store_true",
                     help="place trials (the gripper holds a cube; the user wants it put on another) instead of picks")
     args = ap.parse_args(argv)
+    if not 0.0 <= args.p_cut <= 1.0:
+        ap.error(f"--p-cut must be a probability in [0, 1], got {args.p_cut:g}")
     samples_fn = None
     if args.policy is not None:
         import itps_jax
 
-        samples_fn = policy_samples_fn(itps_jax.load_pretrained(args.policy), args.batch, args.seed)
-    trials = (synthesize_place_trials if args.place else synthesize_trials)(args.n, args.seed, samples_fn)
+        samples_fn = policy_samples_fn(itps_jax.load_pretrained(args.policy), args.batch, args.seed, args.steps,
+                                       args.scheduler)
+    trials = (synthesize_place_trials if args.place else synthesize_trials)(args.n, args.seed, samples_fn,
+                                                                            args.rule, args.p_cut)
     save_trials(args.out, trials)
     print(f"{len(trials)} trials -> {args.out} ({sum(t.cuts for t in trials)} strokes cut through a cube)")
 

@@ -77,7 +77,7 @@ class SketchTask:
     def summarize(self, per_trial):
         return metrics.summarize(per_trial)
 
-    def trial_groups(self, trials: Sequence[Trial]) -> dict[str, np.ndarray]:
+    def trial_groups(self, trials: Sequence[Trial], runs=None) -> dict[str, np.ndarray]:
         crossing = np.array([sketch_collides(t.sketch) for t in trials], bool)
         return {"crossing": crossing, "free": ~crossing}
 

@@ -107,8 +107,12 @@ class Task(Protocol):
     def summarize(self, per_trial: Mapping[str, np.ndarray]) -> dict:
         """The summary :meth:`evaluate` gives, from its per-trial metrics (or a subset of trials)."""
 
-    def trial_groups(self, trials: Sequence) -> dict[str, np.ndarray]:
-        """Named boolean masks over trials for breakdowns (e.g. sketches that cross a wall)."""
+    def trial_groups(self, trials: Sequence, runs: Optional[Mapping[str, Mapping]] = None) -> dict[str, np.ndarray]:
+        """Named boolean masks over trials for breakdowns (e.g. sketches that cross a wall).
+
+        ``runs``, where given, is the DP's per-trial :meth:`evaluate` arrays by method name: a
+        task may add groups that depend on what a method's batch held (block stacking: whether
+        the batch PR ranks holds a sample for the intended cube)."""
 
 
 @runtime_checkable
