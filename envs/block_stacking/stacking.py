@@ -10,7 +10,7 @@ pick-and-place policy steered by 3-D sketches toward the cube the user wants pic
   (:func:`envs.block_stacking.scene.policy_inputs`).
 * World: :class:`envs.block_stacking.world.BlockStackingWorld` (MJX collisions, C MuJoCo execution).
 * Tasks: :mod:`envs.block_stacking.tasks`: ``"pick"`` (the default; trials
-  ``envs/block_stacking/data/trials.jsonl``) and ``"place"`` (the gripper starts holding a cube;
+  ``envs/block_stacking/data/paper_trials.jsonl``) and ``"place"`` (the gripper starts holding a cube;
   ``place_trials.jsonl``); trials and the synthetic user: :mod:`envs.block_stacking.trials`;
   metrics: :mod:`envs.block_stacking.metrics`.
 
