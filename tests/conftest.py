@@ -4,6 +4,11 @@ Importing the tabletop package first sets its CPU XLA flag (a scan over a vmappe
 MJX step can hang under XLA's concurrency-optimised CPU scheduler) before any test starts a JAX
 backend: XLA reads the flags once, at the first computation of the session.
 
+The suite is bound by compiling, not running: tests compile with XLA's CPU backend at LLVM
+optimisation level 0 (``--xla_backend_optimization_level=0``, as the benchmarks' ``--tiny`` runs
+do), which the CLI tests' subprocesses inherit (the whole suite: 533 s on the 2-core CPU, AMD
+EPYC). A level already in ``XLA_FLAGS`` is kept. Benchmarks and the library are untouched.
+
 Many tests compile the same program again (the same tiny policies in the same steering program,
 built by different callers): a compilation cache for the run, in a fresh temporary folder
 removed at the end, serves those from the first compile. The pytest-xdist workers the suite runs
@@ -17,7 +22,11 @@ import shutil
 import tempfile
 from pathlib import Path
 
-import envs.tabletop  # noqa: F401  (XLA_FLAGS before JAX initialises)
+_OPT_FLAG = "--xla_backend_optimization_level"
+if _OPT_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_OPT_FLAG}=0").strip()
+
+import envs.tabletop  # noqa: E402,F401  (XLA_FLAGS before JAX initialises)
 
 import numpy as np
 import pytest
