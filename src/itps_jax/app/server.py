@@ -109,14 +109,21 @@ _HINT = {"sketch": "a sketch needs at least 2 points: drag to draw one (a click 
          "none": "unconditional sampling takes no points; set kind to sketch, point or correction."}
 
 
-def parse_steer(body, scene: View, methods: Sequence[str]) -> SteerRequest:
-    """Validates a ``/api/steer`` body into a :class:`SteerRequest`; raises :class:`InputError`."""
+def _placed_start(body, scene: View) -> tuple:
+    """``(layout, the scene at it, start)`` of a request body (``/api/steer``, ``/api/play``): a
+    JSON object naming a layout the scene has and a start the scene allows; raises :class:`InputError`."""
     if not isinstance(body, dict):
         raise InputError("body", f"the request body must be a JSON object, got {_type(body)}.")
     layout = body.get("layout")
-    scene = scene.at_layout(layout)
-    start = _vector(body.get("start"), "start", scene.start_dim)
-    scene.check_start(start)
+    here = scene.at_layout(layout)
+    start = _vector(body.get("start"), "start", here.start_dim)
+    here.check_start(start)
+    return layout, here, start
+
+
+def parse_steer(body, scene: View, methods: Sequence[str]) -> SteerRequest:
+    """Validates a ``/api/steer`` body into a :class:`SteerRequest`; raises :class:`InputError`."""
+    layout, scene, start = _placed_start(body, scene)
     kind = body.get("kind", "sketch")
     if kind not in KINDS:
         raise InputError("kind", f"kind must be one of {list(KINDS)}, got {kind!r}.")
@@ -481,12 +488,7 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
         return await on_worker("steer", steerer.steer, req)
 
     def parse_play(body) -> tuple:
-        if not isinstance(body, dict):
-            raise InputError("body", f"the request body must be a JSON object, got {_type(body)}.")
-        layout = body.get("layout")
-        here = scene.at_layout(layout)
-        start = _vector(body.get("start"), "start", here.start_dim)
-        here.check_start(start)
+        layout, here, start = _placed_start(body, scene)
         plan = _points(body.get("plan"), "plan", int(scene.policy.config.action_dim))
         if not 1 <= len(plan) <= 4 * scene.describe()["horizon"]:
             raise InputError("plan", f"plan has {len(plan)} waypoints; give 1 to {4 * scene.describe()['horizon']}.")
