@@ -1,5 +1,7 @@
 """Paper Figure 3: SS samples the product p·q, GD approximates the sum (closed-form denoiser).
 
+And a negative goal (``objectives.avoid``), alone and composed with a positive one.
+
 And GD_CLIP (GD whose DDIM direction term takes the ε re-derived from the clipped x̂₀) on the same
 mixture: where the x̂₀ clip binds, GD's unclipped β∇ξ in the direction term pushes the samples
 away from the target; GD_CLIP is GD wherever the clip does not bind and under DDPM.
@@ -31,13 +33,14 @@ def _gmm_denoiser(schedule):
     return eps
 
 
-def _sample(mcmc_steps, beta, batch=256):
+def _sample(mcmc_steps, beta, batch=256, objective=None):
     s = sch.make_schedule(100, clip_sample=False)
     ts = jnp.asarray(sch.inference_timesteps(100, 10))
     k1, k2 = jax.random.split(jax.random.key(0))
     init = jax.random.normal(k1, (batch, 1, 2))
     mcmc = jax.random.normal(k2, (10, mcmc_steps - 1, batch, 1, 2))
-    run = jax.jit(lambda i, m: samplers.sample(_gmm_denoiser(s), objectives.point(TARGET), s, i, ts,
+    cost = objectives.point(TARGET) if objective is None else objective
+    run = jax.jit(lambda i, m: samplers.sample(_gmm_denoiser(s), cost, s, i, ts,
                                                jnp.full(10, beta), m, 10)[0])
     return np.asarray(run(init, mcmc))[:, 0]
 
@@ -132,3 +135,20 @@ def test_gd_clip_keeps_the_guidance_the_ddim_clip_cuts_from_gd():
     assert gd > 1.5 * unguided  # the failure: the unclipped direction term pushes away from z
     assert gd_clip < 0.6 * unguided and gd_clip < 0.4 * gd
     assert gd_clip < ddpm_gd + 0.1
+
+
+def test_avoid_steers_away_from_a_mode_alone_and_against_a_goal():
+    share = lambda x, k: np.mean(np.linalg.norm(x - np.asarray(MODES[k]), axis=-1) < 0.15)  # noqa: E731
+    away = objectives.avoid(MODES[1][None], radius=0.3)
+    free, ss_away = _sample(1, 0.0), _sample(4, 5.0, objective=away)
+    assert 0.35 < share(free, 1) < 0.65                  # unsteered: both modes
+    assert share(ss_away, 0) > 0.85                      # "not this way": the other mode
+    # Composed with a goal nearer the avoided mode: the goal alone takes SS there, "this way but not
+    # that way" takes it to the other mode, still on the data (a product, not a sum).
+    toward = _sample(4, 5.0)
+    both_cost = objectives.combine(objectives.point(TARGET), away, weights=(1.0, 2.0))
+    both, gd_both = _sample(4, 5.0, objective=both_cost), _sample(1, 5.0, objective=both_cost)
+    assert share(toward, 1) > 0.6 and share(both, 0) > share(toward, 0) + 0.2   # measured 0.78; 0.54 vs 0.22
+    dist_to_mode = lambda x: np.min(np.linalg.norm(x[:, None] - np.asarray(MODES)[None], axis=-1), 1).mean()  # noqa: E731
+    assert dist_to_mode(both) < 0.15                     # measured 0.08
+    assert dist_to_mode(gd_both) > 0.3                   # GD sums the two pulls, off both modes (0.60)

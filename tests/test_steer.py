@@ -247,6 +247,19 @@ def test_a_user_objective_steers_ranks_and_is_reported(dp_policy):
         it.steer(dp_policy, it.Sketch(SKETCH), "gd", objective="smooth", **kw)
 
 
+def test_an_avoid_objective_steers_away_through_the_front_door(dp_policy):
+    # "Not this way": keep away from where the unsteered plans run (their mean normalised plan).
+    kw = dict(obs=OBS, key=jax.random.key(6), batch_size=4)
+    rs = it.steer(dp_policy, None, "rs", **kw)
+    away = it.objectives.avoid(jnp.asarray(rs.plan).mean(0), radius=0.3)
+    base = it.steer(dp_policy, None, "rs", objective=away, **kw)
+    ss = it.steer(dp_policy, None, "ss", objective=away, guide_ratio=20.0, **kw)
+    np.testing.assert_allclose(base.cost, away(base.plan), rtol=1e-5)
+    assert float(ss.cost.mean()) < float(base.cost.mean())
+    with pytest.raises(ValueError, match="radius"):
+        it.objectives.avoid(jnp.zeros((1, 2)), radius=0.0)
+
+
 def test_the_sampler_diagnostics_are_returned(dp_policy):
     out = it.steer(dp_policy, it.Sketch(SKETCH), "ss", obs=OBS, key=jax.random.key(5), batch_size=2)
     assert out.info.step_cost.shape == (10, 2) and out.info.clip_fraction.shape == (10,)

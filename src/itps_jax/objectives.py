@@ -24,6 +24,7 @@ __all__ = [
     "point",
     "sketch",
     "correction",
+    "avoid",
     "combine",
     "resample_sketch",
     "sketch_targets",
@@ -117,6 +118,45 @@ def correction(states: jax.Array, mask: jax.Array | None = None, dims: jax.Array
     states = jnp.asarray(states)
     mask = jnp.ones(states.shape[:-1], bool) if mask is None else jnp.asarray(mask, bool)
     return lambda tau: mean_l2(tau, states, mask, dims)
+
+
+def avoid(path: jax.Array, radius: float, dims: jax.Array | None = None) -> Objective:
+    """ξ_avoid, "not this way" (a negative goal, as DynaGuide steers away from one): the mean over
+    the horizon of how near each state runs to the avoided path, ``exp(−d_t² / 2r²)`` with ``d_t``
+    the distance from ``s_t`` to the path's nearest point -- 1 on the path, about 0 beyond a few
+    radii. Not matched step by step: a plan is penalised wherever it passes near the path.
+
+    Compose it with what the user does want through :func:`combine` (the weight sets how hard
+    "not this way" counts against "this way") and pass the sum to ``itps_jax.steer(objective=...)``.
+
+    Args:
+      path: ``(L, D)`` the states to keep away from (one point, ``(1, D)``, avoids a region).
+      radius: ``r`` > 0, how near counts, in the trajectories' (normalised) units.
+      dims: ``(D,)`` booleans, the dimensions it measures (default: all).
+
+    Raises:
+      ValueError: a radius that is not a positive finite number, or an empty path.
+
+    Example:
+      >>> cost = avoid(jnp.zeros((1, 2)), radius=0.1)
+      >>> [round(float(cost(jnp.full((4, 2), v))), 3) for v in (0.0, 0.1, 1.0)]
+      [1.0, 0.368, 0.0]
+    """
+    if not (isinstance(radius, (int, float)) and np.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius must be a positive finite number, got {radius!r}")
+    path = jnp.asarray(path)
+    if path.ndim != 2 or path.shape[0] < 1:
+        raise ValueError(f"path must be (L, D) with L >= 1, got shape {tuple(path.shape)}")
+    w = None if dims is None else jnp.asarray(dims).astype(path.dtype)
+
+    def cost(tau):
+        diff = tau[..., :, None, :] - path                                  # (..., T, L, D)
+        if w is not None:
+            diff = diff * w
+        d2 = jnp.min(jnp.sum(diff * diff, axis=-1), axis=-1)                # (..., T)
+        return jnp.mean(jnp.exp(-d2 / (2.0 * radius**2)), axis=-1)
+
+    return cost
 
 
 def combine(*objectives: Objective, weights=None) -> Objective:
