@@ -1,6 +1,7 @@
 """Paper Figure 3: SS samples the product p·q, GD approximates the sum (closed-form denoiser).
 
-And a negative goal (``objectives.avoid``), alone and composed with a positive one.
+And a negative goal (``objectives.avoid``), alone and composed with a positive one; and SMC
+(Feynman–Kac resampling, the library's ``"smc"``) against the exact product, by quadrature.
 
 And GD_CLIP (GD whose DDIM direction term takes the ε re-derived from the clipped x̂₀) on the same
 mixture: where the x̂₀ clip binds, GD's unclipped β∇ξ in the direction term pushes the samples
@@ -152,3 +153,40 @@ def test_avoid_steers_away_from_a_mode_alone_and_against_a_goal():
     dist_to_mode = lambda x: np.min(np.linalg.norm(x[:, None] - np.asarray(MODES)[None], axis=-1), 1).mean()  # noqa: E731
     assert dist_to_mode(both) < 0.15                     # measured 0.08
     assert dist_to_mode(gd_both) > 0.3                   # GD sums the two pulls, off both modes (0.60)
+
+
+def _fk_sample(lam, batch=1024, seed=0):
+    """SMC on the mixture: the unguided DDIM loop, resampled by λ·ξ_point of each clean estimate."""
+    s = sch.make_schedule(100, clip_sample=False)
+    ts = jnp.asarray(sch.inference_timesteps(100, 10))
+    k1, k2 = jax.random.split(jax.random.key(seed))
+    init = jax.random.normal(k1, (batch, 1, 2))
+    u = jax.random.uniform(k2, (10,))
+    run = jax.jit(lambda i, uu: samplers.sample(_gmm_denoiser(s), None, s, i, ts, jnp.zeros(10),
+                                                jnp.zeros((10, 0, batch, 1, 2)), 10,
+                                                potential=objectives.point(TARGET),
+                                                potential_scale=jnp.full(10, lam), resample_u=uu)[0])
+    return np.asarray(run(init, u))[:, 0]
+
+
+def _exact_product_share(lam):
+    """The right mode's share of p(x)·exp(−λ‖x − z‖) for the mixture, by quadrature on a grid."""
+    g = np.linspace(-1.0, 1.0, 801)
+    xx, yy = np.meshgrid(g, np.linspace(-0.3, 0.3, 241))
+    pts = np.stack([xx, yy], -1)
+    dens = sum(np.exp(-np.sum((pts - np.asarray(m)) ** 2, -1) / (2 * MODE_VAR)) for m in MODES)
+    w = dens * np.exp(-lam * np.linalg.norm(pts - np.asarray(TARGET), axis=-1))
+    return float(w[xx > 0].sum() / w.sum())
+
+
+def test_smc_samples_the_exact_product_on_the_mixture():
+    # The paper's "product, not sum" measured, not argued: SMC's share of the mode nearer z against
+    # the exact product's, at two tilts; unsteered the modes are even, and SMC never leaves them.
+    for lam in (2.0, 5.0):
+        x = _fk_sample(lam)
+        right = np.mean(np.linalg.norm(x - np.asarray(MODES[1]), axis=-1) < 0.15)
+        dist = np.min(np.linalg.norm(x[:, None] - np.asarray(MODES)[None], axis=-1), 1)
+        exact = _exact_product_share(lam)
+        assert abs(right - exact) < 0.08, (lam, right, exact)     # measured 0.61 / 0.65, 0.76 / 0.82
+        assert dist.mean() < 0.05
+    assert abs(np.mean(_fk_sample(0.0)[:, 0] > 0) - 0.5) < 0.08

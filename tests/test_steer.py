@@ -260,6 +260,21 @@ def test_an_avoid_objective_steers_away_through_the_front_door(dp_policy):
         it.objectives.avoid(jnp.zeros((1, 2)), radius=0.0)
 
 
+def test_smc_resamples_toward_the_sketch_and_is_rs_at_zero_scale(dp_policy):
+    kw = dict(obs=OBS, key=jax.random.key(8), batch_size=8)
+    rs = it.steer(dp_policy, it.Sketch(SKETCH), "rs", **kw)
+    flat = it.steer(dp_policy, it.Sketch(SKETCH), "smc", guide_ratio=0.0, **kw)
+    np.testing.assert_array_equal(flat.actions, rs.actions)        # λ = 0: nothing resampled, RS's draws
+    smc = it.steer(dp_policy, it.Sketch(SKETCH), "smc", guide_ratio=10.0, **kw)
+    again = it.steer(dp_policy, it.Sketch(SKETCH), "smc", guide_ratio=10.0, **kw)
+    np.testing.assert_array_equal(smc.actions, again.actions)      # one key, one answer
+    # Selection, not motion: SMC's batch is made of fewer distinct plans, nearer the sketch on average
+    # (here 3.96 against RS's 4.17; 4.00 against 4.21 with key 9).
+    assert float(smc.cost.mean()) < float(rs.cost.mean())
+    assert len(np.unique(np.asarray(smc.actions)[:, 0, 0])) < 8
+    assert "smc" not in it.METHODS and it.steering.default_guide_ratio("smc", {"gd": 25.0}) == 60.0
+
+
 def test_the_sampler_diagnostics_are_returned(dp_policy):
     out = it.steer(dp_policy, it.Sketch(SKETCH), "ss", obs=OBS, key=jax.random.key(5), batch_size=2)
     assert out.info.step_cost.shape == (10, 2) and out.info.clip_fraction.shape == (10,)

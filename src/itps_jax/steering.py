@@ -55,8 +55,10 @@ class Method(NamedTuple):
       clipped_eps: each DDIM step's direction term uses the ε re-derived from the clipped x̂₀
         instead of the guided ε itself (``schedules.ddim_step(clipped_eps=True)``; GD_CLIP). No
         effect under DDPM or without the schedule's ``clip_sample``.
-      variant_of: None for the paper's methods (:data:`METHODS`); for a library variant, the
-        paper method it varies, whose default β it takes (:func:`default_guide_ratio`).
+      variant_of: None for the paper's methods (:data:`METHODS`) and the library's own; for a
+        library variant, the paper method it varies, whose default β it takes (:func:`default_guide_ratio`).
+      resample: the batch is a set of particles, resampled after every denoising step by the
+        objective of its clean estimates, β the potential's scale (SMC; no gradient guidance).
     """
 
     guide: bool = False
@@ -68,6 +70,7 @@ class Method(NamedTuple):
     needs_z: bool = True
     clipped_eps: bool = False
     variant_of: Optional[str] = None
+    resample: bool = False
 
 
 #: Every method :func:`steer` takes: the paper's six (§II-B), in its order, then the library's
@@ -81,9 +84,11 @@ METHOD_TABLE = {
     "ss": Method(guide=True, mcmc=True, diffusion_only=True),
     # GD with the DDIM direction term re-derived from the clipped x̂₀ (clip-correct GD).
     "gd_clip": Method(guide=True, diffusion_only=True, clipped_eps=True, variant_of="gd"),
+    # Sequential Monte Carlo / Feynman–Kac steering: unguided sampling, particles resampled by ξ.
+    "smc": Method(resample=True, diffusion_only=True),
 }
 #: The paper's six methods, in its order: what the scenes, the benchmarks and the app run.
-METHODS = tuple(k for k, v in METHOD_TABLE.items() if v.variant_of is None)
+METHODS = ("rs", "pr", "op", "bi", "gd", "ss")
 DIFFUSION_ONLY = tuple(k for k, v in METHOD_TABLE.items() if v.diffusion_only)
 # The paper's Maze2D settings (§III-A): GD β = 20, SS β = 60 with M = 4, BI from t = 50 with
 # noise std 0.5, 10 DDIM steps; OP takes (at most) the first 20 sketch points as the correction.
@@ -91,7 +96,9 @@ DEFAULTS = dict(gd_guide_ratio=20.0, ss_guide_ratio=60.0, ss_mcmc_steps=4, bi_st
                 bi_noise_std=0.5, num_inference_steps=10, op_steps=20)
 #: The default β by paper method, for those that guide (the others take none); a variant takes
 #: its paper method's (:func:`default_guide_ratio`).
-DEFAULT_GUIDE_RATIO = {"gd": DEFAULTS["gd_guide_ratio"], "ss": DEFAULTS["ss_guide_ratio"]}
+DEFAULT_GUIDE_RATIO = {"gd": DEFAULTS["gd_guide_ratio"], "ss": DEFAULTS["ss_guide_ratio"],
+                       # SMC's potential scale λ (not the paper's; untuned, at SS's β).
+                       "smc": DEFAULTS["ss_guide_ratio"]}
 
 
 class Point(NamedTuple):
@@ -363,6 +370,10 @@ def build_steer(
             mcmc = jax.random.normal(k_mcmc, (s_len, m - 1, b, h, d))
         step_noise = jax.random.normal(k_step, (s_len, b, h, d)) if c.noise_scheduler_type == "DDPM" else None
         guided = alignment(pol, inter) if spec.guide else None
+        fk = {}
+        if spec.resample:  # drawn apart from the other draws, which stay the key's as for every method
+            fk = dict(potential=alignment(pol, inter), potential_scale=guide_ratio,
+                      resample_u=jax.random.uniform(jax.random.fold_in(key, 3), (s_len,)))
         if spec.bias:
             # Dimensions the interaction leaves free (a grip) start from plain noise.
             biased = dsamp.biased_init(pol.normalize_action(inter.plan_target), init, bi_noise_std)
@@ -371,7 +382,7 @@ def build_steer(
             pol.denoiser(pol.global_cond(obs_norm)), guided, pol.schedule, init,
             jnp.asarray(timesteps), guide_ratio, mcmc, c.num_train_timesteps // n_steps,
             scheduler="ddpm" if c.noise_scheduler_type == "DDPM" else "ddim", step_noise=step_noise,
-            clipped_eps=spec.clipped_eps,
+            clipped_eps=spec.clipped_eps, **fk,
         )
 
     def run(pol, inter: Interaction, obs, key, guide_ratio, noise=None):
@@ -540,7 +551,8 @@ def default_guide_ratio(method: str, defaults: Optional[Mapping[str, float]] = N
     table = DEFAULT_GUIDE_RATIO if defaults is None else defaults
     if method not in table and method in METHOD_TABLE:
         method = METHOD_TABLE[method].variant_of or method
-    return float(table.get(method, 0.0))
+    # A library method a scene's table does not name (``"smc"``) keeps the library's value.
+    return float(table.get(method, DEFAULT_GUIDE_RATIO.get(method, 0.0)))
 
 
 def guide_schedule(method: str, guide_ratio, n_visit: int,
@@ -687,10 +699,10 @@ def steer(
     b = _check_batch(batch_size)
     m, n, timesteps = _static_steps(policy, method, mcmc_steps, num_inference_steps, bi_start)
     # An objective stands in for z where the method only ranks or guides by a cost.
-    by_cost = (spec.rank or spec.guide) and not (spec.splice or spec.bias)
+    by_cost = (spec.rank or spec.guide or spec.resample) and not (spec.splice or spec.bias)
     if z is None and spec.needs_z and not (objective is not None and by_cost):
         raise ValueError(f"Method {method!r} steers toward an interaction; pass z=Point(...), Sketch(...) or Nudge(...)"
-                         + (" (or objective=, for PR, GD and SS)." if not spec.splice else "."))
+                         + (" (or objective=, for PR, GD, SS and SMC)." if not spec.splice else "."))
     if spec.bias and isinstance(z, Nudge):
         raise ValueError("BI starts from a noised Point or Sketch; a Nudge is applied with method 'op'.")
     if isinstance(op_steps, bool) or not isinstance(op_steps, (int, np.integer)) or op_steps < 1:

@@ -13,6 +13,9 @@ settings, which is how the paper presents them:
 * SS — ε + β∇ξ, and M − 1 extra annealed-MCMC passes per step (Algorithm 1, lines 3–7): each
   pass takes the guided clean estimate x̂₀ and re-noises it to the same level t (Eq. 6's
   implementation), the M-th pass takes the reverse step to i − 1 (line 9).
+* SMC (the library's ``"smc"``, not in the paper; Feynman–Kac steering, arXiv 2501.06848) — the
+  unguided loop, the batch resampled after every step by how much each sample's clean estimate
+  improved the objective (``potential``): particles, not gradients.
 
 The kernels are pure functions of arrays and of two callables, ``denoiser(x, t) -> ε`` and
 ``objective(x) -> cost (B,)``, so any ε-network and any alignment objective plug in. A denoiser
@@ -30,7 +33,8 @@ import jax.numpy as jnp
 
 from itps_jax import schedules as sch
 
-__all__ = ["StepInfo", "StepConditioned", "guided_eps", "build_kernel", "sample", "biased_init"]
+__all__ = ["StepInfo", "StepConditioned", "guided_eps", "build_kernel", "sample", "biased_init",
+           "systematic_resample"]
 
 Denoiser = Callable[[jax.Array, jax.Array], jax.Array]
 Objective = Callable[[jax.Array], jax.Array]
@@ -106,7 +110,7 @@ def build_kernel(
         x0, _ = sch.predict_x0(schedule, eps, x, t)
         return sch.add_noise(schedule, x0, noise, t)
 
-    def step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise=None, cond=None):
+    def step_out(x, t, prev_t, guide_ratio, mcmc_noise, step_noise=None, cond=None):
         if cond is None:
             cond = split.condition(t)
         x, _ = jax.lax.scan(lambda y, n: (mcmc_pass(y, n, t, cond, guide_ratio), None), x,
@@ -118,9 +122,33 @@ def build_kernel(
             out = sch.ddpm_step(schedule, eps, x, t, prev_t, step_noise)
         bound = schedule.clip_sample_range if schedule.clip_sample else jnp.inf
         clip = jnp.mean(jnp.abs(out.pred_original_sample) >= bound)
-        return out.prev_sample, StepInfo(cost=cost, clip_fraction=clip)
+        return out, StepInfo(cost=cost, clip_fraction=clip)
 
+    def step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise=None, cond=None):
+        out, info = step_out(x, t, prev_t, guide_ratio, mcmc_noise, step_noise, cond)
+        return out.prev_sample, info
+
+    step.with_estimate = step_out  # the step's whole output, the clean estimate x̂₀ included
     return step
+
+
+def systematic_resample(log_weights: jax.Array, u: jax.Array) -> jax.Array:
+    """Indices ``(B,)`` of a systematic resampling of B particles by ``log_weights`` ``(B,)``,
+    from one uniform ``u`` in [0, 1): particle k is copied about ``B·w_k`` times.
+
+    A non-finite log-weight counts as weight 0; if none is finite, every particle keeps its place.
+
+    Example:
+      >>> systematic_resample(jnp.log(jnp.array([0.0, 1.0, 0.0, 0.0])), jnp.asarray(0.5)).tolist()
+      [1, 1, 1, 1]
+    """
+    b = log_weights.shape[0]
+    finite = jnp.isfinite(log_weights)
+    lw = jnp.where(finite, log_weights, -jnp.inf)
+    w = jax.nn.softmax(jnp.where(finite.any(), lw, 0.0))
+    cdf = jnp.cumsum(w)
+    idx = jnp.searchsorted(cdf, (u + jnp.arange(b)) / b, side="right")
+    return jnp.clip(idx, 0, b - 1).astype(jnp.int32)
 
 
 def sample(
@@ -136,6 +164,9 @@ def sample(
     step_noise: Optional[jax.Array] = None,
     guide_final_step: bool = False,
     clipped_eps: bool = False,
+    potential: Optional[Objective] = None,
+    potential_scale: Optional[jax.Array] = None,
+    resample_u: Optional[jax.Array] = None,
 ):
     """Runs the reverse loop from ``init`` over ``timesteps`` in one ``lax.scan``.
 
@@ -155,6 +186,14 @@ def sample(
         t > 0 (its GD and SS traces replay only so); SS's inner passes still run at t = 0.
       clipped_eps: the DDIM direction term takes the ε re-derived from the clipped x̂₀
         (:func:`build_kernel`; ``"gd_clip"``). Default off: the published step.
+      potential: with ``potential_scale`` and ``resample_u``, Feynman–Kac resampling (the
+        library's ``"smc"``): after step i the batch is resampled
+        (:func:`systematic_resample`) by the weights ``exp(−(λ_i ξ(x̂₀_i) − λ_{i−1} ξ(x̂₀_{i−1})))``,
+        ``x̂₀_i`` the step's clean estimate, ``λ_0 ξ = 0``. The weights telescope, so the batch
+        targets ``p(τ)·exp(−λ_S ξ(x̂₀_S))`` (the last step's estimate standing for τ): the
+        product of the policy and the objective's tilt, reached by selection, not by moving samples.
+      potential_scale: λ per visited step, ``(S,)`` (not switched off at t = 0).
+      resample_u: ``(S,)`` uniforms in [0, 1), one per step's resampling.
 
     Returns:
       ``(final sample, StepInfo stacked over steps)``.
@@ -178,11 +217,27 @@ def sample(
     conds = jax.vmap(_split(denoiser).condition)(timesteps)
     xs = (timesteps, timesteps - step_ratio, guide_ratio, mcmc_noise, step_noise, conds)
 
-    def body(x, inp):
-        t, prev_t, beta, mn, sn, cond = inp
-        return step(x, t, prev_t, beta, mn, sn, cond)
+    if potential is None:
+        def body(x, inp):
+            t, prev_t, beta, mn, sn, cond = inp
+            return step(x, t, prev_t, beta, mn, sn, cond)
 
-    return jax.lax.scan(body, init, xs)
+        return jax.lax.scan(body, init, xs)
+    if potential_scale is None or resample_u is None:
+        raise ValueError("a potential needs potential_scale (S,) and resample_u (S,)")
+
+    def fk_body(carry, inp):
+        x, before = carry
+        (t, prev_t, beta, mn, sn, cond), lam, u = inp
+        out, info = step.with_estimate(x, t, prev_t, beta, mn, sn, cond)
+        now = lam * potential(out.pred_original_sample)
+        idx = systematic_resample(-(now - before), u)
+        return (out.prev_sample[idx], now[idx]), info
+
+    scale = jnp.asarray(potential_scale, init.dtype)
+    zero = jnp.zeros(init.shape[:1], init.dtype)
+    (x, _), info = jax.lax.scan(fk_body, (init, zero), (xs, scale, jnp.asarray(resample_u, init.dtype)))
+    return x, info
 
 
 def biased_init(target: jax.Array, noise: jax.Array, noise_std: float = 0.5) -> jax.Array:
