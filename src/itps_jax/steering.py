@@ -59,6 +59,7 @@ class Method(NamedTuple):
         library variant, the paper method it varies, whose default β it takes (:func:`default_guide_ratio`).
       resample: the batch is a set of particles, resampled after every denoising step by the
         objective of its clean estimates, β the potential's scale (SMC; no gradient guidance).
+      own_beta: a library method's default β where no table names it (SMC's λ), else None.
     """
 
     guide: bool = False
@@ -71,6 +72,7 @@ class Method(NamedTuple):
     clipped_eps: bool = False
     variant_of: Optional[str] = None
     resample: bool = False
+    own_beta: Optional[float] = None
 
 
 #: Every method :func:`steer` takes: the paper's six (§II-B), in its order, then the library's
@@ -85,7 +87,8 @@ METHOD_TABLE = {
     # GD with the DDIM direction term re-derived from the clipped x̂₀ (clip-correct GD).
     "gd_clip": Method(guide=True, diffusion_only=True, clipped_eps=True, variant_of="gd"),
     # Sequential Monte Carlo / Feynman–Kac steering: unguided sampling, particles resampled by ξ.
-    "smc": Method(resample=True, diffusion_only=True),
+    # Its λ defaults to SS's β, untuned.
+    "smc": Method(resample=True, diffusion_only=True, own_beta=60.0),
 }
 #: The paper's six methods, in its order: what the scenes, the benchmarks and the app run.
 METHODS = ("rs", "pr", "op", "bi", "gd", "ss")
@@ -96,9 +99,7 @@ DEFAULTS = dict(gd_guide_ratio=20.0, ss_guide_ratio=60.0, ss_mcmc_steps=4, bi_st
                 bi_noise_std=0.5, num_inference_steps=10, op_steps=20)
 #: The default β by paper method, for those that guide (the others take none); a variant takes
 #: its paper method's (:func:`default_guide_ratio`).
-DEFAULT_GUIDE_RATIO = {"gd": DEFAULTS["gd_guide_ratio"], "ss": DEFAULTS["ss_guide_ratio"],
-                       # SMC's potential scale λ (not the paper's; untuned, at SS's β).
-                       "smc": DEFAULTS["ss_guide_ratio"]}
+DEFAULT_GUIDE_RATIO = {"gd": DEFAULTS["gd_guide_ratio"], "ss": DEFAULTS["ss_guide_ratio"]}
 
 
 class Point(NamedTuple):
@@ -546,13 +547,15 @@ def default_guide_ratio(method: str, defaults: Optional[Mapping[str, float]] = N
     """The one rule for a method's β when none is given: ``defaults[method]`` (a scene's
     ``guide_ratio``, as the benchmarks and the steering page pass it), else the library's
     :data:`DEFAULT_GUIDE_RATIO` when ``defaults`` is None; a variant without an entry of its own
-    (``"gd_clip"``) takes its paper method's (:attr:`Method.variant_of`: GD's); 0 for a method
-    without an entry (the methods that do not guide)."""
+    (``"gd_clip"``) takes its paper method's (:attr:`Method.variant_of`: GD's); a library method
+    no table names takes its own (:attr:`Method.own_beta`: SMC's λ); 0 for a method without an
+    entry (the methods that do not guide)."""
     table = DEFAULT_GUIDE_RATIO if defaults is None else defaults
     if method not in table and method in METHOD_TABLE:
         method = METHOD_TABLE[method].variant_of or method
-    # A library method a scene's table does not name (``"smc"``) keeps the library's value.
-    return float(table.get(method, DEFAULT_GUIDE_RATIO.get(method, 0.0)))
+    # A library method no table names (``"smc"``) carries its own (Method.own_beta).
+    own = METHOD_TABLE[method].own_beta if method in METHOD_TABLE else None
+    return float(table.get(method, 0.0 if own is None else own))
 
 
 def guide_schedule(method: str, guide_ratio, n_visit: int,
