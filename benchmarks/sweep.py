@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 import itps_jax
 from itps_jax.policies.unet import IMPLS
+from itps_jax.schedules import SCHEDULERS
 from itps_jax.steering import METHOD_TABLE, default_guide_ratio
 from benchmarks import plots
 from benchmarks.runner import (CI_COMPILER_OPTIONS, Program, default_chunk, device_info, load_policies,
@@ -137,7 +138,7 @@ class Table:
     sampler: tuple[str, int] = ("DDIM", 10)
 
     def __post_init__(self):
-        if self.sampler[0] not in ("DDIM", "DDPM") or int(self.sampler[1]) < 1:
+        if self.sampler[0] not in SCHEDULERS or int(self.sampler[1]) < 1:
             raise ValueError(f"sampler must be ('DDIM' or 'DDPM', steps >= 1), got {self.sampler!r}")
         unknown = sorted({m for ms in self.methods.values() for m in ms} - set(METHOD_TABLE) - set(self.variants))
         clash = sorted(set(self.variants) & set(METHOD_TABLE))
@@ -350,7 +351,7 @@ def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None,
                          "(e.g. gd_clip) or the table's variants")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--steps", type=int, default=int(sampler[1]), help="denoising steps the DP visits (default %(default)s)")
-    ap.add_argument("--scheduler", type=str.upper, default=sampler[0], choices=("DDIM", "DDPM"),
+    ap.add_argument("--scheduler", type=str.upper, default=sampler[0], choices=SCHEDULERS,
                     help="the DP's reverse step (DDIM with eta 0, or DDPM's stochastic step; default %(default)s)")
     ap.add_argument("--chunk", type=int, default=None,
                     help="trials per compiled call (0: all at once; default: 10 on a CPU, else all)")
@@ -400,9 +401,7 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
         policies = load_policies({role: getattr(args, role) for role in scene.policies})
     if "dp" in policies:
         dp = dataclasses.replace(policies["dp"], compute_dtype=args.dtype, unet_impl=args.unet_impl)
-        if dp.config.noise_scheduler_type != args.scheduler:
-            dp = dataclasses.replace(dp, config=dataclasses.replace(dp.config, noise_scheduler_type=args.scheduler))
-        policies["dp"] = dp
+        policies["dp"] = dp.with_scheduler(args.scheduler)
     task = task_of(scene, args.task)
     trials = task.load_trials(args.trials)
     n, n_sweep = run_size(args, quick, table, len(trials))

@@ -67,6 +67,7 @@ from envs.block_stacking.scene import (ACTION_BOUNDS, BLOCK_NAMES, CUBE_HALF, NU
 from envs.storage import json_array
 from envs.tabletop.gripper import WORKSPACE_HALF, Z_RANGE
 from itps_jax.checkpoints import atomic_write_bytes
+from itps_jax.schedules import SCHEDULERS
 
 __all__ = ["CUTTING_PATH", "DEFAULT_PATH", "MISS_SHARE", "MIXED_PATH", "P_CUT", "RULES", "choose_cube", "clear_blocks", "cube_under",
            "draw_reach_stroke", "draw_stroke", "lift_as_reach", "lift_linear", "load_trials",
@@ -669,7 +670,7 @@ def policy_samples_fn(policy, batch_size: int = 32, seed: int = 0, num_inference
     diffusion = isinstance(policy, itps_jax.DiffusionPolicy)
     steps = num_inference_steps if diffusion else None
     if diffusion and scheduler is not None:
-        policy = dataclasses.replace(policy, config=dataclasses.replace(policy.config, noise_scheduler_type=scheduler))
+        policy = policy.with_scheduler(scheduler)
 
     def fn(qpos, grip):
         t = Trial(np.asarray(qpos, np.float32), float(grip), np.zeros((2, 3), np.float32), -1,
@@ -692,7 +693,7 @@ def main(argv=None) -> None:
                          "(default: none, the intended cube is uniform among the clear ones)")
     ap.add_argument("--batch", type=int, default=32, help="unconditional samples the user sees")
     ap.add_argument("--steps", type=int, default=100, help="denoising steps of the watched samples")
-    ap.add_argument("--scheduler", choices=("DDIM", "DDPM"), default="DDPM",
+    ap.add_argument("--scheduler", choices=SCHEDULERS, default="DDPM",
                     help="the watched samples' reverse step (default DDPM, the paper's sampler)")
     ap.add_argument("--rule", choices=RULES, default="least_visited",
                     help="how the user chooses from the watched samples (default: the cube they go for least)")

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
+    "SCHEDULERS",
     "Schedule",
     "StepOutput",
     "make_betas",
@@ -33,6 +34,8 @@ __all__ = [
 
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 PREDICTION_TYPES = ("epsilon", "sample")
+#: The reverse steps a diffusion policy's ``noise_scheduler_type`` names (:func:`ddpm_step`, :func:`ddim_step`).
+SCHEDULERS = ("DDPM", "DDIM")
 
 
 def make_betas(

@@ -24,7 +24,7 @@ import numbers
 from typing import Any, Mapping
 
 from itps_jax.policies.normalize import MODES
-from itps_jax.schedules import BETA_SCHEDULES, PREDICTION_TYPES
+from itps_jax.schedules import BETA_SCHEDULES, PREDICTION_TYPES, SCHEDULERS
 
 __all__ = ["DiffusionConfig", "ACTConfig", "config_from_dict", "config_to_dict", "detect_layout", "LAYOUTS"]
 
@@ -61,7 +61,7 @@ _FLOAT_BOUNDS = {
     "dropout": "[0, 1)", "kl_weight": "[0, 1e12]",
 }
 _CHOICES = {
-    "noise_scheduler_type": ("DDPM", "DDIM"),
+    "noise_scheduler_type": SCHEDULERS,
     "beta_schedule": BETA_SCHEDULES,
     "prediction_type": PREDICTION_TYPES,
     "feedforward_activation": ("relu", "gelu", "glu"),

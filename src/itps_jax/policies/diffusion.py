@@ -48,6 +48,19 @@ class DiffusionPolicy(NormalizedIO):
     compute_dtype: str = dataclasses.field(default="float32", metadata=dict(static=True))
     unet_impl: str = dataclasses.field(default="reference", metadata=dict(static=True))
 
+    def with_scheduler(self, scheduler: str) -> "DiffusionPolicy":
+        """The same policy sampling with another reverse step (``"DDPM"`` or ``"DDIM"``,
+        :data:`itps_jax.schedules.SCHEDULERS`); itself when it already does.
+
+        Raises:
+          ValueError: a scheduler that is neither.
+        """
+        if scheduler not in sch.SCHEDULERS:
+            raise ValueError(f"scheduler must be one of {sch.SCHEDULERS}, got {scheduler!r}.")
+        if scheduler == self.config.noise_scheduler_type:
+            return self
+        return dataclasses.replace(self, config=dataclasses.replace(self.config, noise_scheduler_type=scheduler))
+
     @property
     def unet(self) -> ConditionalUnet1D:
         c = self.config
