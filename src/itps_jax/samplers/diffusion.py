@@ -101,6 +101,18 @@ def build_kernel(
     use the ε re-derived from the clipped x̂₀ (``schedules.ddim_step``); the DDPM step reads ε
     only through the clipped x̂₀, so there it changes nothing.
     """
+    step_out = _step_out(denoiser, objective, schedule, scheduler, clipped_eps)
+
+    def step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise=None, cond=None):
+        out, info = step_out(x, t, prev_t, guide_ratio, mcmc_noise, step_noise, cond)
+        return out.prev_sample, info
+
+    return step
+
+
+def _step_out(denoiser, objective, schedule, scheduler, clipped_eps):
+    """:func:`build_kernel`'s step, returning the scheduler's whole output (``prev_sample`` and
+    the clean estimate ``pred_original_sample``) instead of the next sample alone."""
     if scheduler not in ("ddim", "ddpm"):
         raise ValueError(f"scheduler must be 'ddim' or 'ddpm', got {scheduler!r}.")
     split = _split(denoiser)
@@ -124,12 +136,7 @@ def build_kernel(
         clip = jnp.mean(jnp.abs(out.pred_original_sample) >= bound)
         return out, StepInfo(cost=cost, clip_fraction=clip)
 
-    def step(x, t, prev_t, guide_ratio, mcmc_noise, step_noise=None, cond=None):
-        out, info = step_out(x, t, prev_t, guide_ratio, mcmc_noise, step_noise, cond)
-        return out.prev_sample, info
-
-    step.with_estimate = step_out  # the step's whole output, the clean estimate x̂₀ included
-    return step
+    return step_out
 
 
 def systematic_resample(log_weights: jax.Array, u: jax.Array) -> jax.Array:
@@ -206,7 +213,7 @@ def sample(
       >>> x.shape, info.cost.shape
       ((2, 8, 2), (10, 2))
     """
-    step = build_kernel(denoiser, objective, schedule, scheduler, clipped_eps)
+    step_out = _step_out(denoiser, objective, schedule, scheduler, clipped_eps)
     timesteps = jnp.asarray(timesteps, jnp.int32)
     if step_noise is None:
         step_noise = jnp.zeros(timesteps.shape[0], init.dtype)  # a placeholder the DDIM step ignores
@@ -219,8 +226,8 @@ def sample(
 
     if potential is None:
         def body(x, inp):
-            t, prev_t, beta, mn, sn, cond = inp
-            return step(x, t, prev_t, beta, mn, sn, cond)
+            out, info = step_out(x, *inp)
+            return out.prev_sample, info
 
         return jax.lax.scan(body, init, xs)
     if potential_scale is None or resample_u is None:
@@ -228,8 +235,8 @@ def sample(
 
     def fk_body(carry, inp):
         x, before = carry
-        (t, prev_t, beta, mn, sn, cond), lam, u = inp
-        out, info = step.with_estimate(x, t, prev_t, beta, mn, sn, cond)
+        step_inputs, lam, u = inp
+        out, info = step_out(x, *step_inputs)
         now = lam * potential(out.pred_original_sample)
         idx = systematic_resample(-(now - before), u)
         return (out.prev_sample[idx], now[idx]), info
