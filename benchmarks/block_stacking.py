@@ -45,10 +45,6 @@ from benchmarks.block_stacking_towers import STROKES, run_towers
 __all__ = ["DEFAULT_OUT", "TABLE", "TOWERS_FULL", "TOWERS_QUICK", "main", "tower_table", "towers"]
 
 
-#: Trials a ``--quick`` run takes: fewer trials rather than fewer denoising steps.
-QUICK_TRIALS = 8
-
-
 def _paper(ta, cs, as_, af, ms, mf):
     return {"ta": ta, "cs": cs, "as": as_, "af": af, "ms": ms, "mf": mf}
 
@@ -75,7 +71,8 @@ TABLE = sweep.Table(
     paired_findings=(("gd_late0", "gd_beta100", "as"), ("gd_late0", "gd_beta100", "cs"),
                      ("ss", "gd_late0", "as"), ("gd_beta100", "pr", "ta"), ("gd_beta100", "pr", "cs"),
                      ("gd", "pr", "ta"), ("ss", "gd", "collision")),
-    quick={"trials": QUICK_TRIALS, "sweep_trials": 4, "beta_grid": (0.0, 150.0)},
+    # --quick takes fewer trials rather than fewer denoising steps.
+    quick={"trials": 8, "sweep_trials": 4, "beta_grid": (0.0, 150.0)},
     sampler=("DDPM", 100),
 )
 

@@ -41,11 +41,8 @@ def pytest_configure(config):
         return
     import jax
 
-    shared = os.environ.get("ITPS_TEST_CACHE_DIR")
-    if shared:  # a pytest-xdist worker: the controller's folder, shared by every worker
-        _CACHE_DIR = None
-        cache = shared
-    else:
+    cache = os.environ.get("ITPS_TEST_CACHE_DIR")  # set: a pytest-xdist worker, in the controller's folder
+    if not cache:  # the controller (or -n 0) makes the folder, and removes it at the end
         _CACHE_DIR = cache = tempfile.mkdtemp(prefix="itps_jax_test_xla_")
         os.environ["ITPS_TEST_CACHE_DIR"] = cache
     jax.config.update("jax_compilation_cache_dir", cache)
