@@ -17,8 +17,10 @@ from envs.block_stacking import (CUBE_HALF, SUBSTEPS, block_geom_ids, block_gras
 from envs.block_stacking.collision import COLLISION_TOL, contact_depths, plan_collision
 from envs.block_stacking.demos import (check_episodes, execute_plans, generate_demos,
                                        load_demos, save_demos)
-from envs.block_stacking.planner import MOVE_SEGMENTS, MOVE_STEPS, minimum_jerk, plan_episodes
+from envs.block_stacking.planner import (MOVE_SEGMENTS, MOVE_STEPS, PASS_CLEARANCE, PASS_RADIUS, minimum_jerk, pass_bump,
+                                        plan_episodes)
 from envs.tabletop import rollout_actions_c
+from envs.tabletop.gripper import TIP_CLEARANCE
 from envs.block_stacking.success import (on_table, on_top, on_top_matrix, tower_standing,
                                          upright)
 
@@ -208,6 +210,66 @@ def test_plan_collision_flags_sweeps_not_planned_moves(episodes):
     low[:, -1, 2] = 0.005
     per_step = np.asarray(check(mx, s0, jnp.asarray(low), jnp.full(_PLANNED, -1))[0])
     assert per_step[:, -1].all() and not per_step[:, :-1].any()
+
+
+def _move_windows():
+    """Steps of a move checked as the approach (to the close) and the carry (from the grasp)."""
+    close = sum(n for name, n, _ in MOVE_SEGMENTS[:3])
+    release = sum(n for _, n, _ in MOVE_SEGMENTS[:8])
+    return close, release
+
+
+def test_direct_planner_moves_execute_clear_and_shorter():
+    close, release = _move_windows()
+    key = jax.random.key(11)
+    plan = jax.tree.map(np.asarray, plan_episodes(key, _PLANNED, 4, style="direct"))
+    over = jax.tree.map(np.asarray, plan_episodes(key, _PLANNED, 4, style="over"))
+    np.testing.assert_array_equal(plan["src"], over["src"])            # the same moves, other motions
+    rec = execute_plans(plan, engine="c")
+    assert check_episodes(plan, rec["qpos"]).all()
+    length = lambda a: np.linalg.norm(np.diff(a[..., :3], axis=1), axis=-1).sum(1)
+    assert (length(plan["actions"]) < length(over["actions"])).all()
+    mx = put_model()
+    check = jax.jit(jax.vmap(plan_collision, in_axes=(None, 0, 0, 0)))
+    n = close + 2                                              # the window length the other test checks
+    for m in range(4):
+        o = m * MOVE_STEPS
+        acts = jnp.asarray(plan["actions"][:, o:o + MOVE_STEPS])
+        s0 = jnp.asarray(rec["qpos"][:, o], jnp.float32)
+        s1 = jnp.asarray(rec["qpos"][:, o + close + 2], jnp.float32)     # the cube just grasped
+        assert not np.asarray(check(mx, s0, acts[:, :n], jnp.full(_PLANNED, -1))[1]).any(), m
+        for first in (close + 2, release - n):                          # the carry, in two windows
+            hit = check(mx, s1, acts[:, first:first + n], jnp.asarray(plan["src"][:, m]))[1]
+            assert not np.asarray(hit).any(), (m, first)
+
+
+def test_pass_bump_lifts_a_transfer_over_a_tower_and_no_higher():
+    close, _ = _move_windows()
+    n = close + 2
+    tower = np.array([[0, 0, 0.025], [0, 0, 0.075], [0, 0, 0.125], [0.0, 0.18, 0.025]])
+    a, b = np.array([-0.15, 0.0, 0.085]), np.array([0.15, 0.0, 0.085])
+    low = CUBE_HALF - TIP_CLEARANCE                                     # the empty gripper's finger tips
+    tops = jnp.asarray(tower + [0, 0, CUBE_HALF], jnp.float32)
+    bump = float(pass_bump(jnp.asarray(a), jnp.asarray(b), tops, jnp.ones(4, bool), low))
+    s = np.asarray(minimum_jerk(n), np.float64)[:, None]
+    line = a + (b - a) * s
+    over = line + np.array([0, 0, 1.0]) * 4 * bump * s * (1 - s)
+    # The least bump: where the gripper passes within PASS_RADIUS of the tower, its finger tips
+    # clear the tower's top by PASS_CLEARANCE at the tightest point (to the check's 64 points).
+    fine = np.linspace(0, 1, 2001)[:, None]
+    path = a + (b - a) * fine + np.array([0, 0, 1.0]) * 4 * bump * fine * (1 - fine)
+    near = np.linalg.norm(path[:, :2], axis=-1) < PASS_RADIUS
+    gap = path[near, 2] - low - (tower[2, 2] + CUBE_HALF)
+    assert gap.min() == pytest.approx(PASS_CLEARANCE, abs=2e-3)
+    qpos = np.zeros(31)
+    qpos[3:31] = np.concatenate([tower, np.tile(_UP, (4, 1))], axis=1).ravel()
+    plans = np.stack([np.c_[p, np.zeros(n)] for p in (over, line, over, line)])
+    hits = np.asarray(jax.jit(jax.vmap(plan_collision, in_axes=(None, 0, 0, 0)))(
+        put_model(), jnp.asarray(np.tile(qpos, (4, 1)), jnp.float32), jnp.asarray(plans, jnp.float32),
+        jnp.full(4, -1))[1])
+    assert hits.tolist() == [False, True, False, True]
+    # Nothing in the way: no bump.
+    assert float(pass_bump(jnp.asarray(a), jnp.asarray(b), tops, jnp.zeros(4, bool), low)) == 0.0
 
 
 def test_success_rules_on_hand_made_states():

@@ -12,7 +12,8 @@ Arrays saved (``N`` control steps, ``E`` kept episodes, ``M`` moves per episode)
 action; ``actions`` (N, 4) float32, xyz target and grip; ``episode_ends`` (E,) int64
 cumulative exclusive ends; ``src`` / ``dst_block`` (E, M) int8, each move's cube and the cube it
 went on (-1: the table); ``num_episodes`` () int64 episodes executed; ``num_dropped`` () int64
-episodes that failed the check.
+episodes that failed the check; ``planner_style`` () int64, the planner's style as its index in
+:data:`envs.block_stacking.planner.STYLES`.
 
 CLI (the multi-million-step set on a GPU: 20,480 episodes of 4 moves, 248 control steps each,
 5.08 M control steps = 50.8 M physics steps, in 5 batches of 4,096 scenes, one compile)::
@@ -47,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from envs.block_stacking.planner import MOVE_STEPS, decision_phases, plan_episodes
+from envs.block_stacking.planner import MOVE_STEPS, STYLES, decision_phases, plan_episodes
 from envs.storage import load_npz, save_npz
 from envs.block_stacking.scene import (CUBE_CENTRE_DIMS, NUM_BLOCKS, OBS_DIM, SUBSTEPS, block_grasp_spec,
                                        make_model, observation_vector, policy_inputs, put_model, reset_data)
@@ -113,7 +114,7 @@ def check_episodes(plan: dict, qpos: np.ndarray) -> np.ndarray:
 
 
 def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, batch: int = 16,
-                   p_stack: float = 0.7, engine: str = "mjx",
+                   p_stack: float = 0.7, engine: str = "mjx", style: str = "over",
                    progress: bool = True) -> dict[str, np.ndarray]:
     """Plans, executes and checks ``num_episodes`` episodes; keeps those that pass.
 
@@ -125,6 +126,9 @@ def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, bat
         batch: scenes per compiled rollout.
         p_stack: see :func:`plan_episodes`.
         engine: physics engine, see :func:`execute_plans` (``"c"`` is the faster one on a CPU).
+        style: the planner's style (:data:`envs.block_stacking.planner.STYLES`): ``"over"``
+            travels at a height over the tallest stack, ``"direct"`` moves as a motion planner's
+            minimal, near-straight plans do.
         progress: tqdm bar over control steps.
 
     Returns:
@@ -136,7 +140,7 @@ def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, bat
     with tqdm(total=num_episodes * steps, disable=not progress, unit="step", unit_scale=True,
               desc="block stacking demos") as bar:
         for b, k in enumerate(jax.random.split(key, -(-num_episodes // batch))):
-            plan = plan_episodes(k, batch, num_moves, p_stack)
+            plan = plan_episodes(k, batch, num_moves, p_stack, style)
             rec = execute_plans(plan, engine=engine)
             take = min(batch, num_episodes - b * batch)
             ok = check_episodes(plan, rec["qpos"])[:take]
@@ -156,6 +160,7 @@ def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, bat
         "dst_block": np.concatenate(dsts).astype(np.int8),
         "num_episodes": np.asarray(num_episodes, np.int64),
         "num_dropped": np.asarray(dropped, np.int64),
+        "planner_style": np.asarray(STYLES.index(style), np.int64),
     }
 
 
@@ -249,6 +254,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch", type=int, default=16, help="scenes per compiled rollout")
     parser.add_argument("--p-stack", type=float, default=0.7)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--planner", choices=STYLES, default="over",
+                        help="the planner's style: over (at a travel height) or direct (near-straight, "
+                             "rising only over stacks in the way, as CuRobo's plans)")
     parser.add_argument("--engine", choices=("mjx", "c"), default="mjx",
                         help="mjx (GPU or CPU) or c (C MuJoCo's threaded rollout, CPU)")
     parser.add_argument("--out", default="data/block_stacking_demos.npz")
@@ -256,12 +264,13 @@ def main(argv: list[str] | None = None) -> None:
 
     start = time.perf_counter()
     data = generate_demos(jax.random.key(args.seed), args.episodes, args.moves,
-                          batch=args.batch, p_stack=args.p_stack, engine=args.engine)
+                          batch=args.batch, p_stack=args.p_stack, engine=args.engine,
+                          style=args.planner)
     wall = time.perf_counter() - start
     save_demos(args.out, data)
     steps = args.episodes * args.moves * MOVE_STEPS
     device = "CPU (C MuJoCo)" if args.engine == "c" else jax.devices()[0].device_kind
-    print(f"block stacking demos -> {args.out}  (engine {args.engine}, device: {device})")
+    print(f"block stacking demos -> {args.out}  (planner {args.planner}, engine {args.engine}, device: {device})")
     print(f"  episodes executed : {args.episodes} ({steps} control steps, "
           f"{steps * SUBSTEPS} physics steps)")
     print(f"  episodes dropped  : {int(data['num_dropped'])} (failed the physics check)")

@@ -8,9 +8,20 @@ minimum-jerk segments (``MOVE_SEGMENTS``; ``MOVE_STEPS`` = 62 control steps of 0
     transfer above the cube -> descend -> settle -> close -> lift -> transfer above the
     destination -> descend -> settle -> open -> retreat
 
-Transfers run at a travel height 4 cm above the top of the tallest stack (held cube's bottom
-face; the finger tips are higher), descents and lifts are vertical, and free table spots keep
-``MIN_SEPARATION`` from every other stack, which the fingers need to reach in. The planner plans
+Two styles (``STYLES``) shape the transfers; the move, its segments and their timing are the same:
+
+* ``"over"``: transfers run at a travel height 4 cm above the top of the tallest stack (held
+  cube's bottom face; the finger tips are higher), and descents and lifts are vertical, from and
+  to that height.
+* ``"direct"`` (shaped as a motion planner's such as CuRobo's: smooth, collision-free, minimal):
+  the gripper goes near-straight to a pre-grasp point ``APPROACH`` above the grasp, straight down
+  onto it, up by ``APPROACH`` with the cube, near-straight to ``APPROACH`` above the place point,
+  down, and back up. A transfer is the straight line between its ends raised by a parabolic bump
+  (zero at both ends) only as high as the stacks it passes within ``PASS_RADIUS`` of require: its
+  lowest point (the held cube's bottom face, or the finger tips) ``PASS_CLEARANCE`` over their
+  tops (:func:`pass_bump`). With nothing in the way the transfer is a straight line.
+
+Free table spots keep ``MIN_SEPARATION`` from every other stack, which the fingers need to reach in. The planner plans
 kinematically from its own record of where the cubes are; executing its actions in the physics
 (:func:`envs.block_stacking.demos.generate_demos`) decides whether the plan worked.
 
@@ -35,15 +46,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.block_stacking.scene import CUBE_HALF, GRIPPER_HOME, NUM_BLOCKS, WORKSPACE
+from envs.tabletop.gripper import TIP_CLEARANCE
 
 __all__ = [
+    "APPROACH",
     "DECISION_LEAD",
     "MIN_SEPARATION",
     "MOVE_SEGMENTS",
     "MOVE_STEPS",
+    "PASS_CLEARANCE",
+    "PASS_RADIUS",
+    "STYLES",
     "TRAVEL_CLEARANCE",
     "decision_phases",
     "minimum_jerk",
+    "pass_bump",
     "plan_episodes",
     "sample_layout",
     "scripted_plan_fn",
@@ -55,6 +72,17 @@ CUBE = 2 * CUBE_HALF
 MIN_SEPARATION = 0.11
 #: Gap between the held cube's bottom face and the top of the tallest stack while moving over.
 TRAVEL_CLEARANCE = 0.04
+#: The planner's styles: ``"over"`` (at a travel height, the first demonstrations') and ``"direct"``.
+STYLES = ("over", "direct")
+#: ``direct``: height of the pre-grasp and pre-place points above the grasp and place points.
+APPROACH = 0.06
+#: ``direct``: least gap between a transfer's lowest point and the top of a stack it passes over.
+PASS_CLEARANCE = 0.02
+#: ``direct``: a stack is passed over while the gripper's centre is this close to its axis in
+#: ``x, y`` (the palm's half-length 5 cm, a cube's half-diagonal 3.5 cm, 0.5 cm to spare).
+PASS_RADIUS = 0.09
+#: Points along a transfer at which :func:`pass_bump` checks the clearance.
+_PASS_SAMPLES = 64
 #: (name, control steps, grip) of each segment of a move.
 MOVE_SEGMENTS = (
     ("to_source", 12, 0.0), ("descend", 8, 0.0), ("settle", 2, 0.0), ("close", 2, 1.0),
@@ -109,9 +137,35 @@ def minimum_jerk(n: int) -> jax.Array:
     return tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
 
 
-def _segment(a: jax.Array, b: jax.Array, n: int, grip: float) -> jax.Array:
+def _segment(a: jax.Array, b: jax.Array, n: int, grip: float, bump=0.0) -> jax.Array:
     s = minimum_jerk(n)[:, None]
-    return jnp.concatenate([a + (b - a) * s, jnp.full((n, 1), grip)], axis=-1)
+    xyz = a + (b - a) * s + jnp.array([0.0, 0.0, 1.0]) * (4.0 * bump * s * (1.0 - s))
+    return jnp.concatenate([xyz, jnp.full((n, 1), grip)], axis=-1)
+
+
+def pass_bump(a: jax.Array, b: jax.Array, tops: jax.Array, mask: jax.Array, low: float) -> jax.Array:
+    """Height (m, >= 0) of the parabolic bump ``4 h s (1 - s)`` that lifts the straight transfer
+    from ``a`` to ``b`` (3,) just clear of the stacks in the way.
+
+    Stack ``k`` (its top face's centre ``tops[k]`` (3,), counted where ``mask[k]``) is in the way
+    where the gripper's centre passes within :data:`PASS_RADIUS` of it in ``x, y``; there the
+    transfer's lowest point, ``low`` below the gripper's centre, must be :data:`PASS_CLEARANCE`
+    above its top. ``h`` is the least bump that meets every such bound at the transfer's interior
+    points (both ends are the planner's own pre-grasp and pre-place points, clear by
+    construction).
+
+    Example:
+        >>> tops = jnp.array([[0.0, 0.0, 0.1]])
+        >>> a, b = jnp.array([-0.2, 0.0, 0.1]), jnp.array([0.2, 0.0, 0.1])
+        >>> float(pass_bump(a, b, tops, jnp.array([True]), 0.025)) > 0.04
+        True
+    """
+    s = jnp.arange(1, _PASS_SAMPLES, dtype=jnp.float32) / _PASS_SAMPLES          # interior points
+    line = a + (b - a) * s[:, None]                                               # (S, 3)
+    near = jnp.linalg.norm(line[:, None, :2] - tops[None, :, :2], axis=-1) < PASS_RADIUS
+    need = jnp.where(near & mask[None], tops[None, :, 2] + PASS_CLEARANCE + low, -jnp.inf)
+    lack = jnp.max(need, axis=1) - line[:, 2]                                     # (S,)
+    return jnp.maximum(jnp.max(lack / (4.0 * s * (1.0 - s))), 0.0)
 
 
 def _free_spot(key: jax.Array, occupied: jax.Array, mask: jax.Array):
@@ -152,7 +206,7 @@ def _choose(key: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.argmax(jnp.where(mask, g, -jnp.inf))
 
 
-def _move(carry, key, p_stack):
+def _move(carry, key, p_stack, style):
     pos, support, grip_pos = carry
     k_src, k_dst, k_kind, k_spot, k_jit = jax.random.split(key, 5)
     idx = jnp.arange(NUM_BLOCKS)
@@ -170,27 +224,39 @@ def _move(carry, key, p_stack):
     new_support = support.at[src].set(jnp.where(stack, dst_blk, -1))
     new_pos = pos.at[src].set(dst)
 
-    top = lambda lv: (jnp.max(lv) + 1) * CUBE
-    travel = travel_height(jnp.maximum(top(_stack_height(support)), top(_stack_height(new_support))))
     src_pos = pos[src]
-    above_src = src_pos.at[2].set(travel)
-    above_dst = dst.at[2].set(travel)
+    bumps = {}
+    if style == "over":
+        top = lambda lv: (jnp.max(lv) + 1) * CUBE
+        travel = travel_height(jnp.maximum(top(_stack_height(support)), top(_stack_height(new_support))))
+        above_src = src_pos.at[2].set(travel)
+        above_dst = dst.at[2].set(travel)
+    else:
+        above_src = src_pos.at[2].add(APPROACH)
+        above_dst = dst.at[2].add(APPROACH)
+        tops = pos.at[:, 2].add(CUBE_HALF)                        # every cube's top face
+        # Empty, the finger tips are lowest and every cube is in the way (the one to pick too);
+        # holding, the cube's bottom face is, and the held cube is not.
+        bumps["to_source"] = pass_bump(grip_pos, above_src, tops, idx >= 0, CUBE_HALF - TIP_CLEARANCE)
+        bumps["to_target"] = pass_bump(above_src, above_dst, tops, others, CUBE_HALF)
     ends = {"to_source": (grip_pos, above_src), "descend": (above_src, src_pos),
             "settle": (src_pos, src_pos), "close": (src_pos, src_pos),
             "lift": (src_pos, above_src), "to_target": (above_src, above_dst),
             "lower": (above_dst, dst), "settle_held": (dst, dst), "open": (dst, dst),
             "retreat": (dst, above_dst)}
-    actions = jnp.concatenate([_segment(*ends[name], n, g) for name, n, g in MOVE_SEGMENTS])
+    actions = jnp.concatenate([_segment(*ends[name], n, g, bumps.get(name, 0.0))
+                               for name, n, g in MOVE_SEGMENTS])
     info = {"src": src.astype(jnp.int32),
             "dst_block": jnp.where(stack, dst_blk, -1).astype(jnp.int32),
             "block_pos": new_pos}
     return (new_pos, new_support, above_dst), (actions, info)
 
 
-@functools.partial(jax.jit, static_argnames=("num_scenes", "num_moves"))
 def plan_episodes(key: jax.Array, num_scenes: int, num_moves: int,
-                  p_stack: float = 0.7) -> dict[str, jax.Array]:
+                  p_stack: float = 0.7, style: str = "over") -> dict[str, jax.Array]:
     """Plans ``num_moves`` random moves in each of ``num_scenes`` random scenes.
+
+    The same key gives the same scenes and moves in both styles; only the transfers differ.
 
     Args:
         key: PRNG key.
@@ -198,6 +264,7 @@ def plan_episodes(key: jax.Array, num_scenes: int, num_moves: int,
         num_moves: moves ``M`` per scene.
         p_stack: probability that a move stacks (when another clear cube exists) rather than
             putting the cube on the table.
+        style: one of :data:`STYLES` (see the module docstring).
 
     Returns:
         Dict of arrays: ``block_xy`` (B, 4, 2) initial cube positions on the table;
@@ -206,13 +273,20 @@ def plan_episodes(key: jax.Array, num_scenes: int, num_moves: int,
         on, -1 for the table; ``block_pos`` (B, M + 1, 4, 3) planned cube centres before the
         first move and after each move.
     """
+    if style not in STYLES:
+        raise ValueError(f"planner style must be one of {STYLES}, got {style!r}")
+    return _plan_episodes(key, num_scenes, num_moves, p_stack, style)
+
+
+@functools.partial(jax.jit, static_argnames=("num_scenes", "num_moves", "style"))
+def _plan_episodes(key, num_scenes, num_moves, p_stack, style):
     def one(k):
         k_layout, k_moves = jax.random.split(k)
         xy = sample_layout(k_layout)
         pos = jnp.concatenate([xy, jnp.full((NUM_BLOCKS, 1), CUBE_HALF)], axis=-1)
         home = jnp.asarray(GRIPPER_HOME, jnp.float32)
         carry = (pos, jnp.full(NUM_BLOCKS, -1, jnp.int32), home)
-        _, (acts, info) = jax.lax.scan(functools.partial(_move, p_stack=p_stack), carry,
+        _, (acts, info) = jax.lax.scan(functools.partial(_move, p_stack=p_stack, style=style), carry,
                                        jax.random.split(k_moves, num_moves))
         return {"block_xy": xy, "gripper_pos": home,
                 "actions": acts.reshape(-1, 4), "src": info["src"],
