@@ -8,7 +8,7 @@ stamp() { echo "[$(( $(date +%s) - start )) s] $*"; }
 stamp "device: $(python -c 'import jax; d = jax.devices()[0]; print(d.device_kind, d.platform)')"
 
 make_demos() {
-  stamp "1/3 demonstrations: $EPISODES episodes x 4 moves, batch $GEN_BATCH, planner ${PLANNER:-over}, engine $ENGINE, seed $2"
+  stamp "1/3 demonstrations: $EPISODES episodes x 4 moves, batch $GEN_BATCH, planner ${PLANNER:-default}, engine $ENGINE, seed $2"
   timeout 240 python -m envs.block_stacking.demos --episodes "$EPISODES" --moves 4 --batch "$GEN_BATCH" \
-    --seed "$2" --planner "${PLANNER:-over}" --engine "$ENGINE" --out "$1/demos.npz"
+    --seed "$2" ${PLANNER:+--planner "$PLANNER"} --engine "$ENGINE" --out "$1/demos.npz"
 }

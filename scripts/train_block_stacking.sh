@@ -6,7 +6,7 @@
 # 1. Generates the demonstrations with the scripted planner, executed and checked in MJX
 #    (python -m envs.block_stacking.demos): EPISODES episodes of 4 moves = EPISODES * 248
 #    control steps (default 4096: 1.02 M control steps, 10.2 M physics steps), failures dropped;
-#    PLANNER=direct plans them in the planner's near-straight style (default over).
+#    PLANNER=over|direct picks the planner's style (default: DEMO_STYLE, the shipped policy's).
 # 2. Trains a DP (U-Net down dims 32,64,128, step embedding 64, horizon 32, 2 observation steps,
 #    30 action steps: a plan from a move's start reaches the grasp at step 24; 1.22 M parameters,
 #    2.45 MB in float16) for TRAIN_SECONDS of wall clock (python -m itps_jax.train --max-seconds),

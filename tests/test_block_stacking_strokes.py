@@ -27,6 +27,25 @@ def test_reach_stroke_is_the_planners_reach_when_the_move_goes_to_the_table():
         np.testing.assert_allclose(s, plan["actions"][i, :SKETCH_STEPS, :3], atol=1e-6)
 
 
+def test_direct_reach_stroke_is_the_direct_planners_reach_and_a_straight_drawing_lifts_to_it():
+    plan = {k: np.asarray(v) for k, v in plan_episodes(jax.random.key(3), 16, 2, style="direct").items()}
+    from envs.block_stacking.planner import MOVE_STEPS
+    bumped = 0
+    for i in range(16):
+        for m in (0, 1):
+            pos, src = plan["block_pos"][i, m], plan["src"][i, m]
+            start = plan["gripper_pos"][i] if m == 0 else plan["actions"][i, MOVE_STEPS - 1, :3]
+            planned = plan["actions"][i, m * MOVE_STEPS:m * MOVE_STEPS + SKETCH_STEPS, :3]
+            s = reach_stroke(start, pos[src], pos, "direct")
+            np.testing.assert_allclose(s, planned, atol=1e-5)
+            bumped += s[:12, 2].max() > max(start[2], s[11, 2]) + 1e-4
+            xy = np.linspace(start[:2], pos[src, :2], 13)
+            np.testing.assert_allclose(lift_as_reach(xy, float(start[2]), pos, "direct"), s, atol=1e-5)
+    assert bumped >= 1                      # some reaches rise over a stack in the way
+    with pytest.raises(ValueError, match="style"):
+        reach_stroke(start, pos[src], pos, "sideways")
+
+
 def test_reach_stroke_travels_above_the_tallest_stack_and_ends_on_the_cube():
     blocks = np.array([[0.1, 0.1, CUBE_HALF], [0.1, 0.1, 3 * CUBE_HALF], [-0.1, 0.0, CUBE_HALF], [0.0, -0.1, CUBE_HALF]])
     s = reach_stroke(np.array([0.0, 0.0, 0.1]), blocks[2], blocks)

@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from envs.block_stacking.planner import MOVE_STEPS, STYLES, decision_phases, plan_episodes
+from envs.block_stacking.planner import DEMO_STYLE, MOVE_STEPS, STYLES, decision_phases, plan_episodes
 from envs.storage import load_npz, save_npz
 from envs.block_stacking.scene import (CUBE_CENTRE_DIMS, NUM_BLOCKS, OBS_DIM, SUBSTEPS, block_grasp_spec,
                                        make_model, observation_vector, policy_inputs, put_model, reset_data)
@@ -114,7 +114,7 @@ def check_episodes(plan: dict, qpos: np.ndarray) -> np.ndarray:
 
 
 def generate_demos(key: jax.Array, num_episodes: int, num_moves: int = 4, *, batch: int = 16,
-                   p_stack: float = 0.7, engine: str = "mjx", style: str = "over",
+                   p_stack: float = 0.7, engine: str = "mjx", style: str = DEMO_STYLE,
                    progress: bool = True) -> dict[str, np.ndarray]:
     """Plans, executes and checks ``num_episodes`` episodes; keeps those that pass.
 
@@ -254,9 +254,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--batch", type=int, default=16, help="scenes per compiled rollout")
     parser.add_argument("--p-stack", type=float, default=0.7)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--planner", choices=STYLES, default="over",
+    parser.add_argument("--planner", choices=STYLES, default=DEMO_STYLE,
                         help="the planner's style: over (at a travel height) or direct (near-straight, "
-                             "rising only over stacks in the way, as CuRobo's plans)")
+                             f"rising only over stacks in the way, as CuRobo's plans); default {DEMO_STYLE}, "
+                             "the shipped policy's")
     parser.add_argument("--engine", choices=("mjx", "c"), default="mjx",
                         help="mjx (GPU or CPU) or c (C MuJoCo's threaded rollout, CPU)")
     parser.add_argument("--out", default="data/block_stacking_demos.npz")

@@ -19,7 +19,7 @@ Two styles (``STYLES``) shape the transfers; the move, its segments and their ti
   down, and back up. A transfer is the straight line between its ends raised by a parabolic bump
   (zero at both ends) only as high as the stacks it passes within ``PASS_RADIUS`` of require: its
   lowest point (the held cube's bottom face, or the finger tips) ``PASS_CLEARANCE`` over their
-  tops (:func:`pass_bump`). With nothing in the way the transfer is a straight line.
+  tops (:func:`least_bump`). With nothing in the way the transfer is a straight line.
 
 Free table spots keep ``MIN_SEPARATION`` from every other stack, which the fingers need to reach in. The planner plans
 kinematically from its own record of where the cubes are; executing its actions in the physics
@@ -51,6 +51,7 @@ from envs.tabletop.gripper import TIP_CLEARANCE
 __all__ = [
     "APPROACH",
     "DECISION_LEAD",
+    "DEMO_STYLE",
     "MIN_SEPARATION",
     "MOVE_SEGMENTS",
     "MOVE_STEPS",
@@ -59,11 +60,13 @@ __all__ = [
     "STYLES",
     "TRAVEL_CLEARANCE",
     "decision_phases",
+    "least_bump",
     "minimum_jerk",
     "pass_bump",
     "plan_episodes",
     "sample_layout",
     "scripted_plan_fn",
+    "transfer_path",
     "travel_height",
 ]
 
@@ -74,6 +77,9 @@ MIN_SEPARATION = 0.11
 TRAVEL_CLEARANCE = 0.04
 #: The planner's styles: ``"over"`` (at a travel height, the first demonstrations') and ``"direct"``.
 STYLES = ("over", "direct")
+#: The style the shipped policy's demonstrations were made in: the default of everything that
+#: makes or traces demonstrated motion (the demonstrations, trial states, traced and lifted strokes).
+DEMO_STYLE = "over"
 #: ``direct``: height of the pre-grasp and pre-place points above the grasp and place points.
 APPROACH = 0.06
 #: ``direct``: least gap between a transfer's lowest point and the top of a stack it passes over.
@@ -137,22 +143,42 @@ def minimum_jerk(n: int) -> jax.Array:
     return tau ** 3 * (10 - 15 * tau + 6 * tau ** 2)
 
 
-def _segment(a: jax.Array, b: jax.Array, n: int, grip: float, bump=0.0) -> jax.Array:
+def transfer_path(a: jax.Array, b: jax.Array, n: int, bump=0.0) -> jax.Array:
+    """``(n, 3)`` the planner's motion from ``a`` to ``b`` over ``n`` control steps: the straight
+    line at minimum-jerk pace, raised by the parabolic bump ``4 bump s (1 - s)`` (:func:`least_bump`)."""
     s = minimum_jerk(n)[:, None]
-    xyz = a + (b - a) * s + jnp.array([0.0, 0.0, 1.0]) * (4.0 * bump * s * (1.0 - s))
-    return jnp.concatenate([xyz, jnp.full((n, 1), grip)], axis=-1)
+    return a + (b - a) * s + jnp.array([0.0, 0.0, 1.0]) * (4.0 * bump * s * (1.0 - s))
+
+
+def _segment(a: jax.Array, b: jax.Array, n: int, grip: float, bump=0.0) -> jax.Array:
+    return jnp.concatenate([transfer_path(a, b, n, bump), jnp.full((n, 1), grip)], axis=-1)
+
+
+def least_bump(path: jax.Array, s: jax.Array, tops: jax.Array, mask: jax.Array, low: float) -> jax.Array:
+    """Height (m, >= 0) of the least parabolic bump ``4 h s (1 - s)`` that lifts ``path`` just
+    clear of the stacks in the way.
+
+    Args:
+        path: ``(S, 3)`` the gripper's centre along a transfer, unlifted, at progress ``s``.
+        s: ``(S,)`` progress of each point, strictly inside (0, 1) (the ends are the planner's own
+            pre-grasp and pre-place points, clear by construction, and are not lifted).
+        tops: ``(K, 3)`` the centres of the stacks' top faces; stack ``k`` counts where ``mask[k]``.
+        mask: ``(K,)`` bool.
+        low: how far the transfer's lowest point (the held cube's bottom face, or the finger
+            tips) is below the gripper's centre.
+
+    Stack ``k`` is in the way where the gripper's centre passes within :data:`PASS_RADIUS` of it in
+    ``x, y``; there the lowest point must be :data:`PASS_CLEARANCE` above its top.
+    """
+    near = jnp.linalg.norm(path[:, None, :2] - tops[None, :, :2], axis=-1) < PASS_RADIUS
+    need = jnp.where(near & mask[None], tops[None, :, 2] + PASS_CLEARANCE + low, -jnp.inf)
+    lack = jnp.max(need, axis=1) - path[:, 2]                                     # (S,)
+    return jnp.maximum(jnp.max(lack / (4.0 * s * (1.0 - s))), 0.0)
 
 
 def pass_bump(a: jax.Array, b: jax.Array, tops: jax.Array, mask: jax.Array, low: float) -> jax.Array:
-    """Height (m, >= 0) of the parabolic bump ``4 h s (1 - s)`` that lifts the straight transfer
-    from ``a`` to ``b`` (3,) just clear of the stacks in the way.
-
-    Stack ``k`` (its top face's centre ``tops[k]`` (3,), counted where ``mask[k]``) is in the way
-    where the gripper's centre passes within :data:`PASS_RADIUS` of it in ``x, y``; there the
-    transfer's lowest point, ``low`` below the gripper's centre, must be :data:`PASS_CLEARANCE`
-    above its top. ``h`` is the least bump that meets every such bound at the transfer's interior
-    points (both ends are the planner's own pre-grasp and pre-place points, clear by
-    construction).
+    """:func:`least_bump` of the straight transfer from ``a`` to ``b`` (3,), checked at
+    ``_PASS_SAMPLES - 1`` interior points.
 
     Example:
         >>> tops = jnp.array([[0.0, 0.0, 0.1]])
@@ -160,12 +186,8 @@ def pass_bump(a: jax.Array, b: jax.Array, tops: jax.Array, mask: jax.Array, low:
         >>> float(pass_bump(a, b, tops, jnp.array([True]), 0.025)) > 0.04
         True
     """
-    s = jnp.arange(1, _PASS_SAMPLES, dtype=jnp.float32) / _PASS_SAMPLES          # interior points
-    line = a + (b - a) * s[:, None]                                               # (S, 3)
-    near = jnp.linalg.norm(line[:, None, :2] - tops[None, :, :2], axis=-1) < PASS_RADIUS
-    need = jnp.where(near & mask[None], tops[None, :, 2] + PASS_CLEARANCE + low, -jnp.inf)
-    lack = jnp.max(need, axis=1) - line[:, 2]                                     # (S,)
-    return jnp.maximum(jnp.max(lack / (4.0 * s * (1.0 - s))), 0.0)
+    s = jnp.arange(1, _PASS_SAMPLES, dtype=jnp.float32) / _PASS_SAMPLES
+    return least_bump(a + (b - a) * s[:, None], s, tops, mask, low)
 
 
 def _free_spot(key: jax.Array, occupied: jax.Array, mask: jax.Array):
@@ -253,7 +275,7 @@ def _move(carry, key, p_stack, style):
 
 
 def plan_episodes(key: jax.Array, num_scenes: int, num_moves: int,
-                  p_stack: float = 0.7, style: str = "over") -> dict[str, jax.Array]:
+                  p_stack: float = 0.7, style: str = DEMO_STYLE) -> dict[str, jax.Array]:
     """Plans ``num_moves`` random moves in each of ``num_scenes`` random scenes.
 
     The same key gives the same scenes and moves in both styles; only the transfers differ.

@@ -62,10 +62,11 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from envs.block_stacking.metrics import targeted_block
+from envs.block_stacking.planner import DEMO_STYLE, STYLES
 from envs.block_stacking.scene import (ACTION_BOUNDS, BLOCK_NAMES, CUBE_HALF, NUM_BLOCKS, WORKSPACE, observation_vector,
                                        policy_env_dim, policy_inputs)
 from envs.storage import json_array
-from envs.tabletop.gripper import WORKSPACE_HALF, Z_RANGE
+from envs.tabletop.gripper import TIP_CLEARANCE, WORKSPACE_HALF, Z_RANGE
 from itps_jax.checkpoints import atomic_write_bytes
 from itps_jax.schedules import SCHEDULERS
 
@@ -206,10 +207,11 @@ def _tremor(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def draw_reach_stroke(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray,
-                      block_pos: np.ndarray) -> np.ndarray:
-    """A hand-drawn trace of the demonstrated reach: :func:`reach_stroke` from ``start``, drawn
-    with :func:`draw_stroke`'s imprecision -- ends off by ~1 cm (the end a little high), the
-    transfer bowed sideways by ~4 cm and lifted by 0-3 cm at its middle, uneven pen speed, tremor.
+                      block_pos: np.ndarray, style: str = DEMO_STYLE) -> np.ndarray:
+    """A hand-drawn trace of the demonstrated reach: :func:`reach_stroke` (of the planner style
+    ``style``) from ``start``, drawn with :func:`draw_stroke`'s imprecision -- ends off by ~1 cm
+    (the end a little high), the transfer bowed sideways by ~4 cm and lifted by 0-3 cm at its
+    middle, uneven pen speed, tremor.
 
     The stroke of a user who draws the motion the policy's samples showed them, by hand.
 
@@ -217,7 +219,7 @@ def draw_reach_stroke(rng: np.random.Generator, start: np.ndarray, goal: np.ndar
         ``(L, 3)`` points, ``L`` in 16-40.
     """
     path = np.concatenate([np.asarray(start, np.float64)[None],
-                           reach_stroke(start, goal, block_pos).astype(np.float64)])      # (23, 3)
+                           reach_stroke(start, goal, block_pos, style).astype(np.float64)])      # (23, 3)
     w = np.linspace(0.0, 1.0, len(path))[:, None]
     a_off = rng.normal(0.0, 0.01, 3)
     b_off = np.concatenate([rng.normal(0.0, 0.008, 2), [rng.uniform(0.0, 0.02)]])
@@ -271,30 +273,52 @@ def _travel_over(block_pos: np.ndarray) -> float:
     return float(travel_height(float(np.max(np.asarray(block_pos)[:, 2])) + CUBE_HALF))
 
 
-def reach_stroke(start: np.ndarray, goal: np.ndarray, block_pos: np.ndarray) -> np.ndarray:
+def reach_stroke(start: np.ndarray, goal: np.ndarray, block_pos: np.ndarray, style: str = DEMO_STYLE) -> np.ndarray:
     """The demonstrated reach as a stroke: the scripted planner's first three segments of a move
-    (:data:`envs.block_stacking.planner.MOVE_SEGMENTS`: over to above ``goal`` at the travel
-    height of the tallest stack now, straight down, settle), one point per control step.
+    (:data:`envs.block_stacking.planner.MOVE_SEGMENTS`: over to above ``goal``, straight down,
+    settle), one point per control step.
 
     This is the stroke of a user who traces the motion the demonstrations make, point for point
-    (:data:`envs.block_stacking.metrics.SKETCH_STEPS` points). A move that stacks the cube on the
-    tallest stack travels one cube higher; the stroke, drawn before the destination is known,
-    does not.
+    (:data:`envs.block_stacking.metrics.SKETCH_STEPS` points). ``style`` is the planner's
+    (:data:`envs.block_stacking.planner.STYLES`): "over" goes over at the travel height of the
+    tallest stack now (a move that stacks the cube on the tallest stack travels one cube higher;
+    the stroke, drawn before the destination is known, does not); "direct" goes near-straight to
+    ``APPROACH`` above ``goal``, rising only over the stacks in the way.
 
     Args:
         start: ``(3,)`` the gripper.
         goal: ``(3,)`` the grasp point (the cube's centre).
-        block_pos: ``(K, 3)`` the cubes' centres (for the tallest stack's top).
+        block_pos: ``(K, 3)`` the cubes' centres (the stacks).
+        style: the planner style of the policy's demonstrations.
     """
-    from envs.block_stacking.planner import MOVE_SEGMENTS, minimum_jerk
+    import jax.numpy as jnp
+
+    from envs.block_stacking.planner import APPROACH, MOVE_SEGMENTS, minimum_jerk, pass_bump, transfer_path
 
     a, b = np.asarray(start, np.float64), np.asarray(goal, np.float64)
     above = b.copy()
-    above[2] = _travel_over(block_pos)
-    ends = ((a, above), (above, b), (b, b))
-    parts = [p + (q - p) * np.asarray(minimum_jerk(n), np.float64)[:, None]
-             for (p, q), (_, n, _) in zip(ends, MOVE_SEGMENTS[0:3])]
-    return np.concatenate(parts).astype(np.float32)
+    (_, n_over, _), (_, n_down, _), (_, n_settle, _) = MOVE_SEGMENTS[0:3]
+    if style == "direct":
+        above[2] += APPROACH
+        bump = float(pass_bump(jnp.asarray(a, jnp.float32), jnp.asarray(above, jnp.float32),
+                               jnp.asarray(_tops(block_pos)), jnp.ones(len(block_pos), bool), _TIPS_LOW))
+        over = np.asarray(transfer_path(jnp.asarray(a), jnp.asarray(above), n_over, bump), np.float64)
+    elif style == "over":
+        above[2] = _travel_over(block_pos)
+        over = a + (above - a) * np.asarray(minimum_jerk(n_over), np.float64)[:, None]
+    else:
+        raise ValueError(f"style must be one of {STYLES}, got {style!r}")
+    down = above + (b - above) * np.asarray(minimum_jerk(n_down), np.float64)[:, None]
+    return np.concatenate([over, down, np.broadcast_to(b, (n_settle, 3))]).astype(np.float32)
+
+
+def _tops(block_pos: np.ndarray) -> np.ndarray:
+    """The centres of the cubes' top faces, ``(K, 3)`` float32."""
+    return (np.asarray(block_pos, np.float64) + [0.0, 0.0, CUBE_HALF]).astype(np.float32)
+
+
+#: How far an empty gripper's finger tips are below its centre (:func:`envs.block_stacking.planner.least_bump`'s ``low``).
+_TIPS_LOW = CUBE_HALF - TIP_CLEARANCE
 
 
 def cube_under(xy: np.ndarray, block_pos: np.ndarray) -> int:
@@ -337,42 +361,60 @@ def lift_linear(points: np.ndarray, gripper_z: float, block_pos: np.ndarray) -> 
     return np.concatenate([p, (gripper_z + _arc_fraction(p) * (z_end - gripper_z))[:, None]], axis=-1)
 
 
-def lift_as_reach(points: np.ndarray, gripper_z: float, block_pos: np.ndarray) -> np.ndarray:
+def lift_as_reach(points: np.ndarray, gripper_z: float, block_pos: np.ndarray, style: str = DEMO_STYLE) -> np.ndarray:
     """A stroke drawn from above, ``(L, 2)``, lifted to the demonstrated reach's height and pace,
     ``(SKETCH_STEPS, 3)``: the drawn path is travelled as :func:`reach_stroke` travels its
     straight one -- at minimum-jerk pace in arc length over the transfer's control steps, rising
-    (or falling) from ``gripper_z`` to the travel height over the tallest stack -- then the
-    gripper goes straight down onto the grasp height at the path's end (the centre of the cube
-    under it, :func:`cube_under`, or of a cube on the table) and settles.
+    (or falling) from ``gripper_z`` to the height the reach of ``style`` comes down from (over
+    the tallest stack; or, "direct", ``APPROACH`` above the grasp, raised by the least bump over
+    the stacks the drawn path passes) -- then the gripper goes straight down onto the grasp
+    height at the path's end (the centre of the cube under it, :func:`cube_under`, or of a cube
+    on the table) and settles.
 
     A straight path from the gripper to a cube gives :func:`reach_stroke` exactly.
     """
-    from envs.block_stacking.planner import MOVE_SEGMENTS, minimum_jerk
+    import jax.numpy as jnp
+
+    from envs.block_stacking.planner import APPROACH, MOVE_SEGMENTS, least_bump, minimum_jerk
 
     p = np.asarray(points, np.float64)
     (_, n_over, _), (_, n_down, _), (_, n_settle, _) = MOVE_SEGMENTS[0:3]
-    travel = _travel_over(block_pos)
     z_end = _grasp_height(p[-1], block_pos)
+    if style == "direct":
+        high = z_end + APPROACH
+    elif style == "over":
+        high = _travel_over(block_pos)
+    else:
+        raise ValueError(f"style must be one of {STYLES}, got {style!r}")
     s = _arc_fraction(p)
+    along = lambda u: np.stack([np.interp(u, s, p[:, 0]), np.interp(u, s, p[:, 1]),   # noqa: E731
+                                gripper_z + (high - gripper_z) * u], -1)
     u = np.asarray(minimum_jerk(n_over), np.float64)
-    over = np.stack([np.interp(u, s, p[:, 0]), np.interp(u, s, p[:, 1]), gripper_z + (travel - gripper_z) * u], -1)
+    over = along(u)
+    if style == "direct":
+        fine = np.arange(1, 64) / 64.0
+        bump = float(least_bump(jnp.asarray(along(fine), jnp.float32), jnp.asarray(fine, jnp.float32),
+                                jnp.asarray(_tops(block_pos)), jnp.ones(len(block_pos), bool), _TIPS_LOW))
+        over[:, 2] += 4.0 * bump * u * (1.0 - u)
     d = np.asarray(minimum_jerk(n_down), np.float64)
-    down = np.concatenate([np.broadcast_to(p[-1], (n_down, 2)), (travel + (z_end - travel) * d)[:, None]], -1)
+    down = np.concatenate([np.broadcast_to(p[-1], (n_down, 2)), (high + (z_end - high) * d)[:, None]], -1)
     settle = np.broadcast_to(np.append(p[-1], z_end), (n_settle, 3))
     return np.concatenate([over, down, settle])
 
 
-def trial_states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def trial_states(n: int, seed: int = 0, style: str = DEMO_STYLE) -> tuple[np.ndarray, np.ndarray]:
     """``n`` scene states the demonstrations visit: ``(qpos (n, 31), grip (n,))``.
 
     Each is a random layout after 0-3 of the scripted planner's moves (uniformly), the gripper
-    where that move's retreat ended, open.
+    where that move's retreat ended, open. ``style`` is the planner's
+    (:data:`envs.block_stacking.planner.STYLES`), the one the policy's demonstrations were made in:
+    the layouts are the same in both, the gripper's height is not.
     """
     import jax
 
     from envs.block_stacking.planner import MOVE_STEPS, plan_episodes
 
-    plan = plan_episodes(jax.random.key(seed), n, 3)
+    plan = plan_episodes(jax.random.key(seed), n, 3, style=style)
     moves = np.random.default_rng(seed).integers(0, 4, n)
     pos = np.asarray(plan["block_pos"])[np.arange(n), moves]                       # (n, 4, 3)
     acts = np.asarray(plan["actions"])
@@ -383,17 +425,18 @@ def trial_states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return qpos.astype(np.float32), np.zeros(n, np.float32)
 
 
-def place_states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def place_states(n: int, seed: int = 0, style: str = DEMO_STYLE) -> tuple[np.ndarray, np.ndarray]:
     """``n`` scene states of a place, ``(qpos (n, 31), held (n,))``: a random layout after 0-2 of
     the scripted planner's moves, then the next move's pick up to the end of its lift -- the
-    gripper at the travel height above where the cube was, closed on it (the cube's centre at
-    the grasp point, level), the other cubes where they are.
+    gripper where the lift ends (``style`` "over": at the travel height; "direct": ``APPROACH``
+    above) over where the cube was, closed on it (the cube's centre at the grasp point, level),
+    the other cubes where they are.
     """
     import jax
 
     from envs.block_stacking.planner import MOVE_SEGMENTS, MOVE_STEPS, plan_episodes
 
-    plan = plan_episodes(jax.random.key(seed), n, 3)
+    plan = plan_episodes(jax.random.key(seed), n, 3, style=style)
     moves = np.random.default_rng([seed, 3]).integers(0, 3, n)
     idx = np.arange(n)
     pos = np.asarray(plan["block_pos"])[idx, moves].copy()                     # (n, 4, 3) before the move
@@ -407,7 +450,7 @@ def place_states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 
 
 def synthesize_place_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = None,
-                            rule: str = "least_visited", p_cut: float = 0.0) -> list[Trial]:
+                            rule: str = "least_visited", p_cut: float = 0.0, style: str = DEMO_STYLE) -> list[Trial]:
     """``n`` place trials from the synthetic user: the gripper holds a cube (:func:`place_states`)
     and the user wants it put on top of another clear cube.
 
@@ -415,11 +458,12 @@ def synthesize_place_trials(n: int, seed: int = 0, samples_fn: Optional[Callable
     the user chooses by ``rule`` (:func:`choose_cube`) from the cubes the unconditional samples put
     the held cube on (:func:`envs.block_stacking.metrics.placed_on`), and draws a hand's stroke
     (:func:`draw_stroke`, through another cube with probability ``p_cut``) from the gripper
-    to the place point, one cube height above that cube's centre.
+    to the place point, one cube height above that cube's centre. ``style``: the planner style
+    of the states (:func:`place_states`).
     """
     from envs.block_stacking.metrics import placed_on
 
-    qpos, held = place_states(n, seed)
+    qpos, held = place_states(n, seed, style)
     rng = np.random.default_rng([seed, 4])
     out = []
     for q, h in zip(qpos, held):
@@ -477,7 +521,7 @@ def choose_cube(rng: np.random.Generator, candidates: np.ndarray, goes_for: Opti
 
 
 def synthesize_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = None,
-                      rule: str = "least_visited", p_cut: float = 0.0) -> list[Trial]:
+                      rule: str = "least_visited", p_cut: float = 0.0, style: str = DEMO_STYLE) -> list[Trial]:
     """``n`` pick trials from the synthetic user (see the module docstring).
 
     Args:
@@ -488,8 +532,10 @@ def synthesize_trials(n: int, seed: int = 0, samples_fn: Optional[Callable] = No
         rule: how the user chooses from what they watched (:func:`choose_cube`).
         p_cut: probability that the stroke is drawn through another cube on purpose (0 for the
             paper's protocol, 1 for the cutting stress set, :data:`P_CUT` in ``trials.jsonl``).
+        style: the planner style of the states (:func:`trial_states`): the one the policy's
+            demonstrations were made in.
     """
-    qpos, grips = trial_states(n, seed)
+    qpos, grips = trial_states(n, seed, style)
     rng = np.random.default_rng([seed, 1])
     out = []
     for q, g in zip(qpos, grips):
@@ -700,6 +746,9 @@ def main(argv=None) -> None:
     ap.add_argument("--p-cut", type=float, default=0.0,
                     help="probability a stroke is drawn through another cube on purpose (default 0; 1: the "
                          "cutting stress set; trials.jsonl: 0.3)")
+    ap.add_argument("--planner", choices=STYLES, default=DEMO_STYLE,
+                    help="the planner style of the scene states, the one the policy's demonstrations were made in "
+                         f"(default {DEMO_STYLE}, the shipped policy's)")
     ap.add_argument("--place", action="store_true",
                     help="place trials (the gripper holds a cube; the user wants it put on another) instead of picks")
     args = ap.parse_args(argv)
@@ -712,7 +761,7 @@ def main(argv=None) -> None:
         samples_fn = policy_samples_fn(itps_jax.load_pretrained(args.policy), args.batch, args.seed, args.steps,
                                        args.scheduler)
     trials = (synthesize_place_trials if args.place else synthesize_trials)(args.n, args.seed, samples_fn,
-                                                                            args.rule, args.p_cut)
+                                                                            args.rule, args.p_cut, args.planner)
     save_trials(args.out, trials)
     print(f"{len(trials)} trials -> {args.out} ({sum(t.cuts for t in trials)} strokes cut through a cube)")
 
