@@ -12,13 +12,16 @@ samples as the paper's author configured it, DDPM with N = 100 steps and the x̂
 the sketch (RS: an unranked one) is executed in C MuJoCo and scored as TA/CS/AS/AF/MS/MF with 95%
 Wilson intervals, beside the collision rate (:mod:`envs.block_stacking.metrics`), and again split
 by trial group: whether the batch PR ranks holds a sample for the intended cube (``in_batch``),
-and whether the stroke passes through another cube (``cuts_cube``).
+and whether the stroke passes through another cube (``cuts_cube``). A stroke is matched, in
+steering and in ranking alike, against the reach to the grasp (the first 22 executed steps,
+``--span reach``, the default) or, ``--span plan``, resampled over the whole executed plan as the
+paper's Eq. 2 does.
 
 Usage::
 
     python -m benchmarks.block_stacking [--quick | --full] [--out results/block_stacking]
         [--dp block_stacking_dp] [--task pick|place] [--trials path] [--methods a,b]
-        [--steps N] [--scheduler DDIM|DDPM] [--towers N] [--stroke hand|reach_hand]
+        [--steps N] [--scheduler DDIM|DDPM] [--towers N] [--stroke hand|reach_hand] [--span reach|plan]
 
 Then the full-tower run (:mod:`benchmarks.block_stacking_towers`): every method builds ``--towers``
 four-cube towers (2 quick, 50 full) in a random chosen order, one steered pick and place per
@@ -41,6 +44,7 @@ import numpy as np
 from benchmarks import sweep
 from benchmarks.stats import wilson_interval
 from benchmarks.block_stacking_towers import STROKES, run_towers
+from envs.block_stacking.metrics import SKETCH_STEPS, SPANS
 
 __all__ = ["DEFAULT_OUT", "TABLE", "TOWERS_FULL", "TOWERS_QUICK", "main", "tower_table", "towers"]
 
@@ -87,6 +91,13 @@ def _add_arguments(ap: argparse.ArgumentParser) -> None:
                    help=f"towers per method (default: {TOWERS_QUICK} quick, {TOWERS_FULL} full; 0 skips)")
     g.add_argument("--stroke", choices=STROKES, default="hand",
                    help="the user's strokes: the trials' hand (default) or traced along the demonstrated motion")
+    ap.add_argument("--span", choices=SPANS, default="reach",
+                    help="what a stroke is matched against, in steering and ranking: the reach to the grasp "
+                         f"(reach, the first {SKETCH_STEPS} executed steps; default) or the whole plan (plan, the paper's Eq. 2)")
+
+
+def _configure_task(args, task):
+    return task.with_span(args.span), {"span": args.span}
 
 
 def towers(methods, policy, guide_ratios: dict, n_towers: int, seed: int = 0, batch_size: int = 32,
@@ -151,7 +162,8 @@ def main(argv=None) -> dict:
     Returns the report (also in ``--out``/``results.json``).
     """
     return sweep.main("block_stacking", argv, prog="python -m benchmarks.block_stacking", out=DEFAULT_OUT,
-                      add_arguments=_add_arguments, extra_run=_tower_run, table=TABLE)
+                      add_arguments=_add_arguments, extra_run=_tower_run, table=TABLE,
+                      configure_task=_configure_task)
 
 
 if __name__ == "__main__":

@@ -368,7 +368,8 @@ def build_parser(scene, prog: Optional[str] = None, out: Optional[Path] = None,
 
 def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[str] = None,
          out: Optional[Path] = None, add_arguments: Optional[Callable] = None,
-         extra_run: Optional[Callable] = None, table: Optional[Table] = None) -> dict:
+         extra_run: Optional[Callable] = None, table: Optional[Table] = None,
+         configure_task: Optional[Callable] = None) -> dict:
     """The sweep on scene ``scene_name``; returns the report it also writes to ``results.json``.
 
     ``prog`` names the command in ``--help`` and ``out`` is ``--out``'s default (a scene's entry
@@ -378,6 +379,8 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
     adds a run of its own through two hooks: ``add_arguments(parser)`` adds its
     options, and ``extra_run(args, report, policies, quick) -> (entries, markdown)`` runs after
     the sweep; its entries join the report and its markdown the table before either is written.
+    ``configure_task(args, task) -> (task, settings)`` sets the task up from the scene's options
+    before anything runs; its ``settings`` join the report's.
     """
     scene = load_scene(scene_name)
     table = table_of(scene_name) if table is None else table
@@ -403,6 +406,9 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
         dp = dataclasses.replace(policies["dp"], compute_dtype=args.dtype, unet_impl=args.unet_impl)
         policies["dp"] = dp.with_scheduler(args.scheduler)
     task = task_of(scene, args.task)
+    task_settings = {}
+    if configure_task is not None:
+        task, task_settings = configure_task(args, task)
     trials = task.load_trials(args.trials)
     n, n_sweep = run_size(args, quick, table, len(trials))
     trials = trials[:n]
@@ -487,7 +493,8 @@ def main(scene_name: str, argv: Optional[Sequence[str]] = None, prog: Optional[s
                      "dp_unet_impl": args.unet_impl,
                      "policies": {k: (("tiny" if args.tiny else getattr(args, k)), type(p).__name__,
                                       dict(horizon=p.horizon, T=p.config.n_action_steps))
-                                  for k, p in policies.items()}},
+                                  for k, p in policies.items()},
+                     **task_settings},
         "results": results, "paper": table.paper,
         "beta_sweep": sweep, "timing": timing, "beta_sweep_s": sweep_timing, "wall_s": round(wall, 3),
         "trial_groups": {g: int(mask.sum()) for g, mask in groups.items()},

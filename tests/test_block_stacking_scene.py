@@ -240,6 +240,36 @@ def _qpos(blocks, quats=None):
     return np.concatenate([[0.0, 0.0, 0.2], np.concatenate([blocks, quats], 1).reshape(-1)])
 
 
+def test_a_plan_span_matches_the_stroke_over_the_whole_plan(pick, trials):
+    k = metrics.SKETCH_STEPS
+    reach = np.linspace([0.0, 0.0, 0.2], [0.1, 0.0, 0.03], k)
+    plan = np.concatenate([reach, np.repeat(reach[-1:], 8, 0)])                  # 30 steps
+    samples = np.concatenate([plan, np.zeros((len(plan), 1))], -1)[None]
+    assert metrics.stroke_steps(30, "plan") == 30
+    # Over the whole plan the stroke is resampled to 30 points, so the same plan no longer matches
+    # it exactly, and what follows the reach now counts.
+    whole = metrics.sample_l2(samples, reach, "plan")[0]
+    assert whole > 0.005
+    moved = samples.copy()
+    moved[0, k:, 2] += 0.1
+    assert metrics.sample_l2(moved, reach, "plan")[0] > whole + 0.01
+    assert metrics.sample_l2(moved, reach, "reach")[0] == pytest.approx(metrics.sample_l2(samples, reach)[0])
+    with pytest.raises(ValueError, match="span"):
+        metrics.stroke_steps(30, "move")
+    # The task steers and ranks over its span; the shared task is left as it was.
+    whole_task = pick.with_span("plan")
+    assert pick.span == "reach" and whole_task.span == "plan"
+
+    class _P:
+        class config:
+            n_action_steps = 30
+
+    assert pick.interaction(trials[0], "gd", _P).steps == k
+    assert whole_task.interaction(trials[0], "gd", _P).steps == 30
+    with pytest.raises(ValueError, match="span"):
+        pick.with_span("move")
+
+
 def test_pick_success_needs_the_targeted_cube_held_and_the_rest_undisturbed():
     start = _qpos(BLOCKS)
     lifted = BLOCKS.copy()

@@ -17,12 +17,12 @@ from envs.block_stacking.trials import (cube_under, draw_reach_stroke, lift_as_r
 
 
 def test_reach_stroke_is_the_planners_reach_when_the_move_goes_to_the_table():
-    plan = {k: np.asarray(v) for k, v in plan_episodes(jax.random.key(3), 16, 1).items()}
+    plan = {k: np.asarray(v) for k, v in plan_episodes(jax.random.key(3), 16, 1, style="over").items()}
     to_table = np.flatnonzero(plan["dst_block"][:, 0] < 0)
     assert to_table.size >= 2
     for i in to_table:
         pos, src = plan["block_pos"][i, 0], plan["src"][i, 0]
-        s = reach_stroke(plan["gripper_pos"][i], pos[src], pos)
+        s = reach_stroke(plan["gripper_pos"][i], pos[src], pos, "over")
         assert s.shape == (SKETCH_STEPS, 3)
         np.testing.assert_allclose(s, plan["actions"][i, :SKETCH_STEPS, :3], atol=1e-6)
 
@@ -48,7 +48,7 @@ def test_direct_reach_stroke_is_the_direct_planners_reach_and_a_straight_drawing
 
 def test_reach_stroke_travels_above_the_tallest_stack_and_ends_on_the_cube():
     blocks = np.array([[0.1, 0.1, CUBE_HALF], [0.1, 0.1, 3 * CUBE_HALF], [-0.1, 0.0, CUBE_HALF], [0.0, -0.1, CUBE_HALF]])
-    s = reach_stroke(np.array([0.0, 0.0, 0.1]), blocks[2], blocks)
+    s = reach_stroke(np.array([0.0, 0.0, 0.1]), blocks[2], blocks, "over")
     np.testing.assert_allclose(s[-1], blocks[2], atol=1e-6)
     assert s[:, 2].max() == pytest.approx(travel_height(4 * CUBE_HALF), abs=1e-6)   # 4 cm over the 2-cube stack
     np.testing.assert_allclose(s[11], [blocks[2, 0], blocks[2, 1], travel_height(4 * CUBE_HALF)], atol=1e-6)
@@ -75,9 +75,9 @@ def test_pinned_and_straight_strokes_end_on_the_points():
 def test_hand_traced_reach_follows_the_reach_within_a_hands_error():
     blocks = np.array([[0.1, -0.1, CUBE_HALF], [0.0, 0.1, CUBE_HALF], [-0.1, 0.0, CUBE_HALF], [0.1, 0.1, CUBE_HALF]])
     start = np.array([0.0, 0.0, 0.09])   # below the travel height (11.5 cm over the table)
-    exact = reach_stroke(start, blocks[0], blocks)
+    exact = reach_stroke(start, blocks[0], blocks, "over")
     for seed in range(10):
-        s = draw_reach_stroke(np.random.default_rng(seed), start, blocks[0], blocks)
+        s = draw_reach_stroke(np.random.default_rng(seed), start, blocks[0], blocks, "over")
         assert 16 <= len(s) <= 40
         assert np.linalg.norm(s[0] - start) < 0.05 and np.linalg.norm(s[-1, :2] - blocks[0, :2]) < 0.04
         assert 0.0 <= s[-1, 2] - blocks[0, 2] < 0.03
@@ -94,18 +94,18 @@ def test_lifting_a_straight_drawing_as_the_reach_gives_the_reach():
     blocks = np.array([[0.1, -0.1, CUBE_HALF], [0.1, -0.1, 3 * CUBE_HALF], [-0.1, 0.0, CUBE_HALF], [0.1, 0.1, CUBE_HALF]])
     start = np.array([-0.05, 0.05, 0.18])
     xy = np.linspace(start[:2], blocks[1, :2], 13)
-    lifted = lift_as_reach(xy, float(start[2]), blocks)
-    np.testing.assert_allclose(lifted, reach_stroke(start, blocks[1], blocks), atol=1e-6)   # top of the tower
+    lifted = lift_as_reach(xy, float(start[2]), blocks, "over")
+    np.testing.assert_allclose(lifted, reach_stroke(start, blocks[1], blocks, "over"), atol=1e-6)   # top of the tower
     # a bowed drawing keeps its path over the table, reaches travel height, ends on the cube under its end
     bow = np.stack([np.linspace(0, 0.1, 30), -0.1 * np.linspace(0, 1, 30) + 0.05 * np.sin(np.linspace(0, np.pi, 30))], -1)
-    out = lift_as_reach(bow, 0.2, blocks)
+    out = lift_as_reach(bow, 0.2, blocks, "over")
     assert out.shape == (SKETCH_STEPS, 3)
     np.testing.assert_allclose(out[-1], blocks[1], atol=1e-6)
     assert out[11, 2] == pytest.approx(travel_height(4 * CUBE_HALF))
     d = np.linalg.norm(out[:12, None, :2] - bow[None], axis=-1).min(1)
     assert d.max() < 0.005     # the transfer runs along the drawn path
     # no cube under the end: down to a table cube's centre height
-    assert lift_as_reach(np.array([[0.0, 0.0], [-0.18, -0.18]]), 0.2, blocks)[-1, 2] == pytest.approx(CUBE_HALF)
+    assert lift_as_reach(np.array([[0.0, 0.0], [-0.18, -0.18]]), 0.2, blocks, "over")[-1, 2] == pytest.approx(CUBE_HALF)
 
 
 def test_linear_lift_and_cube_under():

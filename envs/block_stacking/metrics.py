@@ -51,6 +51,7 @@ __all__ = [
     "DISTURB_TOL",
     "OUTCOMES",
     "SKETCH_STEPS",
+    "SPANS",
     "TARGET_RADIUS",
     "aligned",
     "batch_holds",
@@ -82,26 +83,38 @@ OUTCOMES = ("as", "af", "ms", "mf")
 SKETCH_STEPS = sum(n for _, n, _ in MOVE_SEGMENTS[0:3])
 
 
-def stroke_steps(n_action_steps: int) -> int:
-    """Executed steps a stroke spans (:data:`SKETCH_STEPS`, at most the plan's ``n_action_steps``):
-    the ``steps`` of the scene's :class:`itps_jax.Sketch` and of :func:`sample_l2`."""
+#: What a stroke is matched against: ``"reach"``, the first :data:`SKETCH_STEPS` executed steps
+#: (the reach to the grasp, where the stroke ends); ``"plan"``, every executed step, the stroke
+#: resampled over the whole plan as the paper's Eq. 2 does.
+SPANS = ("reach", "plan")
+
+
+def stroke_steps(n_action_steps: int, span: str = "reach") -> int:
+    """Executed steps a stroke spans: the ``steps`` of the scene's :class:`itps_jax.Sketch` and of
+    :func:`sample_l2`. ``span`` (:data:`SPANS`): ``"reach"``, :data:`SKETCH_STEPS` (at most the
+    plan's ``n_action_steps``); ``"plan"``, all ``n_action_steps``."""
+    if span == "plan":
+        return int(n_action_steps)
+    if span != "reach":
+        raise ValueError(f"span must be one of {SPANS}, got {span!r}")
     return min(SKETCH_STEPS, int(n_action_steps))
 
 
-def sample_l2(samples: np.ndarray, sketch: np.ndarray) -> np.ndarray:
+def sample_l2(samples: np.ndarray, sketch: np.ndarray, span: str = "reach") -> np.ndarray:
     """Mean L2 (m) of each sample's xyz to the stroke over the steps it spans: ``(..., B)``.
 
-    The stroke, resampled to :func:`stroke_steps` points, is compared with the first that many
-    actions (:func:`itps_jax.objectives.sketch_targets`), as ``itps_jax.steer`` ranks samples
-    for the scene's Sketch.
+    The stroke, resampled to :func:`stroke_steps` points (``span``), is compared with the first
+    that many actions (:func:`itps_jax.objectives.sketch_targets`), as ``itps_jax.steer`` ranks
+    samples for the scene's Sketch.
 
     Args:
         samples: ``(..., B, T, D >= 3)`` actions; only ``[..., :3]`` is compared.
         sketch: ``(L, 3)`` points.
+        span: see :data:`SPANS`.
     """
     samples = np.asarray(samples, np.float64)[..., :3]
     t_len = samples.shape[-2]
-    target, mask = sketch_targets(np.asarray(sketch, np.float64), t_len, stroke_steps(t_len))
+    target, mask = sketch_targets(np.asarray(sketch, np.float64), t_len, stroke_steps(t_len, span))
     return np.asarray(mean_l2(samples, target, mask, xp=np))
 
 

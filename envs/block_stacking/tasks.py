@@ -20,6 +20,8 @@ Example:
 
 from __future__ import annotations
 
+import copy
+
 from pathlib import Path
 from typing import Mapping, Optional, Sequence
 
@@ -63,9 +65,23 @@ class StackingTask:
     default_trials: Path = DEFAULT_PATH
     #: Whether this task's trials start holding a cube (place) or not (pick).
     _holding = False
+    #: What a stroke is matched against (:data:`envs.block_stacking.metrics.SPANS`), by steering and ranking alike.
+    span = "reach"
 
     def __init__(self, world: BlockStackingWorld):
         self.world = world
+
+    def with_span(self, span: str) -> "StackingTask":
+        """This task with strokes matched over ``span`` (:data:`envs.block_stacking.metrics.SPANS`).
+
+        Raises:
+          ValueError: an unknown span.
+        """
+        if span not in metrics.SPANS:
+            raise ValueError(f"span must be one of {metrics.SPANS}, got {span!r}")
+        out = copy.copy(self)
+        out.span = span
+        return out
 
     def load_trials(self, path=None) -> list[Trial]:
         """The task's trials at ``path`` (default: the shipped ones).
@@ -92,10 +108,10 @@ class StackingTask:
         return policy_samples_fn(policy, batch_size, seed, num_inference_steps, scheduler)
 
     def interaction(self, trial: Trial, method: str, policy):
-        """The trial's 3-D Sketch over the reach (:func:`envs.block_stacking.metrics.stroke_steps`
+        """The trial's 3-D Sketch over the task's span (:func:`envs.block_stacking.metrics.stroke_steps`
         executed steps; OP corrects with its first points, as the library does)."""
         return itps_jax.Sketch(np.asarray(trial.sketch, np.float32),
-                               steps=metrics.stroke_steps(policy.config.n_action_steps))
+                               steps=metrics.stroke_steps(policy.config.n_action_steps, self.span))
 
     def observation(self, trial: Trial, policy) -> dict:
         """The trial's state, held for n_obs_steps (:func:`envs.block_stacking.trials.trial_observation`)."""
@@ -160,7 +176,7 @@ class StackingTask:
         states = np.stack([t.qpos for t in trials]).astype(np.float32)
         blocks = np.stack([t.block_pos for t in trials])
         held = np.array([t.held for t in trials])
-        l2 = np.stack([metrics.sample_l2(s, t.sketch) for s, t in zip(samples, trials)])
+        l2 = np.stack([metrics.sample_l2(s, t.sketch, self.span) for s, t in zip(samples, trials)])
         chosen = metrics.executed_sample(l2, ranked=METHOD_TABLE[method].needs_z)
         target = self._targets(samples, blocks, held)                          # (N, B)
         idx = np.arange(len(trials))
