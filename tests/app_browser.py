@@ -64,8 +64,9 @@ def chromium():
     """Yields a headless Chromium driver, quit afterwards."""
     opts = Options()
     opts.binary_location = CHROMIUM
+    # SwiftShader gives the 3-D view its WebGL without a GPU.
     for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
-                "--window-size=1000,860", "--hide-scrollbars"):
+                "--enable-unsafe-swiftshader", "--window-size=1000,1300", "--hide-scrollbars"):
         opts.add_argument(arg)
     driver = webdriver.Chrome(service=Service(DRIVER), options=opts)
     try:

@@ -1,9 +1,11 @@
 """The steering page on block stacking in a real headless Chromium, on the shipped block-stacking DP.
 
 Starts ``python -m itps_jax.app --scene block_stacking``, reads that the cubes are drawn in their
-colours, sketches from the gripper to the blue cube with SS and reads that the server lifted the
-stroke to the cube's grasp height and that the steered cost is below the unconditional samples',
-plays the best plan, then picks another layout.
+colours, sketches from the gripper to the blue cube with SS on the top view and reads that the
+server lifted the stroke to the cube's grasp height, that the stroke is drawn, and that the
+steered cost is below the unconditional samples'; reads the 3-D view (cubes, both batches, the
+lifted stroke), sketches again by dragging on its table, plays the best plan (traced in 3-D), then
+picks another layout.
 """
 
 import pytest
@@ -76,12 +78,42 @@ def test_a_stroke_to_a_cube_is_lifted_and_steers_the_pick(app_page, tmp_path):
     assert lifted[-1][2] == pytest.approx(blue[2], abs=1e-4)
     assert info["method"] == "ss" and info["drawn"] == 32
     assert info["mean_cost"] < info["unconditional_cost"], info
+    # The stroke is drawn on the top view where it was dragged (finite view points), and green there.
+    drawn = d.execute_script("return itps.drawing.points.map((p) => itps.toView(p))")
+    assert len(drawn) >= len(pts) and all(abs(u) < 1e4 and abs(v) < 1e4 for u, v in drawn), drawn[:3]
+    # The 3-D view: the cubes, the steered batch over the faint unconditional one, the lifted stroke.
+    counts = d.execute_script("return itps.view3d.counts()")
+    assert counts["cubes"] == 4 and counts["samples"] == 32 and counts["unconditional"] == 32, counts
+    assert counts["stroke"] == 1, counts
     shot = tmp_path / "app_block_stacking_ss.png"
     d.save_screenshot(str(shot))
+
+    # A second stroke, dragged on the 3-D view's table from under the gripper to under the blue cube.
+    view = d.execute_script("return itps.view3d.canvas")
+
+    def on_table(p):
+        x, y = d.execute_script("return itps.view3d.project([arguments[0], arguments[1], 0])", *p)
+        r = d.execute_script("const r = arguments[0].getBoundingClientRect(); return [r.left, r.top, r.width, r.height]",
+                             view)
+        return round(x - r[0] - r[2] / 2), round(y - r[1] - r[3] / 2)
+
+    first = d.execute_script("return itps.seq")
+    chain = ActionChains(d).move_to_element_with_offset(view, *on_table(pts[0])).click_and_hold()
+    for p in pts[1:]:
+        chain.move_to_element_with_offset(view, *on_table(p))
+    chain.release().perform()
+    WebDriverWait(d, 300).until(lambda d: d.execute_script(
+        "return itps.seq > arguments[0] && itps.lastInfo.kind === 'sketch' && itps.lastInfo.rtt !== arguments[1]",
+        first, info["rtt"]))
+    assert "error" not in status.get_attribute("class"), status.text
+    again = d.execute_script("return itps.lifted")
+    assert len(again) == 22 and again[-1][:2] == pytest.approx(blue[:2], abs=4e-3), again[-1]
+    assert d.execute_script("return itps.view3d.counts().stroke") == 1
 
     d.find_element(By.ID, "play").click()
     WebDriverWait(d, 120).until(lambda d: "played" in d.find_element(By.ID, "status").text)
     assert "the pick" in d.find_element(By.ID, "status").text
+    assert d.execute_script("return itps.view3d.counts().trace") == 1
 
     box = d.find_element(By.ID, "layout")
     box.clear()

@@ -40,7 +40,7 @@ from envs.block_stacking import BLOCK_COLORS, BLOCK_NAMES, CUBE_HALF, WORKSPACE,
 from envs.block_stacking.scene import ACTION_BOUNDS
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, cube_under, lift_as_reach, load_trials,
                                         save_trials, sketch_cuts)
-from envs.tabletop.gripper import Z_RANGE
+from envs.tabletop.gripper import Z_RANGE, gripper_boxes
 from itps_jax.app.view import InputError, Rollout, Scored, View
 
 __all__ = ["BlockStackingView", "REACH", "VIEW_HALF", "cube_under", "lift_stroke"]
@@ -162,6 +162,10 @@ class BlockStackingView(View):
             "layout": self.layout,
             "start_dim": self.start_dim,
             "point_dim": self.point_dim,
+            # The page's 3-D view: the table (metres, z up), the cubes' size and the gripper's boxes.
+            "view3d": {"table_half": VIEW_HALF, "workspace_half": WORKSPACE, "cube_half": CUBE_HALF,
+                       "gripper": [{"name": k, "half": list(h), "offset": list(o)}
+                                   for k, (h, o) in gripper_boxes().items()]},
         }
 
     def _state(self, start: np.ndarray) -> np.ndarray:

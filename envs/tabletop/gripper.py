@@ -42,6 +42,7 @@ __all__ = [
     "Z_RANGE",
     "gripper_actuators_mjcf",
     "gripper_body_mjcf",
+    "gripper_boxes",
     "weld_mjcf",
 ]
 
@@ -72,6 +73,25 @@ def _fmt(*v: float) -> str:
     return " ".join(f"{x:.6g}" for x in v)
 
 
+def gripper_boxes() -> dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]]:
+    """The gripper's collision boxes in its frame: ``{geom name: (half-size xyz, centre xyz)}``
+    (the palm and the two fingers of ``GRIPPER_GEOMS``), as the MJCF builds them.
+
+    Example:
+        >>> sorted(gripper_boxes()) == sorted(GRIPPER_GEOMS)
+        True
+    """
+    palm_z = CUBE_HALF + PALM_CLEARANCE + _PALM_HALF[2]
+    top = CUBE_HALF + PALM_CLEARANCE                  # finger root = palm underside
+    tip = -CUBE_HALF + TIP_CLEARANCE
+    finger_half = (*_FINGER_HALF_XY, (top - tip) / 2)
+    finger_x = CUBE_HALF + FINGER_CLEARANCE + _FINGER_HALF_XY[0]
+    finger_z = (top + tip) / 2
+    return {"palm": (_PALM_HALF, (0.0, 0.0, palm_z)),
+            "finger_left": (finger_half, (-finger_x, 0.0, finger_z)),
+            "finger_right": (finger_half, (finger_x, 0.0, finger_z))}
+
+
 def gripper_body_mjcf(*, contype: int = 4, conaffinity: int = 2) -> str:
     """The gripper's ``<body>`` (joints, palm, fingers) for a ``<worldbody>``.
 
@@ -83,13 +103,9 @@ def gripper_body_mjcf(*, contype: int = 4, conaffinity: int = 2) -> str:
     Returns:
         An MJCF fragment.
     """
-    palm_z = CUBE_HALF + PALM_CLEARANCE + _PALM_HALF[2]
-    top = CUBE_HALF + PALM_CLEARANCE                  # finger root = palm underside
-    tip = -CUBE_HALF + TIP_CLEARANCE
-    finger_half_z = (top - tip) / 2
-    finger_z = (top + tip) / 2
-    finger_x = CUBE_HALF + FINGER_CLEARANCE + _FINGER_HALF_XY[0]
-    finger_size = _fmt(*_FINGER_HALF_XY, finger_half_z)
+    boxes = gripper_boxes()
+    (palm_half, (_, _, palm_z)), (finger_half, (finger_x, _, finger_z)) = boxes["palm"], boxes["finger_right"]
+    finger_size = _fmt(*finger_half)
     geom = f'contype="{contype}" conaffinity="{conaffinity}" friction="1 0.005 0.0001"'
     lo, hi = Z_RANGE
     return f"""    <body name="{GRIPPER_BODY}" pos="0 0 0" gravcomp="1">
@@ -98,7 +114,7 @@ def gripper_body_mjcf(*, contype: int = 4, conaffinity: int = 2) -> str:
       <joint name="gripper_y" type="slide" axis="0 1 0" range="{-WORKSPACE_HALF} {WORKSPACE_HALF}"
              armature="0.01"/>
       <joint name="gripper_z" type="slide" axis="0 0 1" range="{lo:.6g} {hi:.6g}" armature="0.01"/>
-      <geom name="palm" type="box" size="{_fmt(*_PALM_HALF)}" pos="0 0 {palm_z:.6g}" mass="0.3"
+      <geom name="palm" type="box" size="{_fmt(*palm_half)}" pos="0 0 {palm_z:.6g}" mass="0.3"
             rgba=".3 .3 .3 1" {geom}/>
       <geom name="finger_left" type="box" size="{finger_size}" pos="{-finger_x:.6g} 0 {finger_z:.6g}"
             mass="0.1" rgba=".4 .4 .4 1" {geom}/>

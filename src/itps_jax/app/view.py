@@ -103,7 +103,10 @@ class View(abc.ABC):
         from scene to view units, D = ``start_dim``), ``rects`` (obstacles ``[u, v, w, h]`` in view
         units), ``bounds`` (per scene axis ``[lo, hi]``), ``default_start`` and ``horizon``
         (executed steps). Optional: ``boxes`` (``{rect, color, label}`` objects drawn in colour),
-        ``kinds`` (the interaction kinds it takes), ``layouts`` and ``layout`` (how many, which)."""
+        ``kinds`` (the interaction kinds it takes), ``layouts`` and ``layout`` (how many, which);
+        ``view3d`` draws the scene in 3-D instead of the 2-D canvas, with ``cubes`` (``{pos,
+        color}`` in scene units): ``{table_half, workspace_half, cube_half, gripper: [{name, half,
+        offset}]}`` (metres, z up; the gripper's boxes around its grasp point)."""
 
     @property
     def start_dim(self) -> int:

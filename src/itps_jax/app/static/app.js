@@ -2,8 +2,10 @@
 // posts them to /api/steer and draws the returned batch. Everything is in scene units except
 // drawing, which maps scene -> view (the scene's affine) -> canvas pixels. A scene seen from
 // above (block stacking) has a 2 x (D + 1) affine that ignores height; the page draws in (x, y),
-// the server lifts strokes to 3-D and answers with the lifted points.
-"use strict";
+// the server lifts strokes to 3-D and answers with the lifted points. A scene that describes a
+// 3-D view (view3d) is also drawn in 3-D beside its top view (view3d.js), and takes the same
+// gestures there: a drag on the table sketches, a click moves the gripper.
+import { createView3D } from "./view3d.js";
 
 const $ = (id) => document.getElementById(id);
 const METHOD_NAMES = { rs: "RS", pr: "PR", op: "OP", bi: "BI", gd: "GD", ss: "SS" };
@@ -13,9 +15,10 @@ const SAMPLE_PX = 2;     // drag points closer than this to the last one are ski
 // Everything the page knows; a test reads window.itps.
 const itps = {
   scene: null, start: null, drawing: null, unconditional: null, last: null,
-  seq: 0, shownSeq: 0, rtts: [], drawn: 0, recorded: [], trials: [], replaying: false,
+  seq: 0, shownSeq: 0, rtts: [], drawn: 0, recorded: [], trials: [], replaying: false, view3d: null,
 };
 window.itps = itps;
+itps.toView = (p) => toView(p);     // scene -> view units, for a test to check what is drawn
 
 function setStatus(text, cls) {
   const s = $("status");
@@ -26,10 +29,11 @@ function setStatus(text, cls) {
 // ------------------------------------------------------------------------------- coordinates
 
 // The affine's last column is the offset; its first D columns weigh the scene axes (a point
-// or action may have more entries, such as the grip, which are not drawn).
+// or action may have more entries, such as the grip, which are not drawn, or fewer, such as a
+// stroke drawn in (x, y) on a scene seen from above, whose missing axes weigh nothing).
 function toView(p) {
   const m = itps.scene.world_to_view, n = m[0].length - 1;
-  const row = (r) => r.slice(0, n).reduce((acc, w, i) => acc + w * p[i], r[n]);
+  const row = (r) => r.slice(0, n).reduce((acc, w, i) => (i < p.length ? acc + w * p[i] : acc), r[n]);
   return [row(m[0]), row(m[1])];
 }
 
@@ -117,6 +121,21 @@ function timeColor(t) {
   return `rgb(${r},0,${b})`;
 }
 
+// The unconditional batch, faint grey, behind a steered one (what steering changed stays visible).
+function drawFaint(canvas, result) {
+  if (!result) return;
+  const g = canvas.getContext("2d"), s = scaleOf(canvas);
+  g.globalAlpha = 0.3; g.strokeStyle = "#7a7a7a"; g.lineWidth = Math.max(1, s / 40);
+  for (const traj of result.actions) {
+    g.beginPath();
+    traj.forEach((a, t) => { const [x, y] = toCanvas(canvas, a); t ? g.lineTo(x, y) : g.moveTo(x, y); });
+    g.stroke();
+  }
+  g.globalAlpha = 1.0;
+}
+
+function mainResult(resp) { return resp ? resp.methods[pickMain(resp)] : null; }
+
 function drawBatch(canvas, result, alpha) {
   const g = canvas.getContext("2d"), s = scaleOf(canvas);
   const actions = result.actions;
@@ -184,10 +203,20 @@ function redraw(boxes) {
   drawScene(canvas, boxes);
   let drawn = 0;
   const resp = itps.last || itps.unconditional;
+  if (itps.last) drawFaint(canvas, mainResult(itps.unconditional));
   drawDrawing(canvas, itps.drawing);
-  if (resp) drawn = drawBatch(canvas, resp.methods[pickMain(resp)], 0.45);
+  if (resp) drawn = drawBatch(canvas, mainResult(resp), 0.45);
   drawAgent(canvas, itps.start);
   drawMultiples();
+  if (itps.view3d) {
+    const v = itps.view3d;
+    if (!boxes) v.setCubes(itps.scene.cubes || []);
+    v.setGripper(itps.start, false);
+    v.setBatch(mainResult(resp), itps.last ? mainResult(itps.unconditional) : null);
+    v.setStroke(itps.lifted);
+    v.setDrawing(itps.drawing && !itps.lifted ? itps.drawing.points : null);
+    if (!boxes) v.setTrace(null);
+  }
   itps.drawn = drawn;
   document.body.dataset.drawn = String(drawn);
   return drawn;
@@ -203,6 +232,7 @@ function drawMultiples() {
     const fig = document.createElement("figure");
     const c = document.createElement("canvas");
     c.width = 196; c.height = Math.round(c.width * itps.scene.size[1] / itps.scene.size[0]);
+    hiDpi(c);
     c.dataset.method = m;
     drawScene(c); drawDrawing(c, itps.drawing); drawBatch(c, r, 0.45); drawAgent(c, itps.start);
     const cap = document.createElement("figcaption");
@@ -290,7 +320,7 @@ async function steer(kind, points, t0, start) {
     mean_cost: resp.methods[m].mean_cost, collision_rate: resp.methods[m].collision_rate,
     unconditional_cost: resp.unconditional ? resp.unconditional.mean_cost : null,
   };
-  if (kind === "sketch" && $("record").checked) {
+  if (kind === "sketch" && $("record").checked && !itps.replaying) {    // a replayed trial is on file already
     itps.recorded.push(withLayout({ start: itps.start.slice(), sketch: points }));
     $("recorded").textContent = String(itps.recorded.length);
   }
@@ -373,6 +403,11 @@ async function play() {
   const picked = out.success === undefined ? "" : out.success ? "; the pick succeeded" : "; the pick failed";
   const frame = () => {
     redraw(out.objects ? movedBoxes(out.objects[i]) : undefined);
+    if (itps.view3d) {
+      if (out.objects) itps.view3d.setCubes(itps.scene.cubes.map((c, k) => ({ ...c, pos: out.objects[i][k] })));
+      itps.view3d.setGripper(path[i], hits.has(i));
+      itps.view3d.setTrace(path.slice(0, i + 1));
+    }
     g.strokeStyle = "#111"; g.lineWidth = 2; g.beginPath();
     path.slice(0, i + 1).forEach((p, k) => { const [x, y] = toCanvas(canvas, p); k ? g.lineTo(x, y) : g.moveTo(x, y); });
     g.stroke();
@@ -432,6 +467,45 @@ async function replay() {
 
 // ---------------------------------------------------------------------------------- start-up
 
+// A canvas drawn at the screen's pixel density: its CSS size stays, its backing store grows (the
+// drawing code scales by canvas.width, so nothing else changes).
+function hiDpi(canvas) {
+  const dpr = Math.min(3, window.devicePixelRatio || 1);
+  canvas.style.width = `${canvas.width}px`; canvas.style.height = `${canvas.height}px`;
+  canvas.width = Math.round(canvas.width * dpr); canvas.height = Math.round(canvas.height * dpr);
+}
+
+// Steers again what is on screen (the same drawing, start and seed) after a setting changed.
+function again() {
+  const t0 = performance.now();
+  if (itps.drawing && itps.start && itps.last) steer(itps.drawing.kind, itps.drawing.points, t0);
+  else if (itps.start) setStart(itps.start, t0);
+}
+
+// The 3-D view of a scene that describes one; without WebGL the page keeps its top view alone.
+function start3d() {
+  const box = $("view3d-box");
+  try {
+    itps.view3d = createView3D($("view3d"), itps.scene, {
+      onClick: (p) => setStart(startAt(p), performance.now()),
+      onDrawing: (pts) => { itps.drawing = { kind: "sketch", points: pts }; itps.lifted = null; redraw(); },
+      onStroke: (pts) => {
+        const t0 = performance.now();
+        itps.drawing = { kind: "sketch", points: pts }; itps.lifted = null;
+        redraw();
+        steer("sketch", pts, t0);
+      },
+    });
+  } catch (e) {
+    box.hidden = true;
+    setStatus(`The 3-D view is unavailable here (${e.message}); the top view works alone.`, "error");
+    return;
+  }
+  box.hidden = false;
+  for (const b of box.querySelectorAll("button[data-camera]"))
+    b.addEventListener("click", () => itps.view3d.setCamera(b.dataset.camera));
+}
+
 // Shows layout number i of a scene with layouts: its cubes, and the gripper where it starts.
 async function showLayout(i) {
   let scene;
@@ -464,6 +538,8 @@ async function init() {
   }
   const canvas = $("scene");
   canvas.height = Math.round(canvas.width * itps.scene.size[1] / itps.scene.size[0]);
+  hiDpi(canvas);
+  if (itps.scene.view3d) start3d();
   for (const o of $("method").options) if (o.value !== "all" && !itps.scene.methods.includes(o.value)) o.disabled = true;
   $("batch").value = itps.scene.defaults.batch_size;
   canvas.addEventListener("pointerdown", onDown);
@@ -478,6 +554,19 @@ async function init() {
   });
   $("method").addEventListener("change", () => {
     if (itps.drawing && itps.start) steer(itps.drawing.kind, itps.drawing.points, performance.now());
+  });
+  // beta, M and B apply on change, at the seed shown (Resample is what changes the seed).
+  for (const id of ["beta", "mcmc", "batch", "seed"]) $(id).addEventListener("change", again);
+  $("clear").addEventListener("click", () => {
+    itps.drawing = null; itps.lifted = null; itps.last = null;
+    redraw();
+    setStatus("Cleared: the unconditional batch; draw an interaction.");
+  });
+  $("undo").addEventListener("click", () => {
+    if (!itps.recorded.length) { setStatus("Nothing recorded to undo.", "error"); return; }
+    itps.recorded.pop();
+    $("recorded").textContent = String(itps.recorded.length);
+    setStatus(`Dropped the last recorded sketch; ${itps.recorded.length} recorded.`);
   });
   $("save").addEventListener("click", saveTrials);
   $("load").addEventListener("click", loadTrials);
