@@ -250,3 +250,27 @@ def test_op_steers_with_the_scenes_observation_and_keeps_the_grip(client, scene)
     grip = float(LAYOUT.grip)
     k = min(itps_jax.DEFAULTS["op_steps"], metrics.SKETCH_STEPS)      # OP's correction: the stroke's first points
     np.testing.assert_allclose(a[:, :k, 3], grip, atol=1e-6)   # the correction moves xyz, not the grip
+
+
+def test_a_live_step_carries_the_cubes_state_to_the_next(client):
+    first = client.post("/api/live", json={**steer_body(method="pr"), "steps": 10})
+    assert first.status_code == 200, first.text
+    out = first.json()
+    state = out["played"]["state"]
+    assert np.asarray(state["cubes"]).shape == (4, 7) and state["grip"] in (0.0, 1.0)
+    np.testing.assert_allclose(np.asarray(state["cubes"])[:, :3], np.asarray(out["played"]["objects"])[-1], atol=1e-4)
+    # From where the first step left the gripper and the cubes; the state moves the cubes the
+    # scene steers among (a cube shifted 3 cm is where the next step sees it).
+    moved = np.asarray(state["cubes"]).copy()
+    moved[3, 0] += 0.03
+    nxt = client.post("/api/live", json={**steer_body(method="pr"), "start": out["next_start"], "steps": 5,
+                                         "state": {"cubes": moved.tolist(), "grip": state["grip"]}})
+    assert nxt.status_code == 200, nxt.text
+    cubes = np.asarray(nxt.json()["played"]["objects"])[0]
+    assert cubes[3, 0] == pytest.approx(moved[3, 0], abs=5e-3)
+    far = moved.copy()
+    far[0, 0] = 50.0
+    for bad in ({"cubes": moved[:3].tolist(), "grip": 0}, {"cubes": [["x"] * 7] * 4, "grip": 0},
+                {"cubes": moved.tolist()}, [1, 2], {"cubes": far.tolist(), "grip": 0}):
+        r = client.post("/api/live", json={**steer_body(method="pr"), "steps": 5, "state": bad})
+        assert r.status_code == 400 and r.json()["field"] == "state", r.text

@@ -2,7 +2,8 @@
 
 Starts ``python -m itps_jax.app``, sets a start, sketches along a corridor with SS chosen and
 reads from the page that the steered batch was drawn and that its mean cost is below the
-unconditional samples'. Saves a screenshot (its path is printed; run with ``-s`` to see it).
+unconditional samples'; then runs it live (closed-loop, replanning) and sketches mid-run, and reads
+that the sketch steered the next plan. Saves a screenshot (its path is printed; run with ``-s``).
 """
 
 import pytest
@@ -66,6 +67,26 @@ def test_sketch_with_ss_is_drawn_and_beats_unconditional(app_page, tmp_path):
     shot = tmp_path / "app_ss.png"
     d.save_screenshot(str(shot))
     assert shot.stat().st_size > 10_000
+
+    # Live: the policy runs closed-loop from the agent; a sketch drawn meanwhile steers the next plan.
+    d.find_element(By.ID, "live").click()
+    WebDriverWait(d, 300).until(lambda d: d.execute_script("return itps.liveInfo && itps.liveInfo.plans >= 1"))
+    chain = ActionChains(d).move_to_element_with_offset(canvas, *canvas_offset(d, canvas, START)).click_and_hold()
+    for p in SKETCH:
+        chain.move_to_element_with_offset(canvas, *canvas_offset(d, canvas, p))
+    chain.release().perform()
+    WebDriverWait(d, 300).until(lambda d: d.execute_script(
+        "return itps.liveSteps.some((s) => s.kind === 'sketch') && itps.liveInfo.plans >= 3"))
+    d.find_element(By.ID, "live").click()
+    WebDriverWait(d, 120).until(lambda d: d.execute_script("return !itps.living"))
+    steps = d.execute_script("return itps.liveSteps")
+    live = d.execute_script("return itps.liveInfo")
+    sketched = [s for s in steps if s["kind"] == "sketch"]
+    assert len(sketched) == 1 and sketched[0]["method"] == "ss", steps       # it steered one plan, the next
+    assert sketched[0]["cost"] < sketched[0]["unconditional_cost"], sketched  # toward the sketch
+    assert steps[0]["kind"] == "none" and live["hz"] > 0 and "Hz" in d.find_element(By.ID, "live-rate").text
+    assert d.execute_script("return itps.start") == pytest.approx(steps[-1]["start"])
+    print(f"\nlive: {live['plans']} plans at {live['hz']:.2f} Hz ({steps[-1]['step_ms']:.0f} ms a step)")
     print(f"\nscreenshot: {shot}\nround trip mouse-up -> drawn: {info['rtt']:.0f} ms "
           f"(server {d.find_element(By.ID, 'server-ms').text}); SS cost {cost:.3f} vs unconditional {unconditional:.3f}")
     print("".join(log))

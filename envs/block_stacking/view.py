@@ -36,7 +36,7 @@ from typing import Sequence
 import numpy as np
 
 import itps_jax
-from envs.block_stacking import BLOCK_COLORS, BLOCK_NAMES, CUBE_HALF, WORKSPACE, metrics
+from envs.block_stacking import BLOCK_COLORS, BLOCK_NAMES, CUBE_HALF, NUM_BLOCKS, WORKSPACE, metrics
 from envs.block_stacking.scene import ACTION_BOUNDS
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, cube_under, lift_as_reach, load_trials,
                                         save_trials, sketch_cuts)
@@ -58,6 +58,9 @@ _Z_LIMITS = (float(Z_RANGE[0]), float(ACTION_BOUNDS[1][2]))
 # Collision results kept: a person draws many strokes from one start, and every stroke scores
 # the same unconditional batch again.
 _MAX_CACHED = 32
+# How far a cube of a live run's state may be (m, per axis): the physics can fling a cube knocked
+# by a fast sweep well off the workspace, onto the table plane, which has no edge.
+_STATE_HALF = 10.0
 # Largest difference (m, or quaternion units) between a trial's cubes and a layout's for the
 # trial to be in that layout (the trial files round to 1e-6).
 _SAME_POSE = 1e-4
@@ -134,6 +137,37 @@ class BlockStackingView(View):
             views[layout] = view
         return views[layout]
 
+    def at_state(self, state) -> "BlockStackingView":
+        """This layout with the cubes and the grip as a live run left them: ``state`` is a
+        :attr:`Rollout.state`, ``{"cubes": (4, 7) centre xyz and quaternion wxyz each, "grip": 0 or 1}``.
+
+        Raises:
+          InputError: a state of another shape, not finite, or with a cube off the table.
+        """
+        if state is None:
+            return self
+        if not isinstance(state, dict) or set(state) != {"cubes", "grip"}:
+            raise InputError("state", 'state must be {"cubes": [[x, y, z, qw, qx, qy, qz] x 4], "grip": 0 or 1}, '
+                             f"as a live step answers it; got {type(state).__name__} "
+                             f"{sorted(state) if isinstance(state, dict) else ''}.")
+        try:
+            cubes = np.asarray(state["cubes"], np.float64)
+            grip = float(state["grip"])
+        except (TypeError, ValueError):
+            raise InputError("state", "state.cubes must be numbers [[x, y, z, qw, qx, qy, qz] x 4] and "
+                             "state.grip a number.") from None
+        if cubes.shape != (NUM_BLOCKS, 7) or not np.isfinite(cubes).all() or not np.isfinite(grip):
+            raise InputError("state", f"state.cubes must be {NUM_BLOCKS} finite [x, y, z, qw, qx, qy, qz], got shape "
+                             f"{cubes.shape}.")
+        if (np.abs(cubes[:, :3]) > _STATE_HALF).any():
+            raise InputError("state", f"state.cubes puts a cube more than {_STATE_HALF:g} m from the table's centre.")
+        view = copy.copy(self)
+        view.qpos = self.qpos.copy()
+        view.qpos[3:3 + 7 * NUM_BLOCKS] = cubes.ravel()
+        view.grip = 1.0 if grip > 0.5 else 0.0
+        view.block_pos = cubes[:, :3].copy()
+        return view
+
     def describe(self) -> dict:
         boxes = []
         for k in np.argsort(self.block_pos[:, 2], kind="stable"):   # lower cubes first, so upper ones cover them
@@ -177,7 +211,7 @@ class BlockStackingView(View):
         """The collision rule's per-step flags of ``(B, T, 4)`` plans in this layout: ``(B, T)``."""
         plans = np.ascontiguousarray(np.asarray(plans, np.float32))
         cache = self._shared["hits"]
-        key = (self.layout, plans.shape, hashlib.sha1(plans.tobytes()).hexdigest())
+        key = (hashlib.sha1(self.qpos.tobytes()).hexdigest(), plans.shape, hashlib.sha1(plans.tobytes()).hexdigest())
         if key in cache:
             cache.move_to_end(key)
             return cache[key]
@@ -247,9 +281,10 @@ class BlockStackingView(View):
         qpos, held = np.asarray(rec["qpos"][0, 1:]), np.asarray(rec["held"][0, 1:])
         target = metrics.targeted_block(plan[None], self.block_pos)[0]
         success = metrics.pick_success(state[None], qpos[-1:], held[-1:], np.array([target]))[0]
-        cubes = qpos[:, 3:].reshape(len(qpos), -1, 7)[:, :, 0:3]
+        cubes = qpos[:, 3:].reshape(len(qpos), -1, 7)
+        state = {"cubes": np.round(cubes[-1], 6).tolist(), "grip": float(plan[-1, 3] > 0.5)}
         return Rollout(path=qpos[:, 0:3], collision_steps=self._contact(qpos, held), success=bool(success),
-                       objects=cubes)
+                       objects=cubes[:, :, 0:3], state=state)
 
     def _layout_of(self, trial: Trial) -> int:
         """The number of the layout whose cubes stand where ``trial``'s do, or -1."""

@@ -10,6 +10,7 @@ event loop.
 from __future__ import annotations
 
 import collections
+import json
 import time
 from typing import Callable, NamedTuple, Optional
 
@@ -41,6 +42,7 @@ class SteerRequest(NamedTuple):
       batch_size: B.
       seed: the sampling key's seed (every method sees the same key).
       layout: the scene's layout number (None: its default; :meth:`View.at_layout`).
+      state: the scene's movable objects (None: as the layout has them; :meth:`View.at_state`).
     """
 
     start: np.ndarray
@@ -52,6 +54,7 @@ class SteerRequest(NamedTuple):
     batch_size: int
     seed: int
     layout: Optional[int] = None
+    state: Optional[dict] = None
 
 
 def _lists(a, decimals: int = 4):
@@ -108,12 +111,16 @@ class Steerer:
         """Compiles a setting ahead of its first use; returns the compile seconds (0 if cached)."""
         return self._program(method, batch_size, mcmc_steps)[1] or 0.0
 
+    def _scene(self, req: SteerRequest) -> View:
+        """The scene as the request has it: its layout, and its objects where a live run left them."""
+        return self.scene.at_layout(req.layout).at_state(req.state)
+
     def _run(self, method: str, req: SteerRequest, z):
         prog, compile_s = self._program(method, req.batch_size, req.mcmc_steps)
         inter = itps_jax.prepare_interaction(self.policy, z)
         g = prog.guide_ratios(req.guide_ratio if method in GUIDED else 0.0, self.scene.guide_ratio)
         beta = float(g[0])
-        obs = self.scene.at_layout(req.layout).observation(req.start)
+        obs = self._scene(req).observation(req.start)
         t0 = time.perf_counter()
         out = prog(self.policy, *self._one(inter, obs, req.seed), g)
         actions = np.asarray(out[0], np.float64)
@@ -121,7 +128,8 @@ class Steerer:
 
     @staticmethod
     def _unconditional_key(req: SteerRequest) -> tuple:
-        return (tuple(np.round(req.start, 6)), req.batch_size, req.seed, req.layout)
+        state = None if req.state is None else json.dumps(req.state, sort_keys=True)
+        return (tuple(np.round(req.start, 6)), req.batch_size, req.seed, req.layout, state)
 
     def _unconditional_actions(self, req: SteerRequest) -> np.ndarray:
         key = self._unconditional_key(req)
@@ -151,7 +159,7 @@ class Steerer:
         if req.kind == "none" and any(m != "rs" for m in req.methods):
             raise InputError("kind", "only 'rs' samples without an interaction; draw a sketch, click a point "
                              "or drag a correction to steer.")
-        scene = self.scene.at_layout(req.layout)
+        scene = self._scene(req)
         zs = {m: scene.interaction(req.kind, req.points, m) for m in req.methods}
         results = {}
         for m in req.methods:
@@ -174,14 +182,38 @@ class Steerer:
                                     "collision_rate": u["collision_rate"]}
         return out
 
-    def play(self, start: np.ndarray, plan: np.ndarray, layout: Optional[int] = None) -> dict:
-        """Rolls ``plan`` out from ``start`` in the scene's physics (in its layout ``layout``)."""
+    def play(self, start: np.ndarray, plan: np.ndarray, layout: Optional[int] = None, state=None) -> dict:
+        """Rolls ``plan`` out from ``start`` in the scene's physics (in its layout ``layout``, its
+        objects as ``state`` has them)."""
         t0 = time.perf_counter()
-        r = self.scene.at_layout(layout).rollout(start, plan)
+        r = self.scene.at_layout(layout).at_state(state).rollout(start, plan)
+        return self._played(r, t0)
+
+    @staticmethod
+    def _played(r, t0: float) -> dict:
         out = {"path": _lists(r.path), "collision_steps": np.flatnonzero(r.collision_steps).tolist(),
                "collided": bool(r.collision_steps.any()), "latency_ms": (time.perf_counter() - t0) * 1e3}
         if r.success is not None:
             out["success"] = bool(r.success)
         if r.objects is not None:
             out["objects"] = _lists(r.objects)
+        if r.state is not None:
+            out["state"] = r.state
         return out
+
+    def live(self, req: SteerRequest, steps: int) -> dict:
+        """One step of a live run: steers one plan from the request's state (its one method; RS
+        without an interaction), executes its best-ranked plan's first ``steps`` actions in the
+        scene's physics, and answers both, with where the run now stands (``start``, ``state``)
+        for the next step. The page calls it again and again: a live run replanning every
+        ``steps`` control steps, steered by whatever was drawn last."""
+        if len(req.methods) != 1:
+            raise InputError("method", "a live run steers with one method at a time; choose one, not 'all'.")
+        t0 = time.perf_counter()
+        steered = self.steer(req)
+        r = steered["methods"][req.methods[0]]
+        plan = np.asarray(r["actions"][r["best"]], np.float64)[:steps]
+        t1 = time.perf_counter()
+        played = self._played(self._scene(req).rollout(req.start, plan), t1)
+        return {**steered, "played": played, "plan": _lists(plan), "next_start": played["path"][-1],
+                "step_ms": (time.perf_counter() - t0) * 1e3}

@@ -110,12 +110,14 @@ _HINT = {"sketch": "a sketch needs at least 2 points: drag to draw one (a click 
 
 
 def _placed_start(body, scene: View) -> tuple:
-    """``(layout, the scene at it, start)`` of a request body (``/api/steer``, ``/api/play``): a
-    JSON object naming a layout the scene has and a start the scene allows; raises :class:`InputError`."""
+    """``(layout, the scene at it, start)`` of a request body (``/api/steer``, ``/api/play``,
+    ``/api/live``): a JSON object naming a layout the scene has, optionally the ``state`` its
+    objects are in (a live run's, :meth:`View.at_state`), and a start the scene allows; raises
+    :class:`InputError`."""
     if not isinstance(body, dict):
         raise InputError("body", f"the request body must be a JSON object, got {_type(body)}.")
     layout = body.get("layout")
-    here = scene.at_layout(layout)
+    here = scene.at_layout(layout).at_state(body.get("state"))
     start = _vector(body.get("start"), "start", here.start_dim)
     here.check_start(start)
     return layout, here, start
@@ -154,7 +156,7 @@ def parse_steer(body, scene: View, methods: Sequence[str]) -> SteerRequest:
         start=start, kind=kind, points=points, methods=chosen, guide_ratio=beta,
         mcmc_steps=_integer(body.get("mcmc_steps", DEFAULTS["ss_mcmc_steps"]), "mcmc_steps", 1, MAX_MCMC),
         batch_size=_integer(body.get("batch_size", 32), "batch_size", 1, MAX_BATCH),
-        seed=_integer(body.get("seed", 0), "seed", 0, 2**31 - 1), layout=layout)
+        seed=_integer(body.get("seed", 0), "seed", 0, 2**31 - 1), layout=layout, state=body.get("state"))
 
 
 def resolve_trials_path(path, dirs: Sequence[Path], suffix: str = ".jsonl") -> Path:
@@ -493,12 +495,23 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
         if not 1 <= len(plan) <= 4 * scene.describe()["horizon"]:
             raise InputError("plan", f"plan has {len(plan)} waypoints; give 1 to {4 * scene.describe()['horizon']}.")
         here.check_points(plan, "plan")
-        return start, plan, layout
+        return start, plan, layout, body.get("state")
+
+    def parse_live(body) -> tuple:
+        req = parse_steer(body, scene, steerer.methods)
+        horizon = int(scene.describe()["horizon"])
+        return req, _integer(body.get("steps", horizon), "steps", 1, horizon)
+
+    @app.post("/api/live")
+    async def live(request: Request):
+        """One step of a live run (:meth:`Steerer.live`): steer, execute the first ``steps`` actions."""
+        req, steps = await off_loop(locked, parse_live, await _json_body(request))
+        return await on_worker("steer", steerer.live, req, steps)
 
     @app.post("/api/play")
     async def play(request: Request):
-        start, plan, layout = await off_loop(locked, parse_play, await _json_body(request))
-        return await on_worker("play", steerer.play, start, plan, layout)
+        start, plan, layout, state = await off_loop(locked, parse_play, await _json_body(request))
+        return await on_worker("play", steerer.play, start, plan, layout, state)
 
     @app.get("/api/trials")
     async def list_trials():

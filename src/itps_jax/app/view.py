@@ -61,12 +61,15 @@ class Rollout(NamedTuple):
       collision_steps: ``(K,)`` bool.
       success: whether the execution met the scene's success rule (None: the scene has none).
       objects: ``(K, N, D)`` the scene's movable objects after each waypoint (None: it has none).
+      state: the scene's movable state after the last waypoint, JSON-able, for :meth:`View.at_state`
+        (None: it has none). A live run (``/api/live``) plans its next step from it.
     """
 
     path: np.ndarray
     collision_steps: np.ndarray
     success: Optional[bool] = None
     objects: Optional[np.ndarray] = None
+    state: Optional[dict] = None
 
 
 class View(abc.ABC):
@@ -130,6 +133,17 @@ class View(abc.ABC):
         """
         if layout is not None:
             raise InputError("layout", f"the {self.name} scene has one layout; leave layout out.")
+        return self
+
+    def at_state(self, state) -> "View":
+        """The scene with its movable objects as ``state`` left them (a :attr:`Rollout.state`, sent
+        back by the page during a live run; None: as the layout has them).
+
+        Raises:
+          InputError: a state the scene cannot take (by default it has no movable objects).
+        """
+        if state is not None:
+            raise InputError("state", f"the {self.name} scene has no movable objects; leave state out.")
         return self
 
     @abc.abstractmethod

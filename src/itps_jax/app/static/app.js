@@ -16,6 +16,7 @@ const SAMPLE_PX = 2;     // drag points closer than this to the last one are ski
 const itps = {
   scene: null, start: null, drawing: null, unconditional: null, last: null,
   seq: 0, shownSeq: 0, rtts: [], drawn: 0, recorded: [], trials: [], replaying: false, view3d: null,
+  living: false, liveTrace: [], liveSteps: [], liveInfo: null,
 };
 window.itps = itps;
 itps.toView = (p) => toView(p);     // scene -> view units, for a test to check what is drawn
@@ -370,6 +371,7 @@ function onUp(e) {
   if (mode === "auto" && !itps.start) mode = "start";
   // Without point interactions (block stacking), a click moves the agent.
   if (mode === "auto" && isClick && !kinds().includes("point")) mode = "start";
+  if (mode === "start" && itps.living) { setStatus("live: the agent moves itself; draw to steer its next plan."); return; }
   if (mode === "start") {
     $("mode").value = "auto";
     if (!isClick) { setStatus("Click (without dragging) a free cell to set the start.", "error"); return; }
@@ -382,6 +384,7 @@ function onUp(e) {
   const points = kind === "point" ? [g.pts[0].p] : g.pts.map((x) => x.p);
   itps.drawing = { kind, points };
   redraw();
+  if (itps.living) return;     // a live run steers its next plan with it
   steer(kind, points, t0);
 }
 
@@ -416,6 +419,74 @@ async function play() {
     else setStatus(`played the best ${METHOD_NAMES[m]} plan: ${out.collided ? "it collides" : "no collision"}${picked} (${path.length} waypoints, ${out.latency_ms.toFixed(0)} ms rollout).`);
   };
   requestAnimationFrame(frame);
+}
+
+// -------------------------------------------------------------------------------- live
+
+// A live run: the policy plans from where the agent is, the physics executes the plan's first
+// steps, and it plans again from there, until Stop. Whatever was drawn last steers the next plan:
+// a point keeps steering every plan after it, a sketch or correction steers the one plan drawn for.
+const LIVE_MAX = 40;
+
+function animate(out) {
+  return new Promise((resolve) => {
+    const canvas = $("scene"), g = canvas.getContext("2d"), path = out.path, hits = new Set(out.collision_steps);
+    let i = 0;
+    const frame = () => {
+      redraw(out.objects ? movedBoxes(out.objects[i]) : undefined);
+      g.strokeStyle = "#111"; g.lineWidth = 2; g.beginPath();
+      itps.liveTrace.concat(path.slice(0, i + 1)).forEach((p, k) => { const [x, y] = toCanvas(canvas, p); k ? g.lineTo(x, y) : g.moveTo(x, y); });
+      g.stroke();
+      drawAgent(canvas, path[i], hits.has(i) ? "#000" : "#e00000");
+      if (itps.view3d) {
+        if (out.objects) itps.view3d.setCubes(itps.scene.cubes.map((c, k) => ({ ...c, pos: out.objects[i][k] })));
+        itps.view3d.setGripper(path[i], hits.has(i));
+        itps.view3d.setTrace(itps.liveTrace.concat(path.slice(0, i + 1)));
+      }
+      if (++i < path.length) requestAnimationFrame(frame); else resolve();
+    };
+    requestAnimationFrame(frame);
+  });
+}
+
+async function live() {
+  if (itps.living) { itps.living = false; return; }
+  if (!itps.start) { setStatus("Set the start first.", "error"); return; }
+  itps.living = true; $("live").textContent = "Stop live";
+  itps.liveTrace = [itps.start.slice()]; itps.liveSteps = [];
+  // What was drawn before the run started has had its plan; a point goes on steering.
+  let start = itps.start.slice(), state = null, used = itps.drawing;
+  const seed0 = numberOr("seed", 0), t0 = performance.now();
+  for (let n = 0; itps.living && n < LIVE_MAX; n++) {
+    const d = itps.drawing && (itps.drawing.kind === "point" || itps.drawing !== used) ? itps.drawing : null;
+    const kind = d ? d.kind : "none";
+    const body = withLayout({ start, state, kind, points: d ? d.points : [], method: d ? $("method").value : "rs",
+      ...settings(), seed: seed0 + n });
+    if (!state) delete body.state;
+    if (body.method === "all") body.method = "ss";
+    setStatus(`live: plan ${n + 1}${d ? ` steered by the ${kind} with ${body.method.toUpperCase()}` : ""} ...`, "busy");
+    let resp;
+    try { resp = await api("/api/live", body); } catch (e) {
+      setStatus(`live stopped: ${e.error}`, e.superseded ? "" : "error"); break;
+    }
+    used = d || used;
+    itps.last = kind === "none" ? null : resp;
+    itps.unconditional = kind === "none" ? resp : itps.unconditional;
+    itps.lifted = kind === "none" ? null : resp.points;
+    await animate(resp.played);
+    itps.liveTrace = itps.liveTrace.concat(resp.played.path);
+    start = resp.next_start; state = resp.played.state || null;
+    if (state && itps.scene.cubes) itps.scene = { ...itps.scene, cubes: itps.scene.cubes.map((c, k) => ({ ...c, pos: state.cubes[k].slice(0, 3) })) };
+    itps.start = start;
+    const seconds = (performance.now() - t0) / 1000;
+    const shown = resp.methods[body.method];
+    itps.liveSteps.push({ kind, method: body.method, step_ms: resp.step_ms, collided: resp.played.collided, start,
+      cost: shown.mean_cost, unconditional_cost: resp.unconditional ? resp.unconditional.mean_cost : null });
+    itps.liveInfo = { plans: n + 1, hz: (n + 1) / seconds, steered: itps.liveSteps.filter((x) => x.kind !== "none").length };
+    $("live-rate").textContent = `${n + 1} plans, ${itps.liveInfo.hz.toFixed(2)} Hz (${resp.step_ms.toFixed(0)} ms a step)`;
+  }
+  itps.living = false; $("live").textContent = "Live";
+  if (itps.liveInfo) setStatus(`live run: ${itps.liveInfo.plans} plans at ${itps.liveInfo.hz.toFixed(2)} Hz, ${itps.liveInfo.steered} steered.`);
 }
 
 // -------------------------------------------------------------------------------- trials
@@ -487,13 +558,13 @@ function start3d() {
   const box = $("view3d-box");
   try {
     itps.view3d = createView3D($("view3d"), itps.scene, {
-      onClick: (p) => setStart(startAt(p), performance.now()),
+      onClick: (p) => { if (!itps.living) setStart(startAt(p), performance.now()); },
       onDrawing: (pts) => { itps.drawing = { kind: "sketch", points: pts }; itps.lifted = null; redraw(); },
       onStroke: (pts) => {
         const t0 = performance.now();
         itps.drawing = { kind: "sketch", points: pts }; itps.lifted = null;
         redraw();
-        steer("sketch", pts, t0);
+        if (!itps.living) steer("sketch", pts, t0);
       },
     });
   } catch (e) {
@@ -546,6 +617,7 @@ async function init() {
   canvas.addEventListener("pointermove", onMove);
   canvas.addEventListener("pointerup", onUp);
   $("play").addEventListener("click", play);
+  $("live").addEventListener("click", live);
   $("resample").addEventListener("click", () => {
     $("seed").value = String(numberOr("seed", 0) + 1);
     const t0 = performance.now();
