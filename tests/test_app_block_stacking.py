@@ -11,8 +11,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 
 import itps_jax  # noqa: E402
 from envs.block_stacking import BLOCK_COLORS, CUBE_HALF, SCENE, metrics  # noqa: E402
-from envs.block_stacking.planner import travel_height  # noqa: E402
-from envs.block_stacking.trials import DEFAULT_PATH, load_trials  # noqa: E402
+from envs.block_stacking.trials import DEFAULT_PATH, load_trials, reach_stroke  # noqa: E402
 from itps_jax.app import InputError, create_app, load_view  # noqa: E402
 from envs.block_stacking.view import REACH, cube_under, lift_stroke  # noqa: E402
 
@@ -101,12 +100,13 @@ def test_the_lift_rule_travels_the_drawn_path_as_the_reach_and_ends_on_the_cube_
     lifted = lift_stroke(pts, gz, LAYOUT.block_pos)
     assert lifted.shape == (metrics.SKETCH_STEPS, 3)
     np.testing.assert_allclose(lifted[-1], BLUE, atol=1e-9)   # blue tops its tower: its centre
-    # over the drawn line at the travel height above the tallest stack, then straight down
+    # along the drawn line as the demonstrated reach goes (the planner's style the policy was
+    # trained on), then straight down onto the cube: a straight drag is that reach exactly
     line = pts[-1] - pts[0]
     along = (lifted[:, :2] - pts[0]) @ line / (line @ line)
     np.testing.assert_allclose(lifted[:, :2], pts[0] + np.outer(along, line), atol=1e-9)
-    travel = travel_height(float(LAYOUT.block_pos[:, 2].max()) + CUBE_HALF)
-    assert lifted[11, 2] == pytest.approx(travel) and np.allclose(lifted[12:, :2], BLUE[:2])
+    np.testing.assert_allclose(lifted, reach_stroke(LAYOUT.gripper_pos, BLUE, LAYOUT.block_pos), atol=1e-5)
+    assert lifted[11, 2] > BLUE[2] + 0.04 and np.allclose(lifted[12:, :2], BLUE[:2])
     no_cube = lift_stroke(np.array([[0.0, 0.0], [0.2, -0.2]]), gz, LAYOUT.block_pos)
     assert no_cube[-1, 2] == pytest.approx(CUBE_HALF)
     # The cube under each shipped stroke's end is the cube its synthetic user intended.

@@ -282,3 +282,29 @@ def test_a_live_step_steers_executes_and_chains(client):
                        (steer_body(state={"cubes": []}), "state")):
         r = client.post("/api/live", json=bad)
         assert r.status_code == 400 and r.json()["field"] == field, r.text
+
+
+def test_recorded_trials_keep_how_they_were_steered_and_a_replay_reproduces_it(client, trials_dir):
+    setting = {"method": "gd", "guide_ratio": 15.0, "mcmc_steps": 2, "batch_size": 8, "seed": 3}
+    first = client.post("/api/steer", json=steer_body(**{k: v for k, v in setting.items() if k != "method"},
+                                                      method="gd")).json()["methods"]["gd"]
+    result = {k: first[k] for k in ("mean_cost", "min_cost", "collision_rate")}
+    trials = [{"start": START, "sketch": SKETCH, "steer": {**setting, "result": result}}, {"start": START, "sketch": SKETCH}]
+    r = client.post("/api/trials/save", json={"name": "steered", "trials": trials})
+    assert r.status_code == 200 and r.json()["steer_records"] == 1, r.text
+    # The trial file stays in the published format; the records sit beside it.
+    assert "steer" not in (trials_dir / "steered.jsonl").read_text()
+    loaded = client.post("/api/trials/load", json={"path": "steered.jsonl"}).json()["trials"]
+    assert loaded[0]["steer"] == {**setting, "result": pytest.approx(result)} and "steer" not in loaded[1]
+    # Steered again with the record's settings, the trial gives what it gave.
+    rec = loaded[0]["steer"]
+    again = client.post("/api/steer", json=steer_body(start=loaded[0]["start"], points=loaded[0]["sketch"],
+                                                      **{k: rec[k] for k in setting})).json()["methods"]["gd"]
+    assert again["mean_cost"] == pytest.approx(result["mean_cost"], abs=1e-6)
+    # Records that are not settings, and a record file that does not match its trials, are refused.
+    for bad in ({"method": "zz"}, {"method": "gd", "seed": -1}, {"method": "gd", "beta": 3}):
+        r = client.post("/api/trials/save", json={"name": "bad", "trials": [{"start": START, "sketch": SKETCH, "steer": bad}]})
+        assert r.status_code == 400 and r.json()["field"].startswith("trials[0].steer"), r.text
+    (trials_dir / "steered.jsonl.steer.json").write_text('{"trials": [null]}')
+    r = client.post("/api/trials/load", json={"path": "steered.jsonl"})
+    assert r.status_code == 400 and "2 trials" in r.json()["error"], r.text

@@ -46,6 +46,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from itps_jax.app.engine import SteerRequest, Steerer
 from itps_jax.app.view import KINDS, InputError, View
 from itps_jax.app.worker import LatestWins, Superseded
+from itps_jax.checkpoints import atomic_write_bytes
 from itps_jax.steering import DEFAULTS
 
 __all__ = ["create_app", "parse_steer", "resolve_trials_path", "MAX_POINTS", "MAX_BATCH", "MAX_MCMC",
@@ -285,12 +286,14 @@ async def _json_body(request: Request):
     return body
 
 
-def _trial_list(value, scene: View, lock: threading.Lock) -> list:
+def _trial_list(value, scene: View, lock: threading.Lock, methods: Sequence[str] = ()) -> tuple[list, list]:
+    """The trials of a save request as the scene's ``(start, sketch[, layout])`` and their ``steer``
+    records (None where a trial has none)."""
     if not isinstance(value, list) or not value:
         raise InputError("trials", f"trials must be a non-empty list of {{start, sketch}}, got {_type(value)}.")
     if len(value) > MAX_TRIALS:
         raise InputError("trials", f"{len(value)} trials; the limit is {MAX_TRIALS}.")
-    out = []
+    out, records = [], []
     for i, t in enumerate(value):
         if not isinstance(t, dict):
             raise InputError(f"trials[{i}]", f"trials[{i}] must be an object {{start, sketch}}, got {_type(t)}.")
@@ -306,7 +309,47 @@ def _trial_list(value, scene: View, lock: threading.Lock) -> list:
                                  f"trials[{i}].sketch has {len(sketch)} point(s); {_HINT['sketch']}")
             here.check_points(sketch, f"trials[{i}].sketch")
         out.append((start, sketch) if layout is None else (start, sketch, layout))
+        records.append(steer_record(t.get("steer"), f"trials[{i}].steer", methods))
+    return out, records
+
+
+#: What a recorded trial's ``steer`` record holds: the settings it was steered with, and its result.
+_STEER_FIELDS = ("method", "guide_ratio", "mcmc_steps", "batch_size", "seed", "result")
+_RESULT_FIELDS = ("mean_cost", "min_cost", "collision_rate")
+
+
+def steer_record(value, field: str, methods: Sequence[str]) -> Optional[dict]:
+    """A trial's ``steer`` record (None stays None), validated: ``{method, guide_ratio (None: the
+    scene's), mcmc_steps, batch_size, seed, result: {mean_cost, min_cost, collision_rate}}``, what a
+    replay needs to steer the trial again as it was and what it gave then. Raises :class:`InputError`."""
+    if value is None:
+        return None
+    if not isinstance(value, dict) or set(value) - set(_STEER_FIELDS) or "method" not in value:
+        raise InputError(field, f"{field} must be an object with method and any of {list(_STEER_FIELDS[1:])}, "
+                         f"got {_type(value)} {sorted(value) if isinstance(value, dict) else ''}.")
+    method = value["method"]
+    if method not in methods:
+        raise InputError(f"{field}.method", f"{field}.method must be one of {list(methods)}, got {method!r}.")
+    out = {"method": method}
+    beta = value.get("guide_ratio")
+    out["guide_ratio"] = None if beta is None else _number(beta, f"{field}.guide_ratio")
+    if out["guide_ratio"] is not None and not 0 <= out["guide_ratio"] <= 1000:
+        raise InputError(f"{field}.guide_ratio", f"{field}.guide_ratio = {beta} is out of range; give 0 to 1000.")
+    out["mcmc_steps"] = _integer(value.get("mcmc_steps", DEFAULTS["ss_mcmc_steps"]), f"{field}.mcmc_steps", 1, MAX_MCMC)
+    out["batch_size"] = _integer(value.get("batch_size", 32), f"{field}.batch_size", 1, MAX_BATCH)
+    out["seed"] = _integer(value.get("seed", 0), f"{field}.seed", 0, 2**31 - 1)
+    result = value.get("result")
+    if result is not None:
+        if not isinstance(result, dict) or set(result) - set(_RESULT_FIELDS):
+            raise InputError(f"{field}.result", f"{field}.result must be an object with any of {list(_RESULT_FIELDS)}.")
+        out["result"] = {k: _number(v, f"{field}.result.{k}") for k, v in result.items()}
     return out
+
+
+def steer_sidecar(path: Path) -> Path:
+    """Where the ``steer`` records of the trial file ``path`` are kept: ``<path>.steer.json``, beside it
+    (the trial file itself stays in the scene's published format)."""
+    return path.with_name(path.name + ".steer.json")
 
 
 def _hostnames(host: str) -> tuple[frozenset, bool]:
@@ -530,8 +573,27 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
         except (OverflowError, TypeError, RecursionError) as e:  # the reader's crash on a malformed file
             raise InputError("path", f"{path}: not a trial file ({type(e).__name__}: {e}).") from None
         _finite_trials(trials, path)
+        records = _load_records(path, len(trials))
         return {"path": str(path), "trials": [{"start": np.asarray(t[0]).tolist(), "sketch": np.asarray(t[1]).tolist(),
-                                               **({"layout": int(t[2])} if len(t) > 2 else {})} for t in trials]}
+                                               **({"layout": int(t[2])} if len(t) > 2 else {}),
+                                               **({"steer": r} if r is not None else {})}
+                                              for t, r in zip(trials, records)]}
+
+    def _load_records(path: Path, n: int) -> list:
+        """The trial file's ``steer`` records (:func:`steer_sidecar`), validated; None each without them."""
+        side = steer_sidecar(path)
+        if not side.is_file():
+            return [None] * n
+        try:
+            data = json.loads(side.read_text(errors="replace"), parse_constant=_refuse_constant,
+                              parse_float=_finite_float, parse_int=_finite_int)
+        except (ValueError, RecursionError) as e:
+            raise InputError("path", f"{side}: not a steer record file ({e}).") from None
+        records = data.get("trials") if isinstance(data, dict) else None
+        if not isinstance(records, list) or len(records) != n:
+            raise InputError("path", f"{side} holds {len(records) if isinstance(records, list) else 'no'} steer records "
+                             f"for {n} trials; remove it or save the trials again.")
+        return [steer_record(r, f"{side.name} trials[{i}]", steerer.methods) for i, r in enumerate(records)]
 
     @app.post("/api/trials/load")
     async def load_trials(request: Request):
@@ -546,12 +608,18 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
                              f"(letters, digits, '.', '_', '-'), got {name!r}.")
         if not name.endswith(scene.trial_suffix):
             name += scene.trial_suffix
-        trials = _trial_list(body.get("trials"), scene, view_lock)
+        trials, records = _trial_list(body.get("trials"), scene, view_lock, steerer.methods)
         path = dirs[0] / name
         if path.exists() and body.get("overwrite") is not True:
             raise InputError("name", f"{name} exists in {dirs[0]}; pass overwrite to replace it.", 409)
         locked(scene.save_trials, path, trials)
-        return {"path": str(path.resolve()), "count": len(trials)}
+        side = steer_sidecar(path)
+        if any(r is not None for r in records):
+            atomic_write_bytes(side, (json.dumps({"trials": records}, indent=1) + "\n").encode())
+        elif side.exists():
+            side.unlink()                      # an older file's records belong to other trials
+        return {"path": str(path.resolve()), "count": len(trials),
+                "steer_records": sum(r is not None for r in records)}
 
     @app.post("/api/trials/save")
     async def save_trials(request: Request):

@@ -322,7 +322,11 @@ async function steer(kind, points, t0, start) {
     unconditional_cost: resp.unconditional ? resp.unconditional.mean_cost : null,
   };
   if (kind === "sketch" && $("record").checked && !itps.replaying) {    // a replayed trial is on file already
-    itps.recorded.push(withLayout({ start: itps.start.slice(), sketch: points }));
+    // With what it was steered and what it gave, so a replay steers it again as it was.
+    const st = settings(), shown = resp.methods[m];
+    const steerRec = { method: m, guide_ratio: st.guide_ratio, mcmc_steps: st.mcmc_steps, batch_size: st.batch_size,
+      seed: st.seed, result: { mean_cost: shown.mean_cost, min_cost: shown.min_cost, collision_rate: shown.collision_rate } };
+    itps.recorded.push(withLayout({ start: itps.start.slice(), sketch: points, steer: steerRec }));
     $("recorded").textContent = String(itps.recorded.length);
   }
   const lifted = itps.lifted && itps.lifted.length && itps.lifted[0].length > 2
@@ -520,6 +524,7 @@ async function loadTrials() {
 }
 
 async function replay() {
+  itps.replayed = [];
   itps.replaying = true; $("stop").disabled = false; $("replay").disabled = true;
   for (let i = 0; i < itps.trials.length && itps.replaying; i++) {
     const t = itps.trials[i];
@@ -528,10 +533,21 @@ async function replay() {
       $("layout").value = String(t.layout);
       await showLayout(t.layout);
     }
+    if (t.steer) {    // the settings the trial was recorded with
+      $("method").value = t.steer.method;
+      $("beta").value = t.steer.guide_ratio === null ? "" : String(t.steer.guide_ratio);
+      $("mcmc").value = String(t.steer.mcmc_steps); $("batch").value = String(t.steer.batch_size);
+      $("seed").value = String(t.steer.seed);
+    }
     const t0 = performance.now();
     if (!(await setStart(t.start, t0))) break;
     itps.drawing = { kind: "sketch", points: t.sketch };
-    if (!(await steer("sketch", t.sketch, performance.now()))) break;
+    const again = await steer("sketch", t.sketch, performance.now());
+    if (!again) break;
+    if (t.steer && t.steer.result) {
+      const m = Object.keys(again.methods)[0];
+      itps.replayed.push({ recorded: t.steer.result.mean_cost, now: again.methods[m].mean_cost });
+    }
   }
   itps.replaying = false; $("stop").disabled = true; $("replay").disabled = !itps.trials.length;
 }
