@@ -274,3 +274,14 @@ def test_a_live_step_carries_the_cubes_state_to_the_next(client):
                 {"cubes": moved.tolist()}, [1, 2], {"cubes": far.tolist(), "grip": 0}):
         r = client.post("/api/live", json={**steer_body(method="pr"), "steps": 5, "state": bad})
         assert r.status_code == 400 and r.json()["field"] == "state", r.text
+
+
+def test_a_stroke_ending_on_no_cube_is_steered_but_flagged_as_no_trial(client):
+    ok = client.post("/api/steer", json=steer_body(method="pr")).json()
+    assert ok["trial_problem"] is None
+    off = client.post("/api/steer", json=steer_body(method="pr", points=stroke_to([0.19, -0.19]))).json()
+    assert "ends on no cube" in off["trial_problem"] and off["methods"]["pr"]["actions"]
+    # The one rule: Save refuses that stroke with the same words.
+    r = client.post("/api/trials/save", json={"name": "off", "trials": [
+        {"start": START, "sketch": stroke_to([0.19, -0.19]), "layout": 0}]})
+    assert r.status_code == 400 and "ends on no cube" in r.json()["error"], r.text

@@ -308,3 +308,15 @@ def test_recorded_trials_keep_how_they_were_steered_and_a_replay_reproduces_it(c
     (trials_dir / "steered.jsonl.steer.json").write_text('{"trials": [null]}')
     r = client.post("/api/trials/load", json={"path": "steered.jsonl"})
     assert r.status_code == 400 and "2 trials" in r.json()["error"], r.text
+
+
+def test_the_setting_being_compiled_is_reported_while_it_compiles(scene):
+    from itps_jax.app import Steerer
+
+    seen = []
+    steerer = Steerer(scene, log=lambda msg: seen.append((msg, steerer.compiling)))
+    assert steerer.compiling is None
+    steerer.warm("rs", batch_size=3)
+    during = [c for msg, c in seen if msg.startswith("compiling")]
+    assert during == [{"method": "rs", "batch_size": 3, "mcmc_steps": 1, "since": pytest.approx(during[0]["since"])}]
+    assert steerer.compiling is None and any(msg.startswith("compiled rs") for msg, _ in seen)

@@ -308,6 +308,13 @@ class BlockStackingView(View):
             out.append((np.asarray(t.gripper_pos, np.float64), np.asarray(t.sketch[:, :2], np.float64), j))
         return out
 
+    def trial_problem(self, start: np.ndarray, sketch: np.ndarray):
+        """A pick trial's stroke ends on the cube to pick: None where the drawn stroke's end lies
+        over a cube (seen from above), else why not."""
+        if len(sketch) == 0 or cube_under(np.asarray(sketch, np.float64)[-1, :2], self.block_pos) < 0:
+            return "ends on no cube; a pick trial's stroke ends on the cube to pick."
+        return None
+
     def save_trials(self, path: Path, trials: Sequence[tuple]) -> Path:
         """Writes the person's strokes as the benchmark's pick trials
         (:func:`envs.block_stacking.trials.save_trials`): the layout with the gripper at the start,
@@ -319,11 +326,11 @@ class BlockStackingView(View):
         out = []
         for i, (start, sketch, *layout) in enumerate(trials):
             view = self.at_layout(layout[0] if layout else None)
+            problem = view.trial_problem(np.asarray(start, np.float64), np.asarray(sketch, np.float64))
+            if problem:
+                raise InputError(f"trials[{i}].sketch", f"trials[{i}].sketch {problem}")
             lifted = view.lift("sketch", np.asarray(sketch, np.float64), np.asarray(start, np.float64))
             t = view._trial(np.asarray(start, np.float64), lifted)
-            if t.intended_block < 0:
-                raise InputError(f"trials[{i}].sketch", f"trials[{i}].sketch ends on no cube; a pick trial's "
-                                 "stroke ends on the cube to pick.")
             out.append(dataclasses.replace(t, cuts=sketch_cuts(lifted, view.block_pos, t.intended_block)))
         save_trials(path, out)
         return Path(path)

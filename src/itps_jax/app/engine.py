@@ -43,6 +43,7 @@ class SteerRequest(NamedTuple):
       seed: the sampling key's seed (every method sees the same key).
       layout: the scene's layout number (None: its default; :meth:`View.at_layout`).
       state: the scene's movable objects (None: as the layout has them; :meth:`View.at_state`).
+      drawn: the points as drawn, before :meth:`View.lift` (None: ``points``, as drawn).
     """
 
     start: np.ndarray
@@ -55,6 +56,7 @@ class SteerRequest(NamedTuple):
     seed: int
     layout: Optional[int] = None
     state: Optional[dict] = None
+    drawn: Optional[np.ndarray] = None
 
 
 def _lists(a, decimals: int = 4):
@@ -76,6 +78,9 @@ class Steerer:
         self.methods = tuple(itps_jax.METHODS) if diffusion else ("rs", "pr", "op")
         self._settings: "collections.OrderedDict[tuple, None]" = collections.OrderedDict()
         self._unconditional: "collections.OrderedDict[tuple, np.ndarray]" = collections.OrderedDict()
+        #: The setting being compiled now (``{method, batch_size, mcmc_steps, since}``, ``since`` a
+        #: :func:`time.time`), or None: the page shows it while a first use waits on the compile.
+        self.compiling: Optional[dict] = None
 
     def compiled(self) -> list[dict]:
         """The settings compiled so far."""
@@ -94,10 +99,14 @@ class Steerer:
             return prog, None
         start = np.asarray(self.scene.describe()["default_start"], np.float32)
         t0 = time.perf_counter()
+        self.compiling = {"method": method, "batch_size": b, "mcmc_steps": key[2], "since": time.time()}
         self.log(f"compiling {method} (B={b}{', M=' + str(key[2]) if METHOD_TABLE[method].mcmc else ''}) ...")
-        prog.compiled(*prog.place(self.policy, *self._one(itps_jax.prepare_interaction(self.policy, None),
-                                                            self.scene.observation(start), 0),
-                                  prog.guide_ratios(0.0)))
+        try:
+            prog.compiled(*prog.place(self.policy, *self._one(itps_jax.prepare_interaction(self.policy, None),
+                                                                self.scene.observation(start), 0),
+                                      prog.guide_ratios(0.0)))
+        finally:
+            self.compiling = None
         seconds = time.perf_counter() - t0
         self.log(f"compiled {method} in {seconds:.1f} s")
         return prog, seconds
@@ -174,6 +183,8 @@ class Steerer:
             if isinstance(z, itps_jax.Nudge):
                 results[m]["correction"] = _lists(z.points)
         out = {"kind": req.kind, "start": _lists(req.start), "points": _lists(req.points), "methods": results}
+        if req.kind == "sketch":    # whether the page may record it as a trial, and why not
+            out["trial_problem"] = scene.trial_problem(req.start, req.drawn if req.drawn is not None else req.points)
         if req.layout is not None:
             out["layout"] = req.layout
         if req.kind != "none":

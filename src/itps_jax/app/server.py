@@ -33,6 +33,7 @@ import math
 import re
 import socket
 import threading
+import time
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -135,7 +136,7 @@ def parse_steer(body, scene: View, methods: Sequence[str]) -> SteerRequest:
     if not lo <= len(points) <= hi:
         raise InputError("points", f"got {len(points)} point(s): {_HINT[kind]}")
     scene.check_points(points, kind)
-    points = scene.lift(kind, points, start)
+    drawn, points = points, scene.lift(kind, points, start)
     method = body.get("method", "ss")
     if not isinstance(method, str):
         raise InputError("method", f"method must be a string, got {_type(method)}.")
@@ -157,7 +158,8 @@ def parse_steer(body, scene: View, methods: Sequence[str]) -> SteerRequest:
         start=start, kind=kind, points=points, methods=chosen, guide_ratio=beta,
         mcmc_steps=_integer(body.get("mcmc_steps", DEFAULTS["ss_mcmc_steps"]), "mcmc_steps", 1, MAX_MCMC),
         batch_size=_integer(body.get("batch_size", 32), "batch_size", 1, MAX_BATCH),
-        seed=_integer(body.get("seed", 0), "seed", 0, 2**31 - 1), layout=layout, state=body.get("state"))
+        seed=_integer(body.get("seed", 0), "seed", 0, 2**31 - 1), layout=layout, state=body.get("state"),
+        drawn=drawn)
 
 
 def resolve_trials_path(path, dirs: Sequence[Path], suffix: str = ".jsonl") -> Path:
@@ -524,8 +526,11 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
 
     @app.get("/api/status")
     async def status():
+        c = steerer.compiling
+        compiling = None if c is None else {**{k: c[k] for k in ("method", "batch_size", "mcmc_steps")},
+                                            "seconds": round(time.time() - c["since"], 1)}
         return {"generation": worker.generation, "running": worker.running, "waiting": worker.waiting(),
-                "completed": worker.completed, "compiled": steerer.compiled()}
+                "completed": worker.completed, "compiled": steerer.compiled(), "compiling": compiling}
 
     @app.post("/api/steer")
     async def steer(request: Request):

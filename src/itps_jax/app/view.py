@@ -170,6 +170,12 @@ class View(abc.ABC):
     def rollout(self, start: np.ndarray, plan: np.ndarray) -> Rollout:
         """Executes ``plan`` ``(T, D)`` from ``start`` in the scene's physics."""
 
+    def trial_problem(self, start: np.ndarray, sketch: np.ndarray) -> Optional[str]:
+        """Why a drawn sketch ``(L, point_dim)`` from ``start`` cannot be saved as one of the
+        scene's trials, or None when it can (the rule :meth:`save_trials` refuses by; default: any
+        sketch can). The page records a sketch only when it can be saved."""
+        return None
+
     @abc.abstractmethod
     def load_trials(self, path: Path) -> list[tuple]:
         """Reads a trial file of the scene's published format as ``[(start, sketch)]``, as drawn

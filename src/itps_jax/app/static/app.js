@@ -278,12 +278,25 @@ function showStats(resp, rtt) {
   const m = pickMain(resp), r = resp.methods[m];
   $("shown-method").textContent = Object.keys(resp.methods).length > 1 ? `${METHOD_NAMES[m]} (best of all)` : METHOD_NAMES[m];
   $("rtt").textContent = `${rtt.toFixed(0)} ms`;
-  const compile = Object.values(resp.methods).some((x) => x.compile_s);
+  const compile = Object.values(resp.methods).map((x) => x.compile_s || 0).reduce((a, b) => a + b, 0);
   $("server-ms").textContent = Object.values(resp.methods).map((x) => x.latency_ms).reduce((a, b) => a + b, 0).toFixed(0)
-    + " ms" + (compile ? " (+ compile)" : "");
+    + " ms" + (compile ? ` (+ ${compile.toFixed(1)} s compiling)` : "");
   $("cost").textContent = resp.kind === "none" ? "–" : r.mean_cost.toFixed(4);
   $("uncond-cost").textContent = resp.unconditional ? resp.unconditional.mean_cost.toFixed(4) : "–";
   $("collision").textContent = `${(100 * r.collision_rate).toFixed(1)}%`;
+}
+
+// While a steer waits, says so when the server is compiling a setting's program (its first use).
+function watchCompiles(seq) {
+  return setInterval(async () => {
+    let st;
+    try { st = await api("/api/status"); } catch (e) { return; }
+    if (seq !== itps.seq || !st.compiling) return;
+    const c = st.compiling, m = c.method.toUpperCase();
+    itps.compiling = c;
+    setStatus(`compiling ${m} (B=${c.batch_size}${c.method === "ss" ? `, M=${c.mcmc_steps}` : ""}): ${c.seconds.toFixed(0)} s so far; `
+      + "a setting compiles once, on its first use", "busy");
+  }, 1000);
 }
 
 // Sends one interaction; the newest one wins (older answers are dropped here, and the server
@@ -296,14 +309,17 @@ async function steer(kind, points, t0, start) {
   const seq = ++itps.seq;
   setStatus(`steering with ${method.toUpperCase()} ...`, "busy");
   let resp;
+  const watch = watchCompiles(seq);
   try {
     resp = await api("/api/steer", body);
   } catch (e) {
+    clearInterval(watch);
     if (seq !== itps.seq) return null;
     if (e.superseded) setStatus(`superseded: ${e.error}`);
     else setStatus(`Error: ${e.error}`, "error");
     return null;
   }
+  clearInterval(watch);
   if (seq !== itps.seq) return null;
   if (kind === "none") {
     // A start becomes the agent's only once the server accepted it (not in a wall).
@@ -321,7 +337,10 @@ async function steer(kind, points, t0, start) {
     mean_cost: resp.methods[m].mean_cost, collision_rate: resp.methods[m].collision_rate,
     unconditional_cost: resp.unconditional ? resp.unconditional.mean_cost : null,
   };
-  if (kind === "sketch" && $("record").checked && !itps.replaying) {    // a replayed trial is on file already
+  let notRecorded = "";
+  if (kind === "sketch" && $("record").checked && !itps.replaying && resp.trial_problem)
+    notRecorded = ` Not recorded: this sketch ${resp.trial_problem}`;
+  if (kind === "sketch" && $("record").checked && !itps.replaying && !resp.trial_problem) {    // a replayed trial is on file already
     // With what it was steered and what it gave, so a replay steers it again as it was.
     const st = settings(), shown = resp.methods[m];
     const steerRec = { method: m, guide_ratio: st.guide_ratio, mcmc_steps: st.mcmc_steps, batch_size: st.batch_size,
@@ -332,7 +351,8 @@ async function steer(kind, points, t0, start) {
   const lifted = itps.lifted && itps.lifted.length && itps.lifted[0].length > 2
     ? ` Stroke lifted from z = ${itps.lifted[0][2].toFixed(3)} to ${itps.lifted[itps.lifted.length - 1][2].toFixed(3)} m.` : "";
   setStatus(kind === "none" ? `${drawn} unconditional samples; now draw an interaction.`
-    : `${drawn} steered samples (${Object.keys(resp.methods).map((x) => METHOD_NAMES[x]).join(", ")}).${lifted}`);
+    : `${drawn} steered samples (${Object.keys(resp.methods).map((x) => METHOD_NAMES[x]).join(", ")}).${lifted}${notRecorded}`,
+    notRecorded ? "error" : undefined);
   return resp;
 }
 
