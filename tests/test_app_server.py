@@ -254,8 +254,11 @@ def test_play_rolls_the_plan_out_in_the_physics(client):
     assert np.linalg.norm(path[-1] - free[-1]) < 0.3
     # A plan straight through the wall south of row 3: the agent is stopped at the wall face.
     through = [[3.0 + 0.2 * i, 2.0] for i in range(15)]
-    path = np.asarray(client.post("/api/play", json={"start": [3.0, 2.0], "plan": through}).json()["path"])
+    blocked = client.post("/api/play", json={"start": [3.0, 2.0], "plan": through}).json()
+    path = np.asarray(blocked["path"])
     assert path[:, 0].max() < 3.5
+    # ... and Play says how far it fell behind the plan.
+    assert blocked["tracking"]["max"] > 1.0 > r.json()["tracking"]["max"]
     bad = client.post("/api/play", content='{"start": [3.0, 1.0], "plan": [[3.0, NaN]]}',
                       headers={"content-type": "application/json"})
     assert bad.status_code == 400 and "plan[0][1] is nan" in bad.json()["error"]

@@ -198,12 +198,18 @@ class Steerer:
         objects as ``state`` has them)."""
         t0 = time.perf_counter()
         r = self.scene.at_layout(layout).at_state(state).rollout(start, plan)
-        return self._played(r, t0)
+        return self._played(r, plan, t0)
 
     @staticmethod
-    def _played(r, t0: float) -> dict:
+    def _played(r, plan: np.ndarray, t0: float) -> dict:
+        # How far the executed states fell from the plan's waypoints (a plan into a wall is cut
+        # short there: no collision, but a large error).
+        plan = np.asarray(plan, np.float64)
+        dim = r.path.shape[-1]
+        err = np.linalg.norm(np.asarray(r.path, np.float64) - plan[: len(r.path), :dim], axis=-1)
         out = {"path": _lists(r.path), "collision_steps": np.flatnonzero(r.collision_steps).tolist(),
-               "collided": bool(r.collision_steps.any()), "latency_ms": (time.perf_counter() - t0) * 1e3}
+               "collided": bool(r.collision_steps.any()), "latency_ms": (time.perf_counter() - t0) * 1e3,
+               "tracking": {"mean": float(err.mean()), "max": float(err.max())}}
         if r.success is not None:
             out["success"] = bool(r.success)
         if r.objects is not None:
@@ -225,6 +231,6 @@ class Steerer:
         r = steered["methods"][req.methods[0]]
         plan = np.asarray(r["actions"][r["best"]], np.float64)[:steps]
         t1 = time.perf_counter()
-        played = self._played(self._scene(req).rollout(req.start, plan), t1)
+        played = self._played(self._scene(req).rollout(req.start, plan), plan, t1)
         return {**steered, "played": played, "plan": _lists(plan), "next_start": played["path"][-1],
                 "step_ms": (time.perf_counter() - t0) * 1e3}

@@ -143,11 +143,13 @@ function drawBatch(canvas, result, alpha) {
   let drawn = 0;
   actions.forEach((traj, i) => {
     const best = i === result.best;
+    // A colliding sample is tinted dark grey, as the paper's figures tint them.
+    const hit = result.collision_steps[i] && result.collision_steps[i].length > 0;
     g.globalAlpha = best ? 1.0 : alpha;
     g.lineWidth = Math.max(1, s / (best ? 18 : 40));
     for (let t = 1; t < traj.length; t++) {
       const [x0, y0] = toCanvas(canvas, traj[t - 1]), [x1, y1] = toCanvas(canvas, traj[t]);
-      g.strokeStyle = timeColor(t / (traj.length - 1));
+      g.strokeStyle = hit ? "#4a4a4a" : timeColor(t / (traj.length - 1));
       g.beginPath(); g.moveTo(x0, y0); g.lineTo(x1, y1); g.stroke();
     }
     drawn++;
@@ -156,12 +158,12 @@ function drawBatch(canvas, result, alpha) {
   g.strokeStyle = "#000";
   g.lineWidth = Math.max(1, s / 40);
   const k = Math.max(2, s / 14);
+  // One x where each colliding sample first collides.
   result.collision_steps.forEach((steps, i) => {
-    for (const t of steps) {
-      const [x, y] = toCanvas(canvas, actions[i][t]);
-      g.beginPath(); g.moveTo(x - k, y - k); g.lineTo(x + k, y + k);
-      g.moveTo(x - k, y + k); g.lineTo(x + k, y - k); g.stroke();
-    }
+    if (!steps.length) return;
+    const [x, y] = toCanvas(canvas, actions[i][steps[0]]);
+    g.beginPath(); g.moveTo(x - k, y - k); g.lineTo(x + k, y + k);
+    g.moveTo(x - k, y + k); g.lineTo(x + k, y - k); g.stroke();
   });
   return drawn;
 }
@@ -282,6 +284,7 @@ function showStats(resp, rtt) {
   $("server-ms").textContent = Object.values(resp.methods).map((x) => x.latency_ms).reduce((a, b) => a + b, 0).toFixed(0)
     + " ms" + (compile ? ` (+ ${compile.toFixed(1)} s compiling)` : "");
   $("cost").textContent = resp.kind === "none" ? "–" : r.mean_cost.toFixed(4);
+  $("min-cost").textContent = resp.kind === "none" ? "–" : r.min_cost.toFixed(4);
   $("uncond-cost").textContent = resp.unconditional ? resp.unconditional.mean_cost.toFixed(4) : "–";
   $("collision").textContent = `${(100 * r.collision_rate).toFixed(1)}%`;
 }
@@ -440,7 +443,9 @@ async function play() {
     g.stroke();
     drawAgent(canvas, path[i], hits.has(i) ? "#000" : "#e00000");
     if (++i < path.length) requestAnimationFrame(frame);
-    else setStatus(`played the best ${METHOD_NAMES[m]} plan: ${out.collided ? "it collides" : "no collision"}${picked} (${path.length} waypoints, ${out.latency_ms.toFixed(0)} ms rollout).`);
+    else setStatus(`played the best ${METHOD_NAMES[m]} plan: ${out.collided ? "it collides" : "no collision"}${picked}; `
+      + `tracking error ${out.tracking.mean.toFixed(3)} mean, ${out.tracking.max.toFixed(3)} max (scene units) `
+      + `(${path.length} waypoints, ${out.latency_ms.toFixed(0)} ms rollout).`);
   };
   requestAnimationFrame(frame);
 }
