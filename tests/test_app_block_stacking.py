@@ -285,3 +285,14 @@ def test_a_stroke_ending_on_no_cube_is_steered_but_flagged_as_no_trial(client):
     r = client.post("/api/trials/save", json={"name": "off", "trials": [
         {"start": START, "sketch": stroke_to([0.19, -0.19]), "layout": 0}]})
     assert r.status_code == 400 and "ends on no cube" in r.json()["error"], r.text
+
+
+def test_lift_previews_a_stroke_as_the_steer_lifts_it(client):
+    r = client.post("/api/lift", json={"start": START, "kind": "sketch", "points": stroke_to(BLUE[:2]), "layout": 0})
+    assert r.status_code == 200, r.text
+    steered = client.post("/api/steer", json=steer_body(method="pr", batch_size=2)).json()
+    np.testing.assert_allclose(r.json()["points"], steered["points"], atol=1e-4)
+    bad = client.post("/api/lift", json={"start": START, "kind": "sketch", "points": [[0.0, 0.0]], "layout": 0})
+    assert bad.status_code == 400 and bad.json()["field"] == "points"
+    off = client.post("/api/lift", json={"start": START, "kind": "sketch", "points": [[0.0, 0.0], [0.9, 0.0]]})
+    assert off.status_code == 400 and "workspace" in off.json()["error"]

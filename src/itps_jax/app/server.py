@@ -545,6 +545,24 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
         here.check_points(plan, "plan")
         return start, plan, layout, body.get("state")
 
+    def lift(body) -> dict:
+        layout, here, start = _placed_start(body, scene)
+        kind = body.get("kind", "sketch")
+        if kind not in KINDS or kind == "none":
+            raise InputError("kind", f"kind must be one of {[k for k in KINDS if k != 'none']}, got {kind!r}.")
+        points = _points(body.get("points", []), "points", here.point_dim)
+        lo, hi = _MIN_POINTS[kind]
+        if not lo <= len(points) <= hi:
+            raise InputError("points", f"got {len(points)} point(s): {_HINT[kind]}")
+        here.check_points(points, kind)
+        return {"kind": kind, "points": np.round(here.lift(kind, points, start), 4).tolist()}
+
+    @app.post("/api/lift")
+    async def lift_drawing(request: Request):
+        """The drawing as the scene lifts it (:meth:`View.lift`), without steering: the page shows
+        a stroke in 3-D while it is drawn."""
+        return await off_loop(locked, lift, await _json_body(request))
+
     def parse_live(body) -> tuple:
         req = parse_steer(body, scene, steerer.methods)
         horizon = int(scene.describe()["horizon"])

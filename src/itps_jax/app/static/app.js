@@ -216,7 +216,7 @@ function redraw(boxes) {
     if (!boxes) v.setCubes(itps.scene.cubes || []);
     v.setGripper(itps.start, false);
     v.setBatch(mainResult(resp), itps.last ? mainResult(itps.unconditional) : null);
-    v.setStroke(itps.lifted);
+    v.setStroke(itps.lifted || (itps.drawing ? itps.preview : null));
     v.setDrawing(itps.drawing && !itps.lifted ? itps.drawing.points : null);
     if (!boxes) v.setTrace(null);
   }
@@ -373,6 +373,7 @@ function onDown(e) {
   canvas.setPointerCapture(e.pointerId);
   const q = eventPoint(canvas, e);
   gesture = { shift: e.shiftKey, pts: [q], moved: 0 };
+  itps.preview = null;
 }
 
 function onMove(e) {
@@ -384,7 +385,9 @@ function onMove(e) {
   gesture.moved += d;
   const kind = (gesture.shift && kinds().includes("correction")) || $("mode").value === "correction" ? "correction" : "sketch";
   itps.drawing = { kind, points: gesture.pts.map((x) => x.p) };
+  itps.lifted = null;
   redraw();
+  preview();
 }
 
 function onUp(e) {
@@ -594,13 +597,28 @@ function again() {
   else if (itps.start) setStart(itps.start, t0);
 }
 
+// While a stroke is drawn, the 3-D view shows it as the server will lift it (at most every
+// 150 ms; an answer for an older drawing than the one on screen is dropped).
+let previewAt = 0, previewBusy = false;
+async function preview() {
+  const d = itps.drawing, now = performance.now();
+  if (!itps.view3d || !d || d.points.length < 2 || previewBusy || now - previewAt < 150) return;
+  previewAt = now; previewBusy = true;
+  try {
+    const r = await api("/api/lift", withLayout({ start: itps.start, kind: d.kind, points: d.points }));
+    if (itps.drawing && !itps.lifted) { itps.preview = r.points; itps.view3d.setStroke(r.points); }
+  } catch (e) { /* a half-drawn stroke may leave the workspace: the steer call names it */ }
+  previewBusy = false;
+}
+
 // The 3-D view of a scene that describes one; without WebGL the page keeps its top view alone.
 function start3d() {
   const box = $("view3d-box");
   try {
     itps.view3d = createView3D($("view3d"), itps.scene, {
       onClick: (p) => { if (!itps.living) setStart(startAt(p), performance.now()); },
-      onDrawing: (pts) => { itps.drawing = { kind: "sketch", points: pts }; itps.lifted = null; redraw(); },
+      onBegin: () => { itps.preview = null; },
+      onDrawing: (pts) => { itps.drawing = { kind: "sketch", points: pts }; itps.lifted = null; redraw(); preview(); },
       onStroke: (pts) => {
         const t0 = performance.now();
         itps.drawing = { kind: "sketch", points: pts }; itps.lifted = null;

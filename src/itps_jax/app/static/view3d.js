@@ -172,6 +172,7 @@ export function createView3D(container, scene, handlers = {}) {
     if (!p) return;
     renderer.domElement.setPointerCapture(e.pointerId);
     gesture = { pts: [p], x: e.clientX, y: e.clientY, moved: 0 };
+    if (handlers.onBegin) handlers.onBegin();
   });
   renderer.domElement.addEventListener("pointermove", (e) => {
     if (!gesture) return;
