@@ -87,6 +87,16 @@ def test_sketch_with_ss_is_drawn_and_beats_unconditional(app_page, tmp_path):
     assert steps[0]["kind"] == "none" and live["hz"] > 0 and "Hz" in d.find_element(By.ID, "live-rate").text
     assert d.execute_script("return itps.start") == pytest.approx(steps[-1]["start"])
     print(f"\nlive: {live['plans']} plans at {live['hz']:.2f} Hz ({steps[-1]['step_ms']:.0f} ms a step)")
+
+    # Follow the pointer: hovering (no button) over the maze makes the pointer the live run's point goal.
+    d.find_element(By.ID, "follow").click()
+    d.find_element(By.ID, "live").click()
+    ActionChains(d).move_to_element_with_offset(canvas, *canvas_offset(d, canvas, SKETCH[-1])).perform()
+    WebDriverWait(d, 300).until(lambda d: d.execute_script("return itps.liveSteps.some((s) => s.kind === 'point')"))
+    d.find_element(By.ID, "live").click()
+    WebDriverWait(d, 120).until(lambda d: d.execute_script("return !itps.living"))
+    pointed = [s for s in d.execute_script("return itps.liveSteps") if s["kind"] == "point"]
+    assert pointed and all(s["cost"] < s["unconditional_cost"] for s in pointed), pointed
     print(f"\nscreenshot: {shot}\nround trip mouse-up -> drawn: {info['rtt']:.0f} ms "
           f"(server {d.find_element(By.ID, 'server-ms').text}); SS cost {cost:.3f} vs unconditional {unconditional:.3f}")
     print("".join(log))

@@ -377,6 +377,11 @@ function onDown(e) {
 }
 
 function onMove(e) {
+  // Follow the pointer (a live run, on a scene that takes points): the pointer is the point goal.
+  if (!gesture && itps.living && $("follow").checked && kinds().includes("point")) {
+    itps.drawing = { kind: "point", points: [eventPoint($("scene"), e).p] };
+    return;
+  }
   if (!gesture) return;
   const q = eventPoint($("scene"), e), last = gesture.pts[gesture.pts.length - 1];
   const d = Math.hypot(q.px - last.px, q.py - last.py);
@@ -653,6 +658,7 @@ async function init() {
   } catch (e) { setStatus(`Error: ${e.error}`, "error"); return; }
   $("scene-title").textContent = `· ${itps.scene.title}`;
   for (const o of $("mode").options) if (["point", "correction"].includes(o.value) && !kinds().includes(o.value)) o.disabled = true;
+  if (!kinds().includes("point")) $("follow").disabled = true;
   if (itps.scene.layouts) {
     $("layout-box").hidden = false;
     $("layout").max = String(itps.scene.layouts - 1);
