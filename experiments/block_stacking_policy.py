@@ -50,6 +50,7 @@ from benchmarks.stats import wilson_interval
 from envs.block_stacking import metrics
 from envs.block_stacking.scene import GRIPPER_HOME
 from envs.block_stacking.stacking import SCENE
+from envs.block_stacking.planner import DEMO_STYLE, STYLES
 from envs.block_stacking.trials import clear_blocks, synthesize_trials
 from envs.tabletop import GRASP_TOL_XY, GRASP_TOL_Z, at_grasp_point
 
@@ -193,6 +194,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--steps", type=int, default=10, help="DDIM steps")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--planner", choices=STYLES, default=DEMO_STYLE,
+                    help="the planner style of the states, the one the policy's demonstrations were made in "
+                         "(default %(default)s, the shipped policy's)")
     ap.add_argument("--tiny", action="store_true", help=argparse.SUPPRESS)  # CI: a tiny random policy
     args = ap.parse_args(argv)
     if args.n_states < 1 or args.batch < 1:
@@ -200,7 +204,7 @@ def main(argv=None) -> dict:
 
     t_start = time.perf_counter()
     policy = tiny_policies(SCENE, args.seed)["dp"] if args.tiny else load_policies({"dp": args.dp})["dp"]
-    trials = synthesize_trials(args.n_states, args.seed + STATE_SEED_OFFSET)
+    trials = synthesize_trials(args.n_states, args.seed + STATE_SEED_OFFSET, style=args.planner)
     prog = Program(SCENE.tasks["pick"], policy, "rs", trials, args.batch, args.steps, args.seed,
                    compiler_options=CI_COMPILER_OPTIONS if args.tiny else None)
     samples = prog()["actions"]                                                # (N, B, T, 4)
@@ -276,6 +280,7 @@ def main(argv=None) -> dict:
     table = "\n".join(lines) + "\n"
     report = {**info, "policy": "tiny" if args.tiny else str(args.dp), "n_states": n, "batch": b,
               "num_inference_steps": args.steps, "seed": args.seed, "state_seed": args.seed + STATE_SEED_OFFSET,
+              "planner": args.planner,
               "results": results,
               "timing": {"sample_s": round(t_sample - t_start, 3), "execute_s": round(t_exec - t_sample, 3)},
               "wall_s": round(time.perf_counter() - t_start, 3)}
