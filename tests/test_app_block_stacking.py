@@ -296,3 +296,19 @@ def test_lift_previews_a_stroke_as_the_steer_lifts_it(client):
     assert bad.status_code == 400 and bad.json()["field"] == "points"
     off = client.post("/api/lift", json={"start": START, "kind": "sketch", "points": [[0.0, 0.0], [0.9, 0.0]]})
     assert off.status_code == 400 and "workspace" in off.json()["error"]
+
+
+def test_holding_a_cube_a_stroke_is_lifted_as_a_place_onto_the_cube_under_its_end(client, scene):
+    # A live run's state: the yellow cube (3) in the closed gripper, at the start.
+    cubes = np.concatenate([LAYOUT.block_pos, np.tile([1.0, 0, 0, 0], (4, 1))], axis=1)
+    cubes[3, :3] = START
+    state = {"cubes": cubes.tolist(), "grip": 1.0}
+    assert scene.at_state(state).held == 3 and scene.held == -1
+    r = client.post("/api/lift", json={"start": START, "kind": "sketch", "points": stroke_to(BLUE[:2]),
+                                       "layout": 0, "state": state})
+    assert r.status_code == 200, r.text
+    placed = np.asarray(r.json()["points"])
+    assert placed[-1, 2] == pytest.approx(BLUE[2] + 2 * CUBE_HALF, abs=1e-6)      # on top of blue
+    picked = np.asarray(client.post("/api/lift", json={"start": START, "kind": "sketch",
+                                                       "points": stroke_to(BLUE[:2]), "layout": 0}).json()["points"])
+    assert picked[-1, 2] == pytest.approx(BLUE[2], abs=1e-6)                       # empty: onto blue

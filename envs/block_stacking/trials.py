@@ -361,7 +361,8 @@ def lift_linear(points: np.ndarray, gripper_z: float, block_pos: np.ndarray) -> 
     return np.concatenate([p, (gripper_z + _arc_fraction(p) * (z_end - gripper_z))[:, None]], axis=-1)
 
 
-def lift_as_reach(points: np.ndarray, gripper_z: float, block_pos: np.ndarray, style: str = DEMO_STYLE) -> np.ndarray:
+def lift_as_reach(points: np.ndarray, gripper_z: float, block_pos: np.ndarray, style: str = DEMO_STYLE,
+                  holding: bool = False) -> np.ndarray:
     """A stroke drawn from above, ``(L, 2)``, lifted to the demonstrated reach's height and pace,
     ``(SKETCH_STEPS, 3)``: the drawn path is travelled as :func:`reach_stroke` travels its
     straight one -- at minimum-jerk pace in arc length over the transfer's control steps, rising
@@ -372,6 +373,11 @@ def lift_as_reach(points: np.ndarray, gripper_z: float, block_pos: np.ndarray, s
     on the table) and settles.
 
     A straight path from the gripper to a cube gives :func:`reach_stroke` exactly.
+
+    ``holding``: the gripper holds a cube (left out of ``block_pos``), so the stroke is a place's:
+    it ends where the held cube's centre goes, one cube above the centre of the cube under the
+    path's end (on the table: a cube's centre height), and the held cube's bottom face is what
+    must clear the stacks it passes.
     """
     import jax.numpy as jnp
 
@@ -380,6 +386,8 @@ def lift_as_reach(points: np.ndarray, gripper_z: float, block_pos: np.ndarray, s
     p = np.asarray(points, np.float64)
     (_, n_over, _), (_, n_down, _), (_, n_settle, _) = MOVE_SEGMENTS[0:3]
     z_end = _grasp_height(p[-1], block_pos)
+    if holding and cube_under(p[-1], block_pos) >= 0:
+        z_end += 2 * CUBE_HALF
     if style == "direct":
         high = z_end + APPROACH
     elif style == "over":
@@ -394,7 +402,8 @@ def lift_as_reach(points: np.ndarray, gripper_z: float, block_pos: np.ndarray, s
     if style == "direct":
         fine = np.arange(1, 64) / 64.0
         bump = float(least_bump(jnp.asarray(along(fine), jnp.float32), jnp.asarray(fine, jnp.float32),
-                                jnp.asarray(_tops(block_pos)), jnp.ones(len(block_pos), bool), _TIPS_LOW))
+                                jnp.asarray(_tops(block_pos)), jnp.ones(len(block_pos), bool),
+                                CUBE_HALF if holding else _TIPS_LOW))
         over[:, 2] += 4.0 * bump * u * (1.0 - u)
     d = np.asarray(minimum_jerk(n_down), np.float64)
     down = np.concatenate([np.broadcast_to(p[-1], (n_down, 2)), (high + (z_end - high) * d)[:, None]], -1)

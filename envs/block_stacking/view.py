@@ -33,6 +33,7 @@ import hashlib
 from pathlib import Path
 from typing import Sequence
 
+import jax.numpy as jnp
 import numpy as np
 
 import itps_jax
@@ -40,6 +41,7 @@ from envs.block_stacking import BLOCK_COLORS, BLOCK_NAMES, CUBE_HALF, NUM_BLOCKS
 from envs.block_stacking.scene import ACTION_BOUNDS
 from envs.block_stacking.trials import (DEFAULT_PATH, Trial, clear_blocks, cube_under, lift_as_reach, load_trials,
                                         save_trials, sketch_cuts)
+from envs.tabletop import at_grasp_point, nearest_of
 from envs.tabletop.gripper import Z_RANGE, gripper_boxes
 from itps_jax.app.view import InputError, Rollout, Scored, View
 
@@ -245,7 +247,21 @@ class BlockStackingView(View):
                              "drag from the gripper to the cube to pick.")
         if kind == "none":
             return np.zeros((0, 3))
-        return lift_stroke(points, float(start[2]), self.block_pos)
+        held = self.held
+        if held < 0:
+            return lift_stroke(points, float(start[2]), self.block_pos)
+        # Holding a cube (a live run's place): the stroke ends where the held cube goes.
+        return lift_stroke(points, float(start[2]), np.delete(self.block_pos, held, axis=0), holding=True)
+
+    @property
+    def held(self) -> int:
+        """The cube the closed gripper holds (its centre at the grasp point within the grasp rule's
+        tolerance, the nearest of several), or -1."""
+        if self.grip <= 0.5:
+            return -1
+        g, centres = jnp.asarray(self.qpos[0:3], jnp.float32), jnp.asarray(self.block_pos, jnp.float32)
+        near = np.asarray(nearest_of(g, centres, at_grasp_point(g, centres)))
+        return int(np.argmax(near)) if near.any() else -1
 
     def _trial(self, start: np.ndarray, sketch: np.ndarray) -> Trial:
         """The person's interaction as a benchmark trial in this layout (what the benchmark reads)."""
