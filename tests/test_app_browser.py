@@ -64,6 +64,11 @@ def test_sketch_with_ss_is_drawn_and_beats_unconditional(app_page, tmp_path):
     unconditional = float(d.find_element(By.ID, "uncond-cost").text)
     assert cost < unconditional, (cost, unconditional)
     assert info["mean_cost"] < info["unconditional_cost"]
+    # The page compares the sketch's length with how far the policy's plans travel (a long sketch
+    # is squeezed into one plan, and the status says so when it is more than twice as long).
+    reach = d.execute_script("return itps.reach")
+    assert reach["sketch"] == pytest.approx(4.5, abs=0.3) and 0 < reach["plans"] < 10, reach
+    assert ("travel about" in status.text) == (reach["sketch"] > 2 * reach["plans"]), status.text
     shot = tmp_path / "app_ss.png"
     d.save_screenshot(str(shot))
     assert shot.stat().st_size > 10_000

@@ -351,12 +351,32 @@ async function steer(kind, points, t0, start) {
     itps.recorded.push(withLayout({ start: itps.start.slice(), sketch: points, steer: steerRec }));
     $("recorded").textContent = String(itps.recorded.length);
   }
+  const reach = reachHint(kind, points);
   const lifted = itps.lifted && itps.lifted.length && itps.lifted[0].length > 2
     ? ` Stroke lifted from z = ${itps.lifted[0][2].toFixed(3)} to ${itps.lifted[itps.lifted.length - 1][2].toFixed(3)} m.` : "";
   setStatus(kind === "none" ? `${drawn} unconditional samples; now draw an interaction.`
-    : `${drawn} steered samples (${Object.keys(resp.methods).map((x) => METHOD_NAMES[x]).join(", ")}).${lifted}${notRecorded}`,
+    : `${drawn} steered samples (${Object.keys(resp.methods).map((x) => METHOD_NAMES[x]).join(", ")}).${lifted}${reach}${notRecorded}`,
     notRecorded ? "error" : undefined);
   return resp;
+}
+
+// A sketch far longer than the policy's plans travel is matched over one plan all the same,
+// squeezed: say so, with the plans' reach (the unconditional samples' median path length).
+function arcLength(pts) {
+  let n = 0;
+  for (let i = 1; i < pts.length; i++) n += Math.hypot(...pts[i].slice(0, 2).map((v, k) => v - pts[i - 1][k]));
+  return n;
+}
+
+function reachHint(kind, points) {
+  const u = mainResult(itps.unconditional);
+  if (kind !== "sketch" || !u || !points || points.length < 2) return "";
+  const lengths = u.actions.map(arcLength).sort((a, b) => a - b);
+  const reach = lengths[Math.floor(lengths.length / 2)], drawnLen = arcLength(points);
+  itps.reach = { sketch: drawnLen, plans: reach };
+  return drawnLen > 2 * reach
+    ? ` The sketch is ${drawnLen.toFixed(2)} long; the policy's plans travel about ${reach.toFixed(2)}: one plan is matched to all of it (draw a shorter one, or steer it live).`
+    : "";
 }
 
 function setStart(p, t0) {
