@@ -28,8 +28,9 @@ run goes. The protocol here is ours:
 
    The stages run whatever happened before (a missed pick still gets its place stroke), so a
    tower's record always has three moves. With ``stroke="reach_hand"`` the user instead traces
-   the demonstrated motion by hand (:func:`envs.block_stacking.trials.draw_reach_stroke`: over at
-   the travel height of the stacks other than the held cube, the goal's included, then down).
+   the demonstrated motion by hand (:func:`envs.block_stacking.trials.draw_reach_stroke`, in the
+   planner style of the policy's demonstrations, over the stacks other than the held cube, the
+   goal's included, then down).
 3. **Scoring**, per tower and move: the cube held after the pick stage (the intended one,
    another, or none), whether the cube placed was released onto ``order[m]``
    (:func:`envs.block_stacking.success.on_top`), and whether the tower so far stands in the

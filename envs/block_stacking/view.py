@@ -2,18 +2,20 @@
 
 A layout is one of the shipped trials' scene states (:mod:`envs.block_stacking.trials`): four
 cubes and the gripper. The page shows it from above (``x`` to the right, ``y`` up, in
-centimetres) and the person steers the pick policy there:
+centimetres) and in 3-D (``describe()["view3d"]``), and the person steers the pick policy there;
+a live run carries the cubes from plan to plan (:meth:`BlockStackingView.at_state`):
 
 * **Start**: the gripper's ``(x, y, z)``. A click moves it in ``x, y`` at the layout's gripper
   height; it must lie in the workspace (:data:`REACH`) and must not put the gripper inside a cube
   by the scene's collision rule (:func:`envs.block_stacking.plan_collision`).
 * **Stroke**: drawn in ``(x, y)`` and lifted to 3-D by one rule (:data:`lift_stroke`,
   :func:`envs.block_stacking.trials.lift_as_reach`): the drawn path is travelled at the
-  demonstrated reach's height and pace -- over at the travel height above the stacks, then
-  straight down onto the grasp height of the cube under the stroke's end. (Lifted instead by a
-  height falling linearly to the grasp, the shipped trials' strokes steer PR to the intended
-  cube in 0.61 of the trials, against 0.99 lifted as the reach: docs/block_stacking.md.) It is
-  then the benchmark's interaction (:meth:`envs.block_stacking.tasks.StackingTask.interaction`).
+  demonstrated reach's height and pace (the planner style of the policy's demonstrations,
+  :data:`envs.block_stacking.planner.DEMO_STYLE`: over at the travel height above the stacks, or
+  near-straight to above the cube, rising only over the stacks in the way), then straight down
+  onto the grasp height of the cube under the stroke's end; holding a cube (a live run), onto the
+  place point above it. It is then the benchmark's interaction
+  (:meth:`envs.block_stacking.tasks.StackingTask.interaction`).
 * **Score**: the benchmark's ranking distance (:func:`envs.block_stacking.metrics.sample_l2`) and
   the collision rule's per-step flags.
 * **Play**: the plan executed in C MuJoCo as the benchmark executes it
