@@ -300,8 +300,11 @@ def reach_stroke(start: np.ndarray, goal: np.ndarray, block_pos: np.ndarray, sty
     (_, n_over, _), (_, n_down, _), (_, n_settle, _) = MOVE_SEGMENTS[0:3]
     if style == "direct":
         above[2] += APPROACH
+        # A cube at the goal itself (a place's goal, where reach_stacks puts the held cube) is
+        # where the reach ends, not a stack in its way.
+        in_way = ~np.all(np.abs(np.asarray(block_pos, np.float64) - b) < 1e-6, axis=1)
         bump = float(pass_bump(jnp.asarray(a, jnp.float32), jnp.asarray(above, jnp.float32),
-                               jnp.asarray(_tops(block_pos)), jnp.ones(len(block_pos), bool), _TIPS_LOW))
+                               jnp.asarray(_tops(block_pos)), jnp.asarray(in_way), _TIPS_LOW))
         over = np.asarray(transfer_path(jnp.asarray(a), jnp.asarray(above), n_over, bump), np.float64)
     elif style == "over":
         above[2] = _travel_over(block_pos)
