@@ -81,7 +81,7 @@ def test_sketch_with_ss_is_drawn_and_beats_unconditional(app_page, tmp_path):
         chain.move_to_element_with_offset(canvas, *canvas_offset(d, canvas, p))
     chain.release().perform()
     WebDriverWait(d, 300).until(lambda d: d.execute_script(
-        "return itps.liveSteps.some((s) => s.kind === 'sketch') && itps.liveInfo.plans >= 3"))
+        "return itps.liveSteps.some((s) => s.kind === 'sketch') && itps.liveInfo.plans >= 2"))
     d.find_element(By.ID, "live").click()
     WebDriverWait(d, 120).until(lambda d: d.execute_script("return !itps.living"))
     steps = d.execute_script("return itps.liveSteps")

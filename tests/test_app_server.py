@@ -265,21 +265,22 @@ def test_play_rolls_the_plan_out_in_the_physics(client):
 
 
 def test_a_live_step_steers_executes_and_chains(client):
-    body = steer_body(kind="none", points=[], method="rs", steps=5)
+    # (15 steps, the horizon, as Play's plans: the rollout compiled for them serves)
+    body = steer_body(kind="none", points=[], method="rs", steps=15)
     r = client.post("/api/live", json=body)
     assert r.status_code == 200, r.text
     out = r.json()
     path = np.asarray(out["played"]["path"])
-    assert path.shape == (5, 2) and np.asarray(out["plan"]).shape == (5, 2)
-    # The plan executed is the best-ranked of the batch shown, its first 5 actions.
+    assert path.shape == (15, 2) and np.asarray(out["plan"]).shape == (15, 2)
+    # The plan executed is the best-ranked of the batch shown, its first 15 actions.
     best = out["methods"]["rs"]["best"]
-    np.testing.assert_allclose(out["plan"], np.asarray(out["methods"]["rs"]["actions"])[best, :5], atol=1e-4)
+    np.testing.assert_allclose(out["plan"], np.asarray(out["methods"]["rs"]["actions"])[best, :15], atol=1e-4)
     assert out["next_start"] == out["played"]["path"][-1]
     # The next step plans from where the agent now is, steered by a sketch from there.
-    nxt = client.post("/api/live", json=steer_body(start=out["next_start"], method="gd", steps=3))
+    nxt = client.post("/api/live", json=steer_body(start=out["next_start"], method="gd"))
     assert nxt.status_code == 200, nxt.text
     assert nxt.json()["start"] == pytest.approx(out["next_start"], abs=1e-4)
-    assert len(nxt.json()["played"]["path"]) == 3
+    assert len(nxt.json()["played"]["path"]) == 15
     # Refusals: every method at once, a step count beyond the horizon, a state the maze has not.
     for bad, field in ((steer_body(method="all"), "method"), (steer_body(steps=99), "steps"),
                        (steer_body(state={"cubes": []}), "state")):

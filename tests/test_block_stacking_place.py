@@ -43,7 +43,11 @@ def test_place_states_hold_a_cube_at_the_grasp_point(scripted):
         t = _trial(q, 0)
         np.testing.assert_allclose(t.block_pos[h], t.gripper_pos, atol=1e-6)
         assert t.held == h
-        assert t.gripper_pos[2] > t.block_pos[np.arange(4) != h, 2].max() + 2 * CUBE_HALF   # lifted clear
+        # lifted clear of the stack it came off (the held cube's bottom over every cube under it)
+        under = np.linalg.norm(t.block_pos[:, :2] - t.gripper_pos[:2], axis=-1) < 0.01
+        under[h] = False
+        assert (t.gripper_pos[2] - CUBE_HALF > t.block_pos[under, 2] + CUBE_HALF).all()
+        assert t.gripper_pos[2] - CUBE_HALF > 2 * CUBE_HALF - 1e-6
     assert Trial(qpos=qpos[0], grip=0.0, sketch=np.zeros((2, 3)), intended_block=0, target=np.zeros(3),
                  placement=None, choice="", cuts=False).held == -1
 
@@ -134,7 +138,8 @@ def test_synthetic_place_trials_ask_for_a_clear_cube_and_round_trip(tmp_path):
 def test_shipped_place_trials_are_place_trials():
     trials = load_trials(PLACE_PATH)
     assert len(trials) == 100 and all(t.placement is not None and t.held >= 0 for t in trials)
-    assert {t.choice for t in trials} == {"missed_by_samples"}
+    assert {t.choice for t in trials} == {"least_visited"}                   # the paper's protocol
+    assert not any(t.cuts for t in trials)
 
 
 def test_tiny_sweep_on_place_trials(tmp_path):

@@ -79,7 +79,7 @@ TRAVEL_CLEARANCE = 0.04
 STYLES = ("over", "direct")
 #: The style the shipped policy's demonstrations were made in: the default of everything that
 #: makes or traces demonstrated motion (the demonstrations, trial states, traced and lifted strokes).
-DEMO_STYLE = "over"
+DEMO_STYLE = "direct"
 #: ``direct``: height of the pre-grasp and pre-place points above the grasp and place points.
 APPROACH = 0.06
 #: ``direct``: least gap between a transfer's lowest point and the top of a stack it passes over.

@@ -43,7 +43,12 @@ and the shipped trial sets, whose user first watches the shipped DP's 32 uncondi
     python -m envs.block_stacking.trials --n 100 --seed 0 --policy block_stacking_dp --rule miss_share --p-cut 0.3 --steps 10 --scheduler DDIM --out envs/block_stacking/data/trials.jsonl
 
 ``--place`` draws place trials instead (:func:`synthesize_place_trials`: the gripper holds a cube,
-the user wants it put on another; ``envs/block_stacking/data/place_trials.jsonl`` holds 100).
+the user wants it put on another; ``envs/block_stacking/data/place_trials.jsonl`` holds 100, drawn
+by the paper's protocol: ``--n 100 --seed 0 --policy block_stacking_dp --place``).
+
+The scene states are in the planner style of the shipped policy's demonstrations
+(:data:`envs.block_stacking.planner.DEMO_STYLE`, ``--planner``): the layouts are the same in every
+style, the gripper's height where the last move left it is not.
 
 Example:
     >>> trials = synthesize_trials(4, seed=0)
@@ -78,7 +83,7 @@ __all__ = ["CUTTING_PATH", "DEFAULT_PATH", "MISS_SHARE", "MIXED_PATH", "P_CUT", 
 
 #: The shipped pick trials of the paper's protocol (the pick task's default).
 DEFAULT_PATH = Path(__file__).parent / "data" / "paper_trials.jsonl"
-#: Its stress set: the same states and user (97 of the 100 asks the same), every stroke drawn
+#: Its stress set: the same states and user (94 of the 100 asks the same), every stroke drawn
 #: through another cube.
 CUTTING_PATH = DEFAULT_PATH.parent / "cutting_trials.jsonl"
 #: The earlier pick trials: rule ``"miss_share"``, 30% of the strokes drawn through another cube.
