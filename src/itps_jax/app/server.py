@@ -125,18 +125,26 @@ def _placed_start(body, scene: View) -> tuple:
     return layout, here, start
 
 
-def parse_steer(body, scene: View, methods: Sequence[str]) -> SteerRequest:
-    """Validates a ``/api/steer`` body into a :class:`SteerRequest`; raises :class:`InputError`."""
+def parse_drawing(body, scene: View, kinds: Sequence[str] = KINDS) -> tuple:
+    """``(layout, the scene at it, start, kind, drawn, lifted)`` of a request body that draws
+    (``/api/steer``, ``/api/live``, ``/api/lift``): a placed start (:func:`_placed_start`), a
+    ``kind`` of ``kinds`` and its points as drawn, checked and lifted by the scene; raises
+    :class:`InputError`."""
     layout, scene, start = _placed_start(body, scene)
     kind = body.get("kind", "sketch")
-    if kind not in KINDS:
-        raise InputError("kind", f"kind must be one of {list(KINDS)}, got {kind!r}.")
+    if kind not in kinds:
+        raise InputError("kind", f"kind must be one of {list(kinds)}, got {kind!r}.")
     points = _points(body.get("points", []), "points", scene.point_dim)
     lo, hi = _MIN_POINTS[kind]
     if not lo <= len(points) <= hi:
         raise InputError("points", f"got {len(points)} point(s): {_HINT[kind]}")
     scene.check_points(points, kind)
-    drawn, points = points, scene.lift(kind, points, start)
+    return layout, scene, start, kind, points, scene.lift(kind, points, start)
+
+
+def parse_steer(body, scene: View, methods: Sequence[str]) -> SteerRequest:
+    """Validates a ``/api/steer`` body into a :class:`SteerRequest`; raises :class:`InputError`."""
+    layout, scene, start, kind, drawn, points = parse_drawing(body, scene)
     method = body.get("method", "ss")
     if not isinstance(method, str):
         raise InputError("method", f"method must be a string, got {_type(method)}.")
@@ -546,16 +554,8 @@ def create_app(scene: View, trials_dirs: Sequence[Path], precompile: Sequence[st
         return start, plan, layout, body.get("state")
 
     def lift(body) -> dict:
-        layout, here, start = _placed_start(body, scene)
-        kind = body.get("kind", "sketch")
-        if kind not in KINDS or kind == "none":
-            raise InputError("kind", f"kind must be one of {[k for k in KINDS if k != 'none']}, got {kind!r}.")
-        points = _points(body.get("points", []), "points", here.point_dim)
-        lo, hi = _MIN_POINTS[kind]
-        if not lo <= len(points) <= hi:
-            raise InputError("points", f"got {len(points)} point(s): {_HINT[kind]}")
-        here.check_points(points, kind)
-        return {"kind": kind, "points": np.round(here.lift(kind, points, start), 4).tolist()}
+        *_, kind, _, lifted = parse_drawing(body, scene, tuple(k for k in KINDS if k != "none"))
+        return {"kind": kind, "points": np.round(lifted, 4).tolist()}
 
     @app.post("/api/lift")
     async def lift_drawing(request: Request):
