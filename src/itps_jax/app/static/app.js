@@ -455,27 +455,11 @@ async function play() {
   try { out = await api("/api/play", withLayout({ start: itps.start, plan })); } catch (e) {
     setStatus(e.superseded ? `superseded: ${e.error}` : `Error: ${e.error}`, e.superseded ? "" : "error"); return;
   }
-  const canvas = $("scene"), g = canvas.getContext("2d"), path = out.path;
-  const hits = new Set(out.collision_steps);
-  let i = 0;
   const picked = out.success === undefined ? "" : out.success ? "; the pick succeeded" : "; the pick failed";
-  const frame = () => {
-    redraw(out.objects ? movedBoxes(out.objects[i]) : undefined);
-    if (itps.view3d) {
-      if (out.objects) itps.view3d.setCubes(itps.scene.cubes.map((c, k) => ({ ...c, pos: out.objects[i][k] })));
-      itps.view3d.setGripper(path[i], hits.has(i));
-      itps.view3d.setTrace(path.slice(0, i + 1));
-    }
-    g.strokeStyle = "#111"; g.lineWidth = 2; g.beginPath();
-    path.slice(0, i + 1).forEach((p, k) => { const [x, y] = toCanvas(canvas, p); k ? g.lineTo(x, y) : g.moveTo(x, y); });
-    g.stroke();
-    drawAgent(canvas, path[i], hits.has(i) ? "#000" : "#e00000");
-    if (++i < path.length) requestAnimationFrame(frame);
-    else setStatus(`played the best ${METHOD_NAMES[m]} plan: ${out.collided ? "it collides" : "no collision"}${picked}; `
-      + `tracking error ${out.tracking.mean.toFixed(3)} mean, ${out.tracking.max.toFixed(3)} max (scene units) `
-      + `(${path.length} waypoints, ${out.latency_ms.toFixed(0)} ms rollout).`);
-  };
-  requestAnimationFrame(frame);
+  await animate(out);
+  setStatus(`played the best ${METHOD_NAMES[m]} plan: ${out.collided ? "it collides" : "no collision"}${picked}; `
+    + `tracking error ${out.tracking.mean.toFixed(3)} mean, ${out.tracking.max.toFixed(3)} max (scene units) `
+    + `(${out.path.length} waypoints, ${out.latency_ms.toFixed(0)} ms rollout).`);
 }
 
 // -------------------------------------------------------------------------------- live
@@ -485,20 +469,22 @@ async function play() {
 // a point keeps steering every plan after it, a sketch or correction steers the one plan drawn for.
 const LIVE_MAX = 40;
 
-function animate(out) {
+// Plays an executed path (/api/play, a live step's) frame by frame on both views, after the
+// path already travelled (``before``: a live run's earlier steps).
+function animate(out, before = []) {
   return new Promise((resolve) => {
     const canvas = $("scene"), g = canvas.getContext("2d"), path = out.path, hits = new Set(out.collision_steps);
     let i = 0;
     const frame = () => {
       redraw(out.objects ? movedBoxes(out.objects[i]) : undefined);
       g.strokeStyle = "#111"; g.lineWidth = 2; g.beginPath();
-      itps.liveTrace.concat(path.slice(0, i + 1)).forEach((p, k) => { const [x, y] = toCanvas(canvas, p); k ? g.lineTo(x, y) : g.moveTo(x, y); });
+      before.concat(path.slice(0, i + 1)).forEach((p, k) => { const [x, y] = toCanvas(canvas, p); k ? g.lineTo(x, y) : g.moveTo(x, y); });
       g.stroke();
       drawAgent(canvas, path[i], hits.has(i) ? "#000" : "#e00000");
       if (itps.view3d) {
         if (out.objects) itps.view3d.setCubes(itps.scene.cubes.map((c, k) => ({ ...c, pos: out.objects[i][k] })));
         itps.view3d.setGripper(path[i], hits.has(i));
-        itps.view3d.setTrace(itps.liveTrace.concat(path.slice(0, i + 1)));
+        itps.view3d.setTrace(before.concat(path.slice(0, i + 1)));
       }
       if (++i < path.length) requestAnimationFrame(frame); else resolve();
     };
@@ -530,7 +516,7 @@ async function live() {
     itps.last = kind === "none" ? null : resp;
     itps.unconditional = kind === "none" ? resp : itps.unconditional;
     itps.lifted = kind === "none" ? null : resp.points;
-    await animate(resp.played);
+    await animate(resp.played, itps.liveTrace);
     itps.liveTrace = itps.liveTrace.concat(resp.played.path);
     start = resp.next_start; state = resp.played.state || null;
     if (state && itps.scene.cubes) itps.scene = { ...itps.scene, cubes: itps.scene.cubes.map((c, k) => ({ ...c, pos: state.cubes[k].slice(0, 3) })) };
